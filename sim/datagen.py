@@ -1,0 +1,188 @@
+"""Batched push data: N blocks with hidden COMs, K pushes each from rest, in the block frame.
+
+    python -m sim.datagen --objects 1000 --pushes 24 --out data/pushes.npz
+
+Each object gets a COM sampled uniformly in the block's footprint; each push starts with the
+block at rest at the origin (yaw 0), at an angle uniform in [0, 2pi), so the world frame is the
+block frame. Outcomes are what the robot observes (with the config's observation noise).
+Invalid pushes (physics failure) are zeroed, masked out by `valid`, and counted.
+
+Reproducible: the COMs, angles and every push's noise are drawn from the seed by index
+(`jax.random.fold_in`), so a seed gives the same file bit for bit for a given backend, whatever
+the chunk size. Memory stays flat: pushes run in chunks of `--chunk`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sim import push as sim_push
+from sim.cache import enable_compilation_cache
+from sim.config import ConfigError, SimConfig, preset
+from sim.dataset import DatasetError, PushDataset, save_dataset
+
+BACKENDS = ("auto", "mjx", "mujoco")
+
+
+def resolve_backend(backend: str) -> str:
+    """'auto': MJX where JAX has an accelerator, else MuJoCo C on all cores (faster on a CPU)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose from {BACKENDS}")
+    if backend == "auto":
+        return "mjx" if jax.default_backend() != "cpu" else "mujoco"
+    return backend
+
+
+def sample_problem(cfg: SimConfig, n_objects: int, n_pushes: int, seed: int):
+    """COMs [N, 2] uniform in the footprint and push angles [N, K] uniform in [0, 2pi)."""
+    key = jax.random.PRNGKey(seed)
+    k_com, k_ang = jax.random.split(jax.random.fold_in(key, 0))
+    hx, hy = cfg.com_range
+    coms = jax.random.uniform(k_com, (n_objects, 2), minval=-1.0, maxval=1.0) * jnp.array([hx, hy])
+    angles = jax.random.uniform(k_ang, (n_objects, n_pushes), maxval=2 * np.pi)
+    return np.asarray(coms, np.float32), np.asarray(angles, np.float32)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _noise_by_index(cfg: SimConfig, seed, index):
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(index)
+    one = jax.vmap(lambda k: jax.tree.map(lambda x: x[0], sim_push.sample_noise(cfg, k, 1)))(keys)
+    return sim_push.PushNoise(*one)
+
+
+def noise_for(cfg: SimConfig, seed: int, index: np.ndarray, pad_to: int | None = None) -> sim_push.PushNoise:
+    """Noise [B] of the pushes with these global indices, independent of how pushes are chunked.
+
+    `pad_to` evaluates a padded index (one compiled shape for every chunk) and cuts it back.
+    """
+    n = len(index)
+    padded = np.concatenate([index, np.full(max(0, (pad_to or n) - n), index[-1])]).astype(np.uint32)
+    noise = _noise_by_index(cfg, seed, jnp.asarray(padded))
+    return sim_push.PushNoise(*(np.asarray(x)[:n] for x in noise))
+
+
+def generate(
+    cfg: SimConfig,
+    n_objects: int,
+    n_pushes: int,
+    seed: int = 0,
+    backend: str = "auto",
+    chunk: int = 256,
+    progress: bool = True,
+) -> PushDataset:
+    """Simulate `n_objects` x `n_pushes` pushes and return them as a PushDataset."""
+    if n_objects < 1 or n_pushes < 1:
+        raise ValueError(f"need at least one object and one push, got {n_objects} x {n_pushes}")
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    engine = resolve_backend(backend)
+    coms, angles = sample_problem(cfg, n_objects, n_pushes, seed)
+    total = n_objects * n_pushes
+    flat_angles = angles.reshape(-1)
+    flat_coms = np.repeat(coms, n_pushes, axis=0)
+    outcomes = np.zeros((total, 3), np.float32)
+    valid = np.zeros((total,), bool)
+
+    c_engine = sim_push.CEngine(cfg, chunk=chunk) if engine == "mujoco" else None
+    push_fn = sim_push.make_push_fn(cfg) if engine == "mjx" else None
+    bar = _progress(total, progress, f"datagen [{engine}]")
+    t0 = time.perf_counter()
+    try:
+        for lo in range(0, total, chunk):
+            hi = min(total, lo + chunk)
+            idx = np.arange(lo, hi)
+            noise = noise_for(cfg, seed, idx, pad_to=chunk)
+            poses = np.zeros((hi - lo, 3), np.float32)
+            if engine == "mjx":
+                pad = chunk - (hi - lo)  # keep one compiled shape
+                padded = lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)]) if pad else a
+                noise_p = sim_push.PushNoise(*(jnp.asarray(padded(np.asarray(x))) for x in noise))
+                res = push_fn(
+                    jnp.asarray(padded(poses)), jnp.asarray(padded(flat_angles[lo:hi])),
+                    jnp.asarray(padded(flat_coms[lo:hi])), noise_p,
+                )
+                obs, ok = np.asarray(res.observed)[: hi - lo], np.asarray(res.valid)[: hi - lo]
+            else:
+                res = c_engine.push(poses, flat_angles[lo:hi], flat_coms[lo:hi], noise)
+                obs, ok = res.observed, res.valid
+            out = sim_push.block_frame_outcome(poses.astype(np.float64), obs.astype(np.float64))
+            outcomes[lo:hi] = np.where(ok[:, None], out, 0.0)
+            valid[lo:hi] = ok
+            bar.update(hi - lo)
+    finally:
+        bar.close()
+        if c_engine is not None:
+            c_engine.close()
+    elapsed = time.perf_counter() - t0
+    config = {
+        "sim": cfg.to_dict(),
+        "generation": {"n_objects": n_objects, "n_pushes": n_pushes, "seed": seed, "backend": engine},
+    }
+    angles_out = np.where(valid.reshape(n_objects, n_pushes), angles, 0.0).astype(np.float32)
+    ds = PushDataset(
+        angles=angles_out,
+        outcomes=outcomes.reshape(n_objects, n_pushes, 3),
+        valid=valid.reshape(n_objects, n_pushes),
+        coms=coms,
+        properties=np.tile(np.asarray(cfg.block.half, np.float32), (n_objects, 1)),
+        config=config,
+    )
+    generate.last_rate = total / max(elapsed, 1e-9)  # pushes/s of the last call (for sim.bench)
+    return ds
+
+
+def _progress(total, enabled, desc):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="push", disable=not enabled, dynamic_ncols=True)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sim.datagen", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--objects", type=int, required=True, help="number of blocks N (one COM each)")
+    p.add_argument("--pushes", type=int, required=True, help="pushes per block K")
+    p.add_argument("--out", required=True, help="output .npz file (refuses to overwrite without --force)")
+    p.add_argument("--seed", type=int, default=0, help="seed for COMs, angles and noise (default 0)")
+    p.add_argument("--backend", choices=BACKENDS, default="auto",
+                   help="mjx, mujoco (C on all cores), or auto: MJX on an accelerator, else MuJoCo C")
+    p.add_argument("--preset", default="default", help="simulator preset: default or paper_block")
+    p.add_argument("--noise-free", action="store_true", help="turn all simulator noise off")
+    p.add_argument("--chunk", type=int, default=256, help="pushes per batch (memory stays flat)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    try:
+        if args.objects < 1 or args.pushes < 1 or args.chunk < 1:
+            raise ValueError("--objects, --pushes and --chunk must be >= 1")
+        if not args.out.endswith(".npz"):
+            raise ValueError(f"--out must end in .npz: {args.out}")
+        if os.path.exists(args.out) and not args.force:
+            raise ValueError(f"{args.out} exists (pass --force to overwrite)")
+        cfg = preset(args.preset)
+        if args.noise_free:
+            cfg = cfg.replace(noise=dict(contact_offset_std=0.0, friction_rel_std=0.0, obs_xy_std=0.0, obs_yaw_std=0.0))
+        enable_compilation_cache()
+        ds = generate(cfg, args.objects, args.pushes, args.seed, args.backend, args.chunk, not args.quiet)
+        save_dataset(args.out, ds, overwrite=args.force)
+    except (ValueError, ConfigError, DatasetError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    n = ds.n_objects * ds.n_pushes
+    print(f"wrote {args.out}: {ds.n_objects} objects x {ds.n_pushes} pushes, "
+          f"{ds.n_invalid} invalid ({100 * ds.n_invalid / n:.2f}%) dropped, "
+          f"{generate.last_rate:.0f} pushes/s [{ds.config['generation']['backend']}]")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

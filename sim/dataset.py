@@ -1,0 +1,147 @@
+"""Push datasets: what `sim.datagen` writes and the models train on.
+
+A dataset holds N objects (blocks with one hidden COM each) and K pushes per object, each push
+from rest with the block at the origin, so angles and outcomes are in the block frame of the
+pose before the push. Stored as a plain ``.npz`` with no pickled objects; the simulator config
+travels beside the arrays as a JSON string.
+
+Fields (shapes in brackets):
+  angles:     [N, K] float32  push direction relative to the block's yaw before the push, rad in [0, 2pi)
+  outcomes:   [N, K, 3] float32  block-frame displacement (dx [m], dy [m], dyaw [rad])
+  valid:      [N, K] bool     False where the physics failed; those entries are zero, mask them out
+  coms:       [N, 2] float32  COM offset from the geometric centre in the block frame [m] (the label)
+  properties: [N, P] float32  observable properties x of each object (block half extents hx, hy, hz [m])
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Any
+
+import numpy as np
+
+DATASET_VERSION = 1
+
+_ARRAYS = {
+    # name: (dtype, rank)
+    "angles": (np.float32, 2),
+    "outcomes": (np.float32, 3),
+    "valid": (np.bool_, 2),
+    "coms": (np.float32, 2),
+    "properties": (np.float32, 2),
+}
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing, unreadable, of another version, or has inconsistent shapes."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PushDataset:
+    """Pushes of N objects, K per object, in the block frame (see the module docstring)."""
+
+    angles: np.ndarray  # [N, K]
+    outcomes: np.ndarray  # [N, K, 3]
+    valid: np.ndarray  # [N, K]
+    coms: np.ndarray  # [N, 2]
+    properties: np.ndarray  # [N, P]
+    config: dict[str, Any]  # simulator + generation config, JSON-serialisable
+
+    @property
+    def n_objects(self) -> int:
+        return int(self.angles.shape[0])
+
+    @property
+    def n_pushes(self) -> int:
+        return int(self.angles.shape[1])
+
+    @property
+    def n_invalid(self) -> int:
+        return int((~self.valid).sum())
+
+    def __post_init__(self):
+        check_shapes(self)
+
+    def subset(self, objects: np.ndarray | slice) -> "PushDataset":
+        """The same dataset restricted to some objects (e.g. a train/validation split)."""
+        return dataclasses.replace(
+            self,
+            angles=self.angles[objects],
+            outcomes=self.outcomes[objects],
+            valid=self.valid[objects],
+            coms=self.coms[objects],
+            properties=self.properties[objects],
+        )
+
+
+def check_shapes(ds: PushDataset) -> None:
+    """Raise DatasetError naming the first field whose dtype or shape is inconsistent."""
+    for name, (dtype, rank) in _ARRAYS.items():
+        a = getattr(ds, name)
+        if not isinstance(a, np.ndarray) or a.dtype != dtype or a.ndim != rank:
+            raise DatasetError(
+                f"dataset field '{name}' must be a rank-{rank} {np.dtype(dtype).name} array, got "
+                f"{getattr(a, 'dtype', type(a).__name__)} with shape {getattr(a, 'shape', None)}"
+            )
+    n, k = ds.angles.shape
+    expected = {"outcomes": (n, k, 3), "valid": (n, k), "coms": (n, 2)}
+    for name, shape in expected.items():
+        if getattr(ds, name).shape != shape:
+            raise DatasetError(
+                f"dataset field '{name}' has shape {getattr(ds, name).shape}, expected {shape} "
+                f"for {n} objects x {k} pushes"
+            )
+    if ds.properties.shape[0] != n:
+        raise DatasetError(f"dataset field 'properties' has {ds.properties.shape[0]} rows, expected {n}")
+    if not isinstance(ds.config, dict):
+        raise DatasetError("dataset field 'config' must be a dict")
+
+
+def save_dataset(path: str | os.PathLike, ds: PushDataset, *, overwrite: bool = False) -> None:
+    """Write `ds` to `path` (.npz, no pickle). Refuses to replace an existing file unless `overwrite`.
+
+    The file is written to a temporary name and renamed, so an interrupted write never leaves a
+    half-written dataset under `path`.
+    """
+    path = os.fspath(path)
+    if not path.endswith(".npz"):
+        raise DatasetError(f"dataset path must end in .npz: {path}")
+    if os.path.exists(path) and not overwrite:
+        raise DatasetError(f"refusing to overwrite existing dataset {path} (pass overwrite=True)")
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path[: -len(".npz")] + ".partial.npz"
+    np.savez(
+        tmp,
+        version=np.array(DATASET_VERSION, np.int64),
+        config_json=np.array(json.dumps(ds.config, sort_keys=True)),
+        **{name: getattr(ds, name) for name in _ARRAYS},
+    )
+    os.replace(tmp, path)
+
+
+def load_dataset(path: str | os.PathLike) -> PushDataset:
+    """Read a dataset written by `save_dataset`; DatasetError says what is wrong with a bad file."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise DatasetError(f"no dataset at {path} (generate one with `python -m sim.datagen`)")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            files = dict(f.items())
+    except Exception as e:  # zipfile / format errors
+        raise DatasetError(f"cannot read dataset {path}: {e}") from None
+    for name in ["version", "config_json", *_ARRAYS]:
+        if name not in files:
+            raise DatasetError(f"dataset {path} has no field '{name}'")
+    version = int(files["version"])
+    if version != DATASET_VERSION:
+        raise DatasetError(f"dataset {path} has version {version}, this code reads version {DATASET_VERSION}")
+    try:
+        config = json.loads(str(files["config_json"]))
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"dataset {path} has an unreadable config: {e}") from None
+    try:
+        return PushDataset(config=config, **{name: files[name] for name in _ARRAYS})
+    except DatasetError as e:
+        raise DatasetError(f"dataset {path}: {e}") from None

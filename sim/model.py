@@ -1,0 +1,118 @@
+"""The MJCF world, built in code from a `SimConfig`.
+
+A table plane, a free rigid block with its COM set in the MJCF `<inertial>` (so MuJoCo C and MJX
+see the same block: editing `body_ipos` after compiling is ignored by MuJoCo C), and a vertical
+capsule pusher on a mocap body. Contacts come only from two explicit `<pair>`s, block-table and
+pusher-block, each with its friction written out (a pair's default friction is 1): the pusher
+can never touch the table (in MJX that explodes the block) and no cylinder-box pair is needed.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import mujoco
+import numpy as np
+
+from sim.config import SimConfig
+
+BLOCK_BODY = "block"
+PUSHER_BODY = "pusher"
+BLOCK_PAIR, PUSHER_PAIR = 0, 1  # pair ids in `model.pair_*`
+# The COM sits 1 micrometre above the block's centre. Physically nil, it keeps the compiler from
+# marking the block a "simple" body (mass frame = body frame, diagonal mass matrix), which it does
+# for a centred COM. A simple body has another mass-matrix sparsity, so its MjData cannot be
+# shared with the other blocks' models in `mujoco.rollout`, and MJX could not edit its COM.
+COM_Z = 1e-6
+
+
+def block_inertia(cfg: SimConfig) -> tuple[float, float, float]:
+    """Diagonal inertia of a uniform box of the block's size and mass, about its COM [kg m^2]."""
+    x, y, z = cfg.block.size
+    m = cfg.block.mass
+    return (m * (y * y + z * z) / 12, m * (x * x + z * z) / 12, m * (x * x + y * y) / 12)
+
+
+def mjcf(cfg: SimConfig, com=(0.0, 0.0), friction_scale=(1.0, 1.0)) -> str:
+    """The MJCF XML of the world for one block.
+
+    Args:
+      cfg: simulator config.
+      com: [2] COM offset from the block's geometric centre, block frame [m].
+      friction_scale: [2] multipliers of the block-table and pusher-block friction.
+    """
+    hx, hy, hz = cfg.block.half
+    ph = cfg.physics
+    r = cfg.pusher.radius
+    half_len = max(0.5 * hz, 1e-3)
+    z_push = cfg.pusher.height * cfg.block.size[2]
+    mu_t = cfg.block.friction * float(friction_scale[0])
+    mu_p = cfg.pusher.friction * float(friction_scale[1])
+    ixx, iyy, izz = block_inertia(cfg)
+    return f"""
+<mujoco model="npdpw_block_push">
+  <option timestep="{ph.timestep}" iterations="{ph.iterations}" ls_iterations="{ph.ls_iterations}"
+          solver="{ph.solver}" cone="{ph.cone}"/>
+  <worldbody>
+    <geom name="table" type="plane" size="0 0 0.1" contype="0" conaffinity="0"/>
+    <body name="{BLOCK_BODY}" pos="0 0 {hz}">
+      <freejoint name="block"/>
+      <inertial pos="{float(com[0])} {float(com[1])} {COM_Z}" mass="{cfg.block.mass}" diaginertia="{ixx} {iyy} {izz}"/>
+      <geom name="block" type="box" size="{hx} {hy} {hz}" contype="0" conaffinity="0"/>
+    </body>
+    <body name="{PUSHER_BODY}" mocap="true" pos="{-(hx + 4 * r)} 0 {z_push}">
+      <geom name="pusher" type="capsule" size="{r} {half_len}" contype="0" conaffinity="0"/>
+    </body>
+  </worldbody>
+  <contact>
+    <pair geom1="table" geom2="block" condim="3" friction="{mu_t} {mu_t} 0.005 0.0001 0.0001"/>
+    <pair geom1="pusher" geom2="block" condim="3" friction="{mu_p} {mu_p} 0.005 0.0001 0.0001"/>
+  </contact>
+</mujoco>
+"""
+
+
+@functools.lru_cache(maxsize=8)
+def base_model(cfg: SimConfig) -> mujoco.MjModel:
+    """The compiled world with a centred COM; MJX batches COM and friction over copies of it."""
+    return mujoco.MjModel.from_xml_string(mjcf(cfg))
+
+
+def model_for(cfg: SimConfig, com, friction_scale=(1.0, 1.0)) -> mujoco.MjModel:
+    """A compiled MuJoCo C model with this COM and friction, set in the MJCF (never edited after)."""
+    return mujoco.MjModel.from_xml_string(mjcf(cfg, com, friction_scale))
+
+
+def block_body_id(model: mujoco.MjModel) -> int:
+    return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, BLOCK_BODY)
+
+
+def pair_friction(cfg: SimConfig, friction_scale) -> np.ndarray:
+    """[..., 2, 5] pair friction rows for given [..., 2] friction multipliers (as `mjcf` writes)."""
+    s = np.asarray(friction_scale, np.float64)
+    base = np.array([cfg.block.friction, cfg.pusher.friction])
+    mu = s * base
+    rest = np.broadcast_to(np.array([0.005, 0.0001, 0.0001]), mu.shape + (3,))
+    return np.concatenate([mu[..., None], mu[..., None], rest], axis=-1)
+
+
+def free_dof_invweight0(cfg: SimConfig, com3):
+    """`dof_invweight0` [6] of the block's free joint with COM offset com3 [3], as MuJoCo's compiler sets it.
+
+    Mean diagonal of the inverse of the 6x6 inertia at the body origin, translational and
+    rotational dofs: the translational block is 1/m + [c]x I^-1 [c]x^T, the rotational one I^-1.
+    Works on numpy or jax arrays (MJX sets it per batch element when it edits the COM).
+    """
+    import jax.numpy as jnp
+
+    xp = jnp if not isinstance(com3, np.ndarray) else np
+    inv_i = 1.0 / xp.asarray(block_inertia(cfg))
+    cx, cy, cz = com3[0], com3[1], com3[2]
+    diag_t = xp.stack([
+        cz * cz * inv_i[1] + cy * cy * inv_i[2],
+        cz * cz * inv_i[0] + cx * cx * inv_i[2],
+        cy * cy * inv_i[0] + cx * cx * inv_i[1],
+    ])
+    t = 1.0 / cfg.block.mass + xp.mean(diag_t)
+    r = xp.mean(inv_i)
+    return xp.concatenate([xp.full((3,), t), xp.full((3,), r)])

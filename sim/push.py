@@ -1,0 +1,334 @@
+"""A push, as in the paper, simulated by MJX (jitted, vmapped) or MuJoCo C (`mujoco.rollout`).
+
+A push: the pusher moves along the world-frame direction `angle` (theta in [0, 2pi), the
+heading of the pusher's motion), its line of motion through the block's geometric centre
+(jittered across itself by the contact-offset noise), at `cfg.pusher.speed` for
+`cfg.pusher.duration`, starting `standoff` short of the block; then it backs off and the block
+settles for `cfg.physics.settle_time`. The observation is the block's new pose (x, y, yaw) in
+SE(2), with Gaussian observation noise.
+
+Poses are [..., 3] = (x [m], y [m], yaw [rad]); COMs are [..., 2] offsets from the geometric
+centre in the block frame [m].
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from sim import model as sim_model
+from sim.config import SimConfig, angle_wrap
+
+# A push fails (valid=False) when the block tilts more than this or leaves the table plane.
+MAX_TILT_COS = float(np.cos(np.deg2rad(10.0)))
+MAX_Z_ERROR = 0.5  # fraction of the block's half height
+
+
+class PushNoise(NamedTuple):
+    """Per-push noise draws, shared by both engines so a seed means the same pushes in each."""
+
+    contact_offset: jax.Array  # [B] offset of the push line across itself [m]
+    friction_scale: jax.Array  # [B, 2] multipliers of block-table and pusher-block friction
+    obs: jax.Array  # [B, 3] observation noise added to (x, y, yaw)
+
+
+class PushResult(NamedTuple):
+    pose: jax.Array  # [B, 3] true pose after the push (block at rest)
+    observed: jax.Array  # [B, 3] what the robot sees: `pose` plus observation noise
+    valid: jax.Array  # [B] False where the physics failed (NaN, tipped, launched); pose is then the start pose
+
+
+def sample_noise(cfg: SimConfig, key: jax.Array, batch: int) -> PushNoise:
+    """Draw the noise of `batch` pushes from `key` (all zeros where the config turns it off)."""
+    n = cfg.noise
+    k1, k2, k3 = jax.random.split(key, 3)
+    offset = n.contact_offset_std * jax.random.normal(k1, (batch,))
+    fscale = jnp.clip(1.0 + n.friction_rel_std * jax.random.normal(k2, (batch, 2)), 0.5, 1.5)
+    obs = jax.random.normal(k3, (batch, 3)) * jnp.array([n.obs_xy_std, n.obs_xy_std, n.obs_yaw_std])
+    return PushNoise(offset, fscale, obs)
+
+
+def zero_noise(batch: int) -> PushNoise:
+    return PushNoise(jnp.zeros((batch,)), jnp.ones((batch, 2)), jnp.zeros((batch, 3)))
+
+
+def pusher_path(cfg: SimConfig, pose, angle, contact_offset):
+    """World positions of the pusher before each physics step: [n_steps, 3] (numpy or jax inputs).
+
+    The pusher starts just outside the block inflated by its radius + standoff, on the line
+    through the centre (offset across by `contact_offset`), so it pushes for the whole duration.
+    """
+    xp = jnp if isinstance(pose, jax.Array) else np
+    hx, hy, _ = cfg.block.half
+    rel = angle - pose[2]
+    u = xp.stack([xp.cos(rel), xp.sin(rel)])  # push direction, block frame
+    n = xp.stack([-u[1], u[0]])
+    p = contact_offset * n  # a point of the push line, block frame
+    rho = cfg.pusher.radius + cfg.pusher.standoff
+    h = xp.array([hx + rho, hy + rho])
+    au = xp.maximum(xp.abs(u), 1e-9)
+    t_exit = xp.min((h + p * xp.sign(u)) / au)  # exit of p - t u from the inflated box
+    v, dt = cfg.pusher.speed, cfg.physics.timestep
+    s = -t_exit + v * dt * xp.arange(cfg.n_push_steps)  # signed position along u, per step
+    s_settle = xp.full((cfg.n_settle_steps,), -t_exit + v * dt * cfg.n_push_steps - 0.02)
+    s = xp.concatenate([s, s_settle])
+    c, si = xp.cos(pose[2]), xp.sin(pose[2])
+    rot = xp.array([[c, -si], [si, c]])
+    pts = p[None, :] + s[:, None] * u[None, :]  # block frame
+    world = pose[None, :2] + pts @ rot.T
+    z = cfg.pusher.height * cfg.block.size[2]
+    return xp.concatenate([world, xp.full((world.shape[0], 1), z)], axis=1)
+
+
+def _xp(*arrays):
+    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+
+
+def yaw_from_quat(q):
+    """Yaw of [..., 4] (w, x, y, z) quaternions (numpy or jax)."""
+    xp = _xp(q)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return xp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def quat_from_yaw(yaw):
+    xp = _xp(yaw)
+    zero = xp.zeros_like(yaw)
+    return xp.stack([xp.cos(yaw / 2), zero, zero, xp.sin(yaw / 2)], axis=-1)
+
+
+def _tilt_and_lift(cfg: SimConfig, qpos):
+    """Per-state tilt (1 - z component of the block's z axis) and |z - rest height| / half height."""
+    xp = _xp(qpos)
+    q = qpos[..., 3:7] / xp.linalg.norm(qpos[..., 3:7], axis=-1, keepdims=True)
+    tilt = 2 * (q[..., 1] ** 2 + q[..., 2] ** 2)
+    hz = cfg.block.half[2]
+    return tilt, xp.abs(qpos[..., 2] - hz) / hz
+
+
+def _finish(cfg: SimConfig, start_pose, qpos, obs_noise, worst=None) -> PushResult:
+    """Pose, observation and validity from the final free-joint qpos [B, 7] (numpy or jax).
+
+    `worst` [B, 2]: the largest tilt and lift seen during the push (default: the final ones), so a
+    block that tipped or jumped and came back down is still flagged.
+    """
+    xp = _xp(start_pose, qpos, obs_noise)
+    quat = qpos[:, 3:7] / xp.linalg.norm(qpos[:, 3:7], axis=-1, keepdims=True)
+    # continuous yaw: the start yaw plus the wrapped change
+    yaw = start_pose[:, 2] + angle_wrap(yaw_from_quat(quat) - start_pose[:, 2])
+    pose = xp.concatenate([qpos[:, :2], yaw[:, None]], axis=1)
+    if worst is None:
+        worst = xp.stack(_tilt_and_lift(cfg, qpos), axis=-1)
+    valid = (
+        xp.all(xp.isfinite(qpos), axis=1)
+        & xp.all(xp.isfinite(worst), axis=1)
+        & (worst[:, 0] < 1 - MAX_TILT_COS)
+        & (worst[:, 1] < MAX_Z_ERROR)
+    )
+    pose = xp.where(valid[:, None], pose, start_pose).astype(start_pose.dtype)
+    return PushResult(pose, pose + obs_noise, valid)
+
+
+# ----------------------------------------------------------------------------------------- MJX
+
+
+@functools.lru_cache(maxsize=8)
+def _mjx_model(cfg: SimConfig):
+    m = sim_model.base_model(cfg)
+    return mjx.put_model(m), sim_model.block_body_id(m)
+
+
+def _mjx_push_one(cfg: SimConfig, mx, block_id, pose, angle, com, offset, fscale):
+    """Final block qpos [7] of one push; traced under vmap."""
+    friction = jnp.asarray(sim_model.pair_friction(cfg, np.ones(2)), jnp.float32)
+    friction = friction.at[:, :2].multiply(fscale[:, None])
+    com3 = jnp.array([com[0], com[1], sim_model.COM_Z], jnp.float32)
+    mx = mx.replace(
+        body_ipos=mx.body_ipos.at[block_id].set(com3),
+        dof_invweight0=mx.dof_invweight0.at[:6].set(sim_model.free_dof_invweight0(cfg, com3)),
+        pair_friction=friction,
+    )
+    d = mjx.make_data(mx)
+    qpos = jnp.concatenate([pose[:2], jnp.array([cfg.block.half[2]]), quat_from_yaw(pose[2])])
+    path = pusher_path(cfg, pose, angle, offset)
+    d = d.replace(qpos=qpos, mocap_pos=path[:1])
+    d = mjx.forward(mx, d)
+
+    def step(carry, p):
+        d, worst = carry
+        d = mjx.step(mx, d.replace(mocap_pos=p[None]))
+        return (d, jnp.maximum(worst, jnp.stack(_tilt_and_lift(cfg, d.qpos)))), None
+
+    (d, worst), _ = jax.lax.scan(step, (d, jnp.zeros(2)), path)
+    return d.qpos, worst
+
+
+@functools.lru_cache(maxsize=16)
+def make_push_fn(cfg: SimConfig):
+    """A jitted MJX push for this config: fn(poses[B,3], angles[B], coms[B,2], noise) -> PushResult."""
+    mx, block_id = _mjx_model(cfg)
+
+    @jax.jit
+    def push(poses, angles, coms, noise: PushNoise) -> PushResult:
+        one = functools.partial(_mjx_push_one, cfg, mx, block_id)
+        qpos, worst = jax.vmap(one)(poses, angles, coms, noise.contact_offset, noise.friction_scale)
+        return _finish(cfg, poses, qpos, noise.obs, worst)
+
+    return push
+
+
+def push_batch(cfg: SimConfig, poses, angles, coms, key=None) -> PushResult:
+    """Simulate B pushes in MJX, jitted and vmapped.
+
+    Args:
+      cfg: simulator config (hashable; one compile per config and batch size).
+      poses: [B, 3] block poses before the push (x, y, yaw).
+      angles: [B] world-frame push directions [rad].
+      coms: [B, 2] COM offsets in the block frame [m].
+      key: PRNG key for the noise; None simulates noise-free.
+    Returns:
+      PushResult with pose [B, 3], observed [B, 3], valid [B].
+    """
+    poses = jnp.asarray(poses, jnp.float32)
+    angles = jnp.asarray(angles, jnp.float32)
+    coms = jnp.asarray(coms, jnp.float32)
+    _check_batch(poses, angles, coms)
+    b = poses.shape[0]
+    noise = zero_noise(b) if key is None else sample_noise(cfg, key, b)
+    return make_push_fn(cfg)(poses, angles, coms, noise)
+
+
+def _check_batch(poses, angles, coms):
+    b = poses.shape[0] if poses.ndim == 2 else -1
+    if poses.ndim != 2 or poses.shape[1] != 3:
+        raise ValueError(f"poses must be [B, 3], got shape {tuple(poses.shape)}")
+    if angles.shape != (b,):
+        raise ValueError(f"angles must be [B] = [{b}], got shape {tuple(angles.shape)}")
+    if coms.shape != (b, 2):
+        raise ValueError(f"coms must be [B, 2] = [{b}, 2], got shape {tuple(coms.shape)}")
+
+
+# ------------------------------------------------------------------------------ MuJoCo C engine
+
+
+class CEngine:
+    """MuJoCo C on native threads through `mujoco.rollout`, the fast path on a CPU-only machine.
+
+    One compiled model per push (COM and friction set in the MJCF), the pusher path passed as
+    mocap control. Same inputs and noise as `push_batch`, numpy in and out.
+    """
+
+    def __init__(self, cfg: SimConfig, nthread: int | None = None, chunk: int = 256):
+        import os
+
+        from mujoco import rollout
+
+        self.cfg = cfg
+        self.nthread = nthread or os.cpu_count() or 1
+        self.chunk = chunk
+        # nthread=0 runs on the calling thread
+        self._rollout = rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
+        base = sim_model.base_model(cfg)
+        self._datas = [mujoco.MjData(base) for _ in range(self.nthread)]
+        self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self._nstate = mujoco.mj_stateSize(base, self._spec)
+        self._by_com: dict[tuple[float, float], mujoco.MjModel] = {}
+
+    def _model(self, com, friction_scale) -> mujoco.MjModel:
+        """A model with this COM (compiled once per COM, set in the MJCF) and this push's friction.
+
+        Pair friction is read as is at every collision (no derived constants), so it is set on a
+        copy of the COM's compiled model instead of compiling again.
+        """
+        key = (float(com[0]), float(com[1]))
+        base = self._by_com.pop(key, None)
+        if base is None:
+            base = sim_model.model_for(self.cfg, com)
+            if len(self._by_com) >= 4096:
+                self._by_com.pop(next(iter(self._by_com)))
+        self._by_com[key] = base  # most recent last
+        m = copy.copy(base)
+        m.pair_friction[:] = sim_model.pair_friction(self.cfg, friction_scale)
+        return m
+
+    def close(self):
+        if self._rollout is not None:
+            self._rollout.close()
+            self._rollout = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _initial_state(self, m: mujoco.MjModel, d: mujoco.MjData, pose, path0) -> np.ndarray:
+        mujoco.mj_resetData(m, d)
+        d.qpos[:3] = (pose[0], pose[1], self.cfg.block.half[2])
+        d.qpos[3:7] = (np.cos(pose[2] / 2), 0.0, 0.0, np.sin(pose[2] / 2))
+        d.mocap_pos[0] = path0
+        state = np.empty(self._nstate)
+        mujoco.mj_getState(m, d, state, self._spec)
+        return state
+
+    def push(self, poses, angles, coms, noise: PushNoise) -> PushResult:
+        """Simulate B pushes; inputs as `push_batch` (numpy), noise from `sample_noise`."""
+        poses = np.asarray(poses, np.float64)
+        angles = np.asarray(angles, np.float64)
+        coms = np.asarray(coms, np.float64)
+        _check_batch(poses, angles, coms)
+        offsets = np.asarray(noise.contact_offset, np.float64)
+        fscale = np.asarray(noise.friction_scale, np.float64)
+        b = poses.shape[0]
+        final_qpos = np.empty((b, 7))
+        worst = np.empty((b, 2))
+        for lo in range(0, b, self.chunk):
+            hi = min(b, lo + self.chunk)
+            models, states, controls = [], [], []
+            for i in range(lo, hi):
+                m = self._model(coms[i], fscale[i])
+                path = pusher_path(self.cfg, poses[i], angles[i], offsets[i])
+                states.append(self._initial_state(m, self._datas[0], poses[i], path[0]))
+                controls.append(path)
+                models.append(m)
+            initial = np.stack(states)
+            control = np.stack(controls)
+            state = np.empty((hi - lo, control.shape[1], self._nstate))
+            self._rollout.rollout(
+                models, self._datas, initial, control, control_spec=mujoco.mjtState.mjSTATE_MOCAP_POS,
+                nstep=control.shape[1], state=state,
+            )
+            # full-physics state = [time, qpos(7), qvel(6), ...]
+            final_qpos[lo:hi] = state[:, -1, 1:8]
+            tilt, lift = _tilt_and_lift(self.cfg, state[:, :, 1:8])
+            worst[lo:hi, 0], worst[lo:hi, 1] = tilt.max(axis=1), lift.max(axis=1)
+        return _finish(self.cfg, poses, final_qpos, np.asarray(noise.obs, np.float64), worst)
+
+
+def block_frame_outcome(start, end):
+    """Block-frame displacement (dx, dy, dyaw) [..., 3] from world poses start, end [..., 3]."""
+    xp = jnp if isinstance(start, jax.Array) or isinstance(end, jax.Array) else np
+    c, s = xp.cos(start[..., 2]), xp.sin(start[..., 2])
+    dx, dy = end[..., 0] - start[..., 0], end[..., 1] - start[..., 1]
+    return xp.stack([c * dx + s * dy, -s * dx + c * dy, angle_wrap(end[..., 2] - start[..., 2])], axis=-1)
+
+
+def compose(pose, outcome):
+    """World pose [..., 3] after a block-frame outcome [..., 3] from `pose` (inverse of block_frame_outcome)."""
+    xp = jnp if isinstance(pose, jax.Array) or isinstance(outcome, jax.Array) else np
+    c, s = xp.cos(pose[..., 2]), xp.sin(pose[..., 2])
+    return xp.stack(
+        [
+            pose[..., 0] + c * outcome[..., 0] - s * outcome[..., 1],
+            pose[..., 1] + s * outcome[..., 0] + c * outcome[..., 1],
+            pose[..., 2] + outcome[..., 2],
+        ],
+        axis=-1,
+    )

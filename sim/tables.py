@@ -1,0 +1,219 @@
+"""Tables: 2D regions with a start pose and a goal, and the paper's reward (Eq. 1).
+
+A table is a union of polygons minus holes (all in metres, world frame). The block falls when its
+centre leaves the region. The three tables of the paper are built in; a user adds one from a JSON
+file without touching code:
+
+    {"name": "my_table",
+     "polygons": [[[x, y], [x, y], ...], ...],   # union of these (at least one, >= 3 vertices each)
+     "holes": [[[x, y], ...], ...],               # optional, subtracted
+     "start": [x, y, yaw],                        # block pose at the start of a trial
+     "goal": [x, y],
+     "goal_radius": 0.2}                          # optional, the paper's 0.2 m
+
+Sizes: the default block is 10 cm wide and one push moves it about 11 cm, so the narrow parts are
+30 cm (3 block widths) wide and start to goal is about 1.2-1.5 m: some 12-15 well-aimed pushes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# Paper Eq. 1 weights
+DISTANCE_WEIGHT = 10.0
+FALL_PENALTY = 100.0
+GOAL_REWARD = 10000.0
+
+
+class TableError(ValueError):
+    """A table file or definition is invalid; the message names the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Table:
+    name: str
+    polygons: tuple  # tuple of tuples of (x, y)
+    holes: tuple
+    start: tuple[float, float, float]
+    goal: tuple[float, float]
+    goal_radius: float = 0.2
+
+    def __post_init__(self):
+        _validate(self)
+
+    # -------------------------------------------------------------- vectorised geometry
+    def _edges(self):
+        """[E, 4] edges (x0, y0, x1, y1), [E] region id, number of regions (polygons then holes)."""
+        edges, ids = [], []
+        for i, poly in enumerate(self.polygons + self.holes):
+            p = np.asarray(poly, np.float64)
+            q = np.roll(p, -1, axis=0)
+            edges.append(np.concatenate([p, q], axis=1))
+            ids.append(np.full(len(p), i))
+        return np.concatenate(edges), np.concatenate(ids), len(self.polygons) + len(self.holes)
+
+    def on_table(self, xy):
+        """True where points [..., 2] lie on the table (in a polygon and in no hole). numpy or jax."""
+        xp = jnp if isinstance(xy, jax.Array) else np
+        edges, ids, n = self._edges()
+        onehot = (ids[:, None] == np.arange(n)[None, :]).astype(np.float32)  # [E, R]
+        x, y = xy[..., 0:1], xy[..., 1:2]  # [..., 1]
+        x0, y0, x1, y1 = (xp.asarray(edges[:, k], dtype=xy.dtype) for k in range(4))
+        straddle = (y0 > y) != (y1 > y)
+        denom = xp.where(y1 == y0, 1.0, y1 - y0)
+        x_cross = x0 + (y - y0) * (x1 - x0) / denom
+        crossing = (straddle & (x < x_cross)).astype(np.float32)  # [..., E]
+        inside = (crossing @ xp.asarray(onehot)) % 2 == 1  # [..., R] even-odd rule per region
+        n_poly = len(self.polygons)
+        in_poly = xp.any(inside[..., :n_poly], axis=-1)
+        in_hole = xp.any(inside[..., n_poly:], axis=-1) if self.holes else xp.zeros_like(in_poly)
+        return in_poly & ~in_hole
+
+    def goal_distance(self, xy):
+        xp = jnp if isinstance(xy, jax.Array) else np
+        g = xp.asarray(self.goal, dtype=xy.dtype)
+        return xp.sqrt(xp.sum((xy - g) ** 2, axis=-1))
+
+    def reward(self, xy):
+        """Paper Eq. 1: -10 * distance - 100 * fallen + 10000 * inRange, for block centres [..., 2]."""
+        d = self.goal_distance(xy)
+        fallen = ~self.on_table(xy)
+        in_range = d <= self.goal_radius
+        return -DISTANCE_WEIGHT * d - FALL_PENALTY * fallen + GOAL_REWARD * in_range
+
+    def in_goal(self, xy):
+        return self.goal_distance(xy) <= self.goal_radius
+
+    def progress(self, xy):
+        """Fraction of the start-to-goal distance covered (1 at the goal, <0 if further away)."""
+        d0 = math.dist(self.start[:2], self.goal)
+        return 1.0 - self.goal_distance(xy) / d0
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        pts = np.concatenate([np.asarray(p) for p in self.polygons])
+        return (*pts.min(0), *pts.max(0))
+
+    # -------------------------------------------------------------- serialisation
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "polygons": [[list(v) for v in p] for p in self.polygons],
+            "holes": [[list(v) for v in p] for p in self.holes],
+            "start": list(self.start),
+            "goal": list(self.goal),
+            "goal_radius": self.goal_radius,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: str = "table") -> "Table":
+        if not isinstance(d, dict):
+            raise TableError(f"{source}: a table must be a JSON object")
+        known = {"name", "polygons", "holes", "start", "goal", "goal_radius"}
+        unknown = set(d) - known
+        if unknown:
+            raise TableError(f"{source}: unknown field(s) {sorted(unknown)}")
+        for field in ("name", "polygons", "start", "goal"):
+            if field not in d:
+                raise TableError(f"{source}: missing field '{field}'")
+        try:
+            polygons = tuple(_polygon(p, f"polygons[{i}]") for i, p in enumerate(d["polygons"]))
+            holes = tuple(_polygon(p, f"holes[{i}]") for i, p in enumerate(d.get("holes", [])))
+            start = _floats(d["start"], 3, "start")
+            goal = _floats(d["goal"], 2, "goal")
+            radius = d.get("goal_radius", 0.2)
+            if not isinstance(radius, (int, float)) or isinstance(radius, bool):
+                raise TableError("field 'goal_radius' must be a number")
+            return cls(str(d["name"]), polygons, holes, start, goal, float(radius))
+        except TableError as e:
+            raise TableError(f"{source}: {e}") from None
+        except TypeError:
+            raise TableError(f"{source}: field 'polygons'/'holes' must be lists of [x, y] lists") from None
+
+
+def _floats(v, n, field):
+    if not isinstance(v, (list, tuple)) or len(v) != n:
+        raise TableError(f"field '{field}' must be a list of {n} numbers")
+    if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
+        raise TableError(f"field '{field}' must be a list of {n} finite numbers")
+    return tuple(float(x) for x in v)
+
+
+def _polygon(p, field):
+    if not isinstance(p, (list, tuple)) or len(p) < 3:
+        raise TableError(f"field '{field}' must be a list of at least 3 [x, y] vertices")
+    return tuple(_floats(v, 2, f"{field}[{j}]") for j, v in enumerate(p))
+
+
+def _validate(t: Table):
+    if not t.polygons:
+        raise TableError(f"table '{t.name}': field 'polygons' must hold at least one polygon")
+    if not t.goal_radius > 0:
+        raise TableError(f"table '{t.name}': field 'goal_radius' must be positive, got {t.goal_radius}")
+    if not bool(t.on_table(np.asarray(t.start[:2]))):
+        raise TableError(f"table '{t.name}': field 'start' {t.start[:2]} is not on the table")
+    if not bool(t.on_table(np.asarray(t.goal))):
+        raise TableError(f"table '{t.name}': field 'goal' {t.goal} is not on the table")
+
+
+def load_table(path: str | os.PathLike) -> Table:
+    """Read a table JSON file; TableError names what is wrong."""
+    path = os.fspath(path)
+    try:
+        with open(path) as f:
+            d = json.load(f)
+    except FileNotFoundError:
+        raise TableError(f"no table file at {path}") from None
+    except json.JSONDecodeError as e:
+        raise TableError(f"{path}: not valid JSON ({e})") from None
+    return Table.from_dict(d, source=path)
+
+
+def _rect(x0, y0, x1, y1):
+    return ((x0, y0), (x1, y0), (x1, y1), (x0, y1))
+
+
+def _circle(cx, cy, r, n=72):
+    return tuple((cx + r * math.cos(2 * math.pi * k / n), cy + r * math.sin(2 * math.pi * k / n)) for k in range(n))
+
+
+def open_table() -> Table:
+    """A blank 2.0 x 1.2 m table: can the planner drive the block to the goal at all?"""
+    return Table("open", (_rect(-1.0, -0.6, 1.0, 0.6),), (), (-0.75, 0.0, 0.0), (0.75, 0.0))
+
+
+def strip_table() -> Table:
+    """A 0.6 m square pad to learn the block on, then a 0.3 m wide straight strip to the goal."""
+    pad = _rect(-1.05, -0.3, -0.45, 0.3)
+    strip = _rect(-0.5, -0.15, 1.0, 0.15)
+    return Table("strip", (pad, strip), (), (-0.75, 0.0, 0.0), (0.75, 0.0))
+
+
+def ring_table() -> Table:
+    """A 0.3 m wide ring (radii 0.55-0.85 m) with a pad at the start; the goal is 120 degrees round."""
+    outer = _circle(0.0, 0.0, 0.85)
+    pad = _rect(-1.2, -0.3, -0.6, 0.3)
+    inner = _circle(0.0, 0.0, 0.55)
+    goal_angle = math.radians(60.0)
+    goal = (round(0.7 * math.cos(goal_angle), 4), round(0.7 * math.sin(goal_angle), 4))
+    return Table("ring", (outer, pad), (inner,), (-0.9, 0.0, 0.0), goal)
+
+
+TABLES = {"open": open_table, "strip": strip_table, "ring": ring_table}
+
+
+def get_table(name_or_path: str) -> Table:
+    """A built-in table by name, or a table JSON file by path."""
+    if name_or_path in TABLES:
+        return TABLES[name_or_path]()
+    if name_or_path.endswith(".json"):
+        return load_table(name_or_path)
+    raise TableError(f"unknown table {name_or_path!r}; choose from {sorted(TABLES)} or give a .json file")

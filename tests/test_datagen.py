@@ -1,0 +1,116 @@
+"""Batched data generation: reproducible files, safe format, clear errors."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from sim import datagen
+from sim.config import SimConfig
+from sim.dataset import DatasetError, PushDataset, load_dataset, save_dataset
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """A 3-object x 5-push dataset from MuJoCo C, written by the CLI."""
+    path = tmp_path_factory.mktemp("data") / "d.npz"
+    assert datagen.main(["--objects", "3", "--pushes", "5", "--out", str(path), "--backend", "mujoco",
+                         "--seed", "7", "--quiet"]) == 0
+    return path
+
+
+def test_dataset_contents(small):
+    ds = load_dataset(small)
+    assert ds.angles.shape == (3, 5) and ds.outcomes.shape == (3, 5, 3) and ds.coms.shape == (3, 2)
+    hx, hy = SimConfig().com_range
+    assert (np.abs(ds.coms[:, 0]) <= hx).all() and (np.abs(ds.coms[:, 1]) <= hy).all()
+    assert ((ds.angles >= 0) & (ds.angles < 2 * np.pi)).all()
+    disp = np.linalg.norm(ds.outcomes[..., :2], axis=-1)[ds.valid]
+    assert (disp > 0.05).all() and (disp < 0.2).all()  # pushes move the block ~0.1 m
+    assert ds.config["generation"] == {"n_objects": 3, "n_pushes": 5, "seed": 7, "backend": "mujoco"}
+    assert SimConfig.from_dict(ds.config["sim"]) == SimConfig()
+    with np.load(small, allow_pickle=False) as f:  # no pickled objects anywhere
+        assert all(f[k].dtype != object for k in f.files)
+
+
+def test_outcomes_follow_the_block_frame():
+    """Outcomes of pushes from rest at yaw 0 equal the observed poses."""
+    cfg = SimConfig()
+    ds = datagen.generate(cfg, 2, 3, seed=1, backend="mujoco", progress=False)
+    coms, angles = datagen.sample_problem(cfg, 2, 3, 1)
+    np.testing.assert_array_equal(ds.coms, coms)
+    np.testing.assert_array_equal(ds.angles[ds.valid], angles[ds.valid])
+
+
+def test_same_seed_same_file_bit_for_bit_any_chunk(small, tmp_path):
+    again = tmp_path / "again.npz"
+    assert datagen.main(["--objects", "3", "--pushes", "5", "--out", str(again), "--backend", "mujoco",
+                         "--seed", "7", "--chunk", "4", "--quiet"]) == 0
+    assert again.read_bytes() == small.read_bytes()
+    other = tmp_path / "other.npz"
+    assert datagen.main(["--objects", "3", "--pushes", "5", "--out", str(other), "--backend", "mujoco",
+                         "--seed", "8", "--quiet"]) == 0
+    assert not np.array_equal(load_dataset(other).outcomes, load_dataset(small).outcomes)
+
+
+def test_cli_refuses_overwrite_and_bad_numbers(small, capsys):
+    before = small.read_bytes()
+    assert datagen.main(["--objects", "3", "--pushes", "5", "--out", str(small), "--quiet"]) == 2
+    assert "exists" in capsys.readouterr().err
+    assert small.read_bytes() == before
+    assert datagen.main(["--objects", "0", "--pushes", "5", "--out", "x.npz"]) == 2
+    assert datagen.main(["--objects", "2", "--pushes", "5", "--out", "x.csv"]) == 2
+    assert datagen.main(["--objects", "2", "--pushes", "5", "--out", "x.npz", "--preset", "nope"]) == 2
+    assert not os.path.exists("x.npz")
+
+
+def test_backend_auto_takes_c_on_cpu():
+    import jax
+
+    assert datagen.resolve_backend("auto") == ("mjx" if jax.default_backend() != "cpu" else "mujoco")
+    with pytest.raises(ValueError, match="backend"):
+        datagen.resolve_backend("bullet")
+
+
+def _rewrite(src, dst, **changes):
+    with np.load(src, allow_pickle=False) as f:
+        d = dict(f.items())
+    d.update(changes)
+    for k in [k for k, v in changes.items() if v is None]:
+        del d[k]
+    np.savez(dst, **d)
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"version": np.array(99)}, "version 99"),
+        ({"coms": None}, "no field 'coms'"),
+        ({"outcomes": np.zeros((3, 5, 2), np.float32)}, "'outcomes' has shape"),
+        ({"valid": np.zeros((3, 5), np.float32)}, "'valid' must be"),
+        ({"config_json": np.array("{bad")}, "unreadable config"),
+    ],
+)
+def test_load_checks_version_and_shapes(small, tmp_path, changes, message):
+    bad = tmp_path / "bad.npz"
+    _rewrite(small, bad, **changes)
+    with pytest.raises(DatasetError, match=message):
+        load_dataset(bad)
+
+
+def test_load_refuses_garbage_and_missing(tmp_path):
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip file")
+    with pytest.raises(DatasetError, match="cannot read"):
+        load_dataset(junk)
+    with pytest.raises(DatasetError, match="no dataset"):
+        load_dataset(tmp_path / "missing.npz")
+
+
+def test_save_refuses_overwrite(small):
+    ds = load_dataset(small)
+    with pytest.raises(DatasetError, match="refusing to overwrite"):
+        save_dataset(small, ds)
+    assert isinstance(ds.subset(slice(0, 2)), PushDataset) and ds.subset(slice(0, 2)).n_objects == 2
+    json.dumps(ds.config)

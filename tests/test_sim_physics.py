@@ -1,0 +1,209 @@
+"""Physics sanity of the MJX push against quasi-static pushing theory, and MJX against MuJoCo C.
+
+All MJX cases run as one batch of 16 pushes (one compile, one run), each test reading its rows.
+Theory (Mason 1986, voting theorem; limit surface): a push whose line passes through the COM
+translates the block without turning it; a COM to the left of the push line turns the block
+towards the left (counter-clockwise); mirroring the COM mirrors the outcome; outcomes in the block
+frame do not depend on where the block is or how it is turned.
+"""
+
+import numpy as np
+import pytest
+
+from sim import push as sim_push
+
+DEG = np.pi / 180
+
+# (pose x, y, yaw), world push angle, COM (block frame)
+CASES = {
+    "face_0": ((0.0, 0.0, 0.0), 0.0, (0.0, 0.0)),
+    "face_15": ((0.0, 0.0, 15 * DEG), 15 * DEG, (0.0, 0.0)),
+    "face_30": ((0.0, 0.0, 30 * DEG), 30 * DEG, (0.0, 0.0)),
+    "face_45": ((0.0, 0.0, 45 * DEG), 45 * DEG, (0.0, 0.0)),
+    "com_left": ((0.0, 0.0, 0.0), 0.0, (0.0, 0.015)),
+    "com_right": ((0.0, 0.0, 0.0), 0.0, (0.0, -0.015)),
+    "com_left_moved": ((0.4, -0.3, 1.0), 1.0, (0.0, 0.015)),
+}
+NAMES = list(CASES)
+N_AGREE = 8
+
+
+def _inputs(cases, names):
+    poses = np.array([cases[n][0] for n in names], np.float32)
+    angles = np.array([cases[n][1] for n in names], np.float32)
+    coms = np.array([cases[n][2] for n in names], np.float32)
+    return poses, angles, coms
+
+
+def well_conditioned_pushes(cfg, n):
+    """`n` seeded random pushes whose outcome is stable: a 1 um / 1 urad nudge of the COM and angle
+    moves it by under 0.02 mm and 0.02 degrees in float64 MuJoCo C.
+
+    Single-point pushing is unstable near the knife edge where the push line passes the COM: there
+    a 1 um nudge changes the outcome by millimetres in either engine (README, "Conditioning"), and
+    float32 MJX cannot agree with float64 C to better than that. The engine test uses pushes away
+    from that edge; which ones is decided by this criterion, not by hand.
+    """
+    rng = np.random.default_rng(1234)
+    m = 64
+    yaw = rng.uniform(-np.pi, np.pi, m)
+    poses = np.stack([rng.uniform(-0.5, 0.5, m), rng.uniform(-0.5, 0.5, m), yaw], axis=1)
+    angles = yaw + rng.uniform(0, 2 * np.pi, m)
+    coms = rng.uniform(-0.04, 0.04, (m, 2))
+    with sim_push.CEngine(cfg, nthread=2) as eng:
+        a = eng.push(poses, angles, coms, sim_push.zero_noise(m))
+        b = eng.push(poses, angles + 1e-6, coms + 1e-6, sim_push.zero_noise(m))
+    stable = (np.linalg.norm(a.pose[:, :2] - b.pose[:, :2], axis=1) < 2e-5) & (
+        np.abs(a.pose[:, 2] - b.pose[:, 2]) < 0.02 * DEG
+    ) & a.valid
+    idx = np.flatnonzero(stable)
+    assert len(idx) >= n, f"only {len(idx)} of {m} candidate pushes are well-conditioned"
+    return {f"agree_{k}": (tuple(poses[i]), float(angles[i]), tuple(coms[i])) for k, i in enumerate(idx[:n])}
+
+
+@pytest.fixture(scope="module")
+def cases(quiet_cfg):
+    return {**CASES, **well_conditioned_pushes(quiet_cfg, N_AGREE)}
+
+
+@pytest.fixture(scope="module")
+def mjx_results(quiet_cfg, cases):
+    names = list(cases)
+    poses, angles, coms = _inputs(cases, names)
+    res = sim_push.push_batch(quiet_cfg, poses, angles, coms)
+    out = sim_push.block_frame_outcome(poses.astype(np.float64), np.asarray(res.pose, np.float64))
+    return {n: (out[i], bool(res.valid[i]), np.asarray(res.pose[i])) for i, n in enumerate(names)}
+
+
+def test_all_pushes_valid(mjx_results):
+    assert all(v for _, v, _ in mjx_results.values())
+
+
+@pytest.mark.parametrize("name", ["face_0", "face_15", "face_30", "face_45"])
+def test_com_on_push_line_translates_without_rotation(mjx_results, name):
+    """Face-on push through a centred COM, at several world angles: friction must be isotropic."""
+    out = mjx_results[name][0]
+    assert out[0] > 0.12  # moved along the push (0.15 m of pusher travel)
+    assert abs(out[1]) < 1e-3  # no sideways drift (the pyramidal cone drifts 27-50 mm here)
+    assert abs(out[2]) < 1 * DEG
+
+
+def test_push_outcome_isotropic_in_world_angle(mjx_results):
+    outs = np.array([mjx_results[n][0] for n in ["face_0", "face_15", "face_30", "face_45"]])
+    assert np.ptp(outs[:, 0]) < 2e-3  # within 2 mm of 147 mm
+
+
+def test_com_left_of_push_line_turns_block_left(mjx_results):
+    left = mjx_results["com_left"][0]
+    assert left[2] > 10 * DEG  # counter-clockwise, towards the COM's side
+
+
+# Float32 MJX outcomes of the same push differ by up to ~0.5 mm / 0.3 degrees with the order of
+# floating-point operations (batch slot, world pose); the tests allow 1 mm and 0.5 degrees,
+# against displacements of ~130 mm and turns of ~36 degrees.
+XY_TOL, YAW_TOL = 1e-3, 0.5 * DEG
+
+
+def assert_outcome_close(a, b):
+    np.testing.assert_allclose(a[:2], b[:2], atol=XY_TOL)
+    np.testing.assert_allclose(a[2], b[2], atol=YAW_TOL)
+
+
+def test_mirrored_com_mirrors_outcome(mjx_results):
+    left, right = mjx_results["com_left"][0], mjx_results["com_right"][0]
+    assert_outcome_close(right, left * np.array([1, -1, -1]))
+
+
+def test_block_frame_outcome_independent_of_world_pose(mjx_results):
+    assert_outcome_close(mjx_results["com_left_moved"][0], mjx_results["com_left"][0])
+
+
+def test_vmapped_equals_looped(quiet_cfg, cases, mjx_results):
+    """The batched push equals pushes simulated one at a time."""
+    for name in ["agree_0", "com_left_moved"]:
+        poses, angles, coms = _inputs(cases, [name])
+        res = sim_push.push_batch(quiet_cfg, poses, angles, coms)
+        assert_outcome_close(np.asarray(res.pose[0]), mjx_results[name][2])
+
+
+def test_mjx_and_mujoco_c_agree(quiet_cfg, cases, mjx_results):
+    """MuJoCo C (mujoco.rollout) on the same MJCF: outcomes within 1 mm mean."""
+    AGREE = [n for n in cases if n.startswith("agree_")]
+    poses, angles, coms = _inputs(cases, AGREE)
+    with sim_push.CEngine(quiet_cfg, nthread=2) as eng:
+        res = eng.push(poses, angles, coms, sim_push.zero_noise(len(AGREE)))
+    assert res.valid.all()
+    mjx_pose = np.array([mjx_results[n][2] for n in AGREE])
+    err = np.linalg.norm(mjx_pose[:, :2] - res.pose[:, :2], axis=1)
+    assert err.mean() < 1e-3, err
+    assert np.abs(mjx_pose[:, 2] - res.pose[:, 2]).mean() < 1 * DEG
+
+
+def test_c_engine_matches_python_step_loop(quiet_cfg):
+    """`mujoco.rollout` with the mocap path as control equals a plain mj_step loop."""
+    import mujoco
+
+    from sim import model as sim_model
+
+    pose, angle, com = np.array([0.1, -0.1, 0.5]), 0.9, np.array([0.02, 0.01])
+    with sim_push.CEngine(quiet_cfg, nthread=1) as eng:
+        res = eng.push(pose[None], np.array([angle]), com[None], sim_push.zero_noise(1))
+    m = sim_model.model_for(quiet_cfg, com)
+    d = mujoco.MjData(m)
+    d.qpos[:3] = (pose[0], pose[1], quiet_cfg.block.half[2])
+    d.qpos[3:7] = (np.cos(pose[2] / 2), 0, 0, np.sin(pose[2] / 2))
+    for p in sim_push.pusher_path(quiet_cfg, pose, angle, 0.0):
+        d.mocap_pos[0] = p
+        mujoco.mj_step(m, d)
+    np.testing.assert_allclose(res.pose[0, :2], d.qpos[:2], atol=1e-9)
+
+
+def test_tipped_block_is_invalid(quiet_cfg):
+    """A push high up on a block whose COM is at its leading edge tips it: valid is False."""
+    cfg = quiet_cfg.replace(pusher=dict(height=0.95), block=dict(friction=1.0))
+    with sim_push.CEngine(cfg, nthread=1) as eng:
+        res = eng.push(np.zeros((1, 3)), np.zeros(1), np.array([[0.049, 0.0]]), sim_push.zero_noise(1))
+    assert not res.valid[0]
+    np.testing.assert_array_equal(res.pose[0], np.zeros(3))  # pose stays the start pose
+
+
+def test_finish_flags_nan_and_launch(quiet_cfg):
+    start = np.zeros((3, 3))
+    hz = quiet_cfg.block.half[2]
+    qpos = np.array([[0.1, 0, hz, 1, 0, 0, 0], [np.nan, 0, hz, 1, 0, 0, 0], [0.1, 0, 3 * hz, 1, 0, 0, 0]])
+    res = sim_push._finish(quiet_cfg, start, qpos, np.zeros((3, 3)))
+    np.testing.assert_array_equal(res.valid, [True, False, False])
+    assert np.isfinite(res.pose).all()
+
+
+def test_noise_is_seeded_and_zero_when_off(quiet_cfg):
+    import jax
+
+    from sim.config import SimConfig
+
+    cfg = SimConfig()
+    a = sim_push.sample_noise(cfg, jax.random.PRNGKey(3), 5)
+    b = sim_push.sample_noise(cfg, jax.random.PRNGKey(3), 5)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert float(np.std(np.asarray(a.contact_offset))) > 0
+    z = sim_push.sample_noise(quiet_cfg, jax.random.PRNGKey(3), 5)
+    np.testing.assert_array_equal(np.asarray(z.contact_offset), 0)
+    np.testing.assert_array_equal(np.asarray(z.friction_scale), 1)
+    np.testing.assert_array_equal(np.asarray(z.obs), 0)
+
+
+def test_bad_shapes_are_refused(quiet_cfg):
+    with pytest.raises(ValueError, match="angles"):
+        sim_push.push_batch(quiet_cfg, np.zeros((2, 3)), np.zeros(3), np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="poses"):
+        sim_push.push_batch(quiet_cfg, np.zeros((2, 2)), np.zeros(2), np.zeros((2, 2)))
+
+
+def test_compose_inverts_block_frame_outcome():
+    rng = np.random.default_rng(0)
+    start = rng.normal(size=(10, 3))
+    end = rng.normal(size=(10, 3))
+    end[:, 2] = start[:, 2] + rng.uniform(-3, 3, 10)
+    out = sim_push.block_frame_outcome(start, end)
+    np.testing.assert_allclose(sim_push.compose(start, out), end, atol=1e-12)
