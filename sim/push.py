@@ -29,6 +29,7 @@ from sim.config import SimConfig, angle_wrap
 # A push fails (valid=False) when the block tilts more than this or leaves the table plane.
 MAX_TILT_COS = float(np.cos(np.deg2rad(10.0)))
 MAX_Z_ERROR = 0.5  # fraction of the block's half height
+_ORIGIN = np.zeros(3)
 
 
 class PushNoise(NamedTuple):
@@ -114,16 +115,17 @@ def _tilt_and_lift(cfg: SimConfig, qpos):
 
 
 def _finish(cfg: SimConfig, start_pose, qpos, obs_noise, worst=None) -> PushResult:
-    """Pose, observation and validity from the final free-joint qpos [B, 7] (numpy or jax).
+    """World pose, observation and validity from the final block-frame qpos [B, 7] (numpy or jax).
 
+    Every push is simulated in the block frame of its start pose (block at the origin, yaw 0;
+    the table plane is uniform, so this is the same physics) and the outcome is composed onto the
+    start pose: float32 MJX keeps its resolution near the origin, where rounding is smallest.
     `worst` [B, 2]: the largest tilt and lift seen during the push (default: the final ones), so a
     block that tipped or jumped and came back down is still flagged.
     """
     xp = _xp(start_pose, qpos, obs_noise)
     quat = qpos[:, 3:7] / xp.linalg.norm(qpos[:, 3:7], axis=-1, keepdims=True)
-    # continuous yaw: the start yaw plus the wrapped change
-    yaw = start_pose[:, 2] + angle_wrap(yaw_from_quat(quat) - start_pose[:, 2])
-    pose = xp.concatenate([qpos[:, :2], yaw[:, None]], axis=1)
+    local = xp.concatenate([qpos[:, :2], angle_wrap(yaw_from_quat(quat))[:, None]], axis=1)
     if worst is None:
         worst = xp.stack(_tilt_and_lift(cfg, qpos), axis=-1)
     valid = (
@@ -132,7 +134,8 @@ def _finish(cfg: SimConfig, start_pose, qpos, obs_noise, worst=None) -> PushResu
         & (worst[:, 0] < 1 - MAX_TILT_COS)
         & (worst[:, 1] < MAX_Z_ERROR)
     )
-    pose = xp.where(valid[:, None], pose, start_pose).astype(start_pose.dtype)
+    pose = xp.where(valid[:, None], compose(start_pose, xp.where(valid[:, None], local, 0.0)), start_pose)
+    pose = pose.astype(start_pose.dtype)
     return PushResult(pose, pose + obs_noise, valid)
 
 
@@ -145,8 +148,8 @@ def _mjx_model(cfg: SimConfig):
     return mjx.put_model(m), sim_model.block_body_id(m)
 
 
-def _mjx_push_one(cfg: SimConfig, mx, block_id, pose, angle, com, offset, fscale):
-    """Final block qpos [7] of one push; traced under vmap."""
+def _mjx_push_one(cfg: SimConfig, mx, block_id, rel_angle, com, offset, fscale):
+    """Final block-frame qpos [7] and worst (tilt, lift) [2] of one push from the origin; under vmap."""
     friction = jnp.asarray(sim_model.pair_friction(cfg, np.ones(2)), jnp.float32)
     friction = friction.at[:, :2].multiply(fscale[:, None])
     com3 = jnp.array([com[0], com[1], sim_model.COM_Z], jnp.float32)
@@ -156,8 +159,8 @@ def _mjx_push_one(cfg: SimConfig, mx, block_id, pose, angle, com, offset, fscale
         pair_friction=friction,
     )
     d = mjx.make_data(mx)
-    qpos = jnp.concatenate([pose[:2], jnp.array([cfg.block.half[2]]), quat_from_yaw(pose[2])])
-    path = pusher_path(cfg, pose, angle, offset)
+    qpos = jnp.array([0.0, 0.0, cfg.block.half[2], 1.0, 0.0, 0.0, 0.0], jnp.float32)
+    path = pusher_path(cfg, jnp.zeros(3, jnp.float32), rel_angle, offset)
     d = d.replace(qpos=qpos, mocap_pos=path[:1])
     d = mjx.forward(mx, d)
 
@@ -178,7 +181,8 @@ def make_push_fn(cfg: SimConfig):
     @jax.jit
     def push(poses, angles, coms, noise: PushNoise) -> PushResult:
         one = functools.partial(_mjx_push_one, cfg, mx, block_id)
-        qpos, worst = jax.vmap(one)(poses, angles, coms, noise.contact_offset, noise.friction_scale)
+        rel = angles - poses[:, 2]
+        qpos, worst = jax.vmap(one)(rel, coms, noise.contact_offset, noise.friction_scale)
         return _finish(cfg, poses, qpos, noise.obs, worst)
 
     return push
@@ -294,8 +298,8 @@ class CEngine:
             models, states, controls = [], [], []
             for i in range(lo, hi):
                 m = self._model(coms[i], fscale[i])
-                path = pusher_path(self.cfg, poses[i], angles[i], offsets[i])
-                states.append(self._initial_state(m, self._datas[0], poses[i], path[0]))
+                path = pusher_path(self.cfg, _ORIGIN, angles[i] - poses[i, 2], offsets[i])
+                states.append(self._initial_state(m, self._datas[0], _ORIGIN, path[0]))
                 controls.append(path)
                 models.append(m)
             initial = np.stack(states)

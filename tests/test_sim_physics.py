@@ -155,16 +155,22 @@ def test_c_engine_matches_python_step_loop(quiet_cfg):
     for p in sim_push.pusher_path(quiet_cfg, pose, angle, 0.0):
         d.mocap_pos[0] = p
         mujoco.mj_step(m, d)
-    np.testing.assert_allclose(res.pose[0, :2], d.qpos[:2], atol=1e-9)
+    np.testing.assert_allclose(res.pose[0, :2], d.qpos[:2], atol=1e-6)
 
 
 def test_tipped_block_is_invalid(quiet_cfg):
-    """A push high up on a block whose COM is at its leading edge tips it: valid is False."""
-    cfg = quiet_cfg.replace(pusher=dict(height=0.95), block=dict(friction=1.0))
-    with sim_push.CEngine(cfg, nthread=1) as eng:
-        res = eng.push(np.zeros((1, 3)), np.zeros(1), np.array([[0.049, 0.0]]), sim_push.zero_noise(1))
-    assert not res.valid[0]
-    np.testing.assert_array_equal(res.pose[0], np.zeros(3))  # pose stays the start pose
+    """A tall block pushed near its top on a grippy table tips (friction * push height > half width):
+    valid is False and the pose stays the start pose. Pushed low, the same block slides."""
+    tall = dict(size=(0.05, 0.05, 0.15), friction=1.0)
+    results = []
+    for height in (0.9, 0.1):
+        cfg = quiet_cfg.replace(pusher=dict(height=height), block=tall)
+        with sim_push.CEngine(cfg, nthread=1) as eng:
+            results.append(eng.push(np.zeros((1, 3)), np.zeros(1), np.zeros((1, 2)), sim_push.zero_noise(1)))
+    high, low = results
+    assert not high.valid[0]
+    np.testing.assert_array_equal(high.pose[0], np.zeros(3))
+    assert low.valid[0] and low.pose[0, 0] > 0.1
 
 
 def test_finish_flags_nan_and_launch(quiet_cfg):
