@@ -77,6 +77,7 @@ class PhysicsConfig:
     # at 4 / 4 both are accurate but their Newton solvers stop at different points (2 mm apart).
     iterations: int = 20
     ls_iterations: int = 10
+    tolerance: float = 1e-8  # solver stops when the (rescaled) cost improves by less than this
     solver: str = "Newton"
     cone: str = "elliptic"  # pyramidal makes friction anisotropic in the world frame (NOTES.md)
     settle_time: float = 0.05  # [s] after the pusher stops and backs off, before observing
@@ -86,6 +87,8 @@ class PhysicsConfig:
             raise ConfigError(f"physics.timestep must be in (0, 0.02] s, got {self.timestep}")
         if self.iterations < 1 or self.ls_iterations < 1:
             raise ConfigError("physics.iterations and physics.ls_iterations must be >= 1")
+        if not 0 < self.tolerance < 1:
+            raise ConfigError(f"physics.tolerance must be in (0, 1), got {self.tolerance}")
         if self.solver not in ("Newton", "CG"):
             raise ConfigError(f"physics.solver must be 'Newton' or 'CG', got {self.solver!r}")
         if self.cone not in ("elliptic", "pyramidal"):

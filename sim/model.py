@@ -51,7 +51,7 @@ def mjcf(cfg: SimConfig, com=(0.0, 0.0), friction_scale=(1.0, 1.0)) -> str:
     ixx, iyy, izz = block_inertia(cfg)
     return f"""
 <mujoco model="npdpw_block_push">
-  <option timestep="{ph.timestep}" iterations="{ph.iterations}" ls_iterations="{ph.ls_iterations}"
+  <option timestep="{ph.timestep}" iterations="{ph.iterations}" ls_iterations="{ph.ls_iterations}" tolerance="{ph.tolerance}"
           solver="{ph.solver}" cone="{ph.cone}"/>
   <worldbody>
     <geom name="table" type="plane" size="0 0 0.1" contype="0" conaffinity="0"/>
