@@ -1,0 +1,614 @@
+"""Monte Carlo tree search with double progressive widening over a generative belief model.
+
+The algorithm is PFT-DPW (Sunberg & Kochenderfer, ICAPS 2018), which the paper's Algorithm 1
+(NPT-DPW) reuses with a neural-process belief; MCTS.jl's DPWSolver is the reference for the
+details the pseudo-code leaves open. Where each line lives in `_search`:
+
+  Simulate(b, d):                                          (Algorithm 1 / PFT-DPW SIMULATE)
+    if d = 0 (or b terminal): return 0                     -> `descend`, depth check
+    a <- ActionProgWiden(b)                                -> `descend`, action selection
+         if |C(b)| <= k_a N(b)^alpha_a: add NextAction(b)       (new action; tried first)
+         return argmax_a Q(ba) + c sqrt(log N(b) / N(ba))      (UCB; N(ba) = 0 counts as +inf)
+    if |C(ba)| <= k_o N(ba)^alpha_o:                       -> observation widening test
+      o, r, b' <- G(b, a); C(ba) <- C(ba) + {b'}           -> one batched model call per round
+      total <- r + gamma Rollout(b')                       -> `Transition.value`
+    else:
+      b', r <- sample uniformly from C(ba)                 -> uniform over generated children
+      total <- r + gamma Simulate(b', d - 1)
+    N(b) += 1; N(ba) += 1; Q(ba) += (total - Q(ba)) / N(ba)  -> `backup`
+    return total
+  Plan: repeat Simulate(b0, d_max) within the budget; return argmax_a Q(b0 a).
+
+Widening counts *distinct* children; identical observations from one action node are merged
+(``merge_repeated_observations``), and existing children are sampled uniformly from the list of
+generated samples, so a repeated observation is drawn as often as it was generated (as MCTS.jl)
+and a continuous one (all distinct) uniformly over children, never by visit count. A generated
+observation equal to an existing child's continues the simulation from that child (MCTS.jl's
+``simulate`` on a repeated state), costing one more model call. Rollout values come from the
+model, whose rollout depth is its own business (separate from ``max_depth``); a simulation that
+reaches depth 0 returns 0 (or the node's stored rollout value with ``value_at_depth_limit``).
+
+Batching (``batch_size`` > 1): each round descends up to ``batch_size`` simulations before any
+of their expansions is evaluated, then evaluates all expansions in one jitted, vmapped call
+(padded to a power of two, or to ``batch_size`` with ``pad_to_batch_size``). Simultaneous
+simulations are kept apart by
+  * virtual visits: a descent counts as a visit at once (N(b) and N(ba) include simulations in
+    flight), so action widening, observation widening and the UCB bonus all see them;
+  * a virtual loss on unevaluated actions: an action whose simulations are all in flight ranks
+    below every evaluated one (fewest in flight first), so a round spreads over actions;
+  * waiting instead of over-widening: a simulation that finds an action whose only children are
+    still being expanded waits for them (it resumes next round), so the widening bound holds.
+Q is the mean of *completed* simulations. With ``batch_size=1`` nothing is ever in flight and
+the search is exactly the sequential algorithm above (`tests/test_search.py` checks it against a
+plain recursive implementation).
+
+The tree lives in flat Python lists indexed by int node ids, plus per-node numpy arrays of child
+Q and 1/sqrt(N) for a vectorised UCB argmax at wide nodes; beliefs live in a `BeliefStore`.
+There are no jnp calls per node: per round one model dispatch and one np.asarray per output.
+"""
+
+from __future__ import annotations
+
+import functools
+import gc
+import math
+import random
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from npdpw.search.base import BeliefModel, DPWConfig, Params, PlanResult, PRNGKey
+from npdpw.search.store import BeliefStore, RowStore
+
+_INF = math.inf
+_SMALL_UCB = 8  # nodes with at most this many children use a Python loop for UCB
+
+
+def _widening_limits(k: float, alpha: float, n: int) -> list[int]:
+    """floor(k * N^alpha) for N in [0, n): widen while |C| <= limit[N] (precomputed)."""
+    if alpha == 0:
+        return [math.floor(k)] * n
+    lim = np.floor(k * np.arange(n, dtype=np.float64) ** alpha + 1e-9).astype(np.int64)
+    return lim.tolist()
+
+
+def _key_seed(key: PRNGKey) -> int:
+    """An int seed for the host-side RNG (uniform child sampling) derived from a jax key."""
+    try:
+        if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+            key = jax.random.key_data(key)
+    except AttributeError:
+        pass
+    return int.from_bytes(np.asarray(key).astype(np.uint32).tobytes(), "little")
+
+
+def _root_leaves(belief: Any) -> tuple[list[np.ndarray], Any]:
+    """Flat leaves [1, ...] of one belief, in JAX's canonical dtypes (as the model returns)."""
+    leaves, treedef = jax.tree.flatten(belief)
+    if not leaves:
+        raise ValueError("belief must have at least one array leaf")
+    return [np.asarray(jnp.asarray(x))[None] for x in leaves], treedef
+
+
+def _bucket(n: int, cap: int) -> int:
+    """Padded batch size for n expansions: the next power of two, at most ``cap``."""
+    b = 1
+    while b < n:
+        b *= 2
+    return min(b, cap)
+
+
+class Tree:
+    """A DPW search tree: belief nodes (root = 0) and action nodes, as flat lists by int id.
+
+    Belief node ``h``: ``b_visits[h]`` N(h) (in-flight simulations included during a round),
+    ``b_info[h]`` = (parent action id or -1, remaining depth d, terminal, reward of the transition
+    into h, its rollout value, proposal batch, row), ``b_node[h]`` the state of a visited node
+    [child action ids C(h), number tried, Q array, 1/sqrt(N) array, action pool, next in pool]
+    (None until the first visit). Read-only views: `b_depth`, `b_terminal`, `b_reward`,
+    `b_value`, `b_parent`, `b_actions`.
+    Action node ``ha``: ``a_visits`` N(ha), ``a_done`` completed simulations, ``a_q`` Q(ha)
+    (-inf before the first completed one), ``a_parent`` belief id, ``a_slot`` its index in the
+    parent's C(h), ``a_children`` distinct child belief ids C(ha), ``a_samples`` generated
+    children with repeats (the list sampled from).
+    ``actions.data[ha]`` is the action vector, ``observations.data[h]`` the observation that led
+    to h (zeros at the root), ``beliefs`` the `BeliefStore` (row h = belief of node h).
+    """
+
+    def __init__(self, root_leaves: list[np.ndarray], treedef: Any, max_depth: int,
+                 capacity: int = 1024):
+        self.beliefs = BeliefStore(jax.tree.unflatten(treedef, root_leaves), capacity)
+        self.beliefs.append(root_leaves)
+        self.actions: RowStore | None = None
+        self.observations: RowStore | None = None
+        self.b_visits = [0]
+        self.b_info: list[tuple] = [(-1, max_depth, False, 0.0, 0.0, None, 0)]
+        self.b_node: list[list | None] = [None]
+        self.a_visits: list[int] = []
+        self.a_done: list[int] = []
+        self.a_q: list[float] = []
+        self.a_parent: list[int] = []
+        self.a_slot: list[int] = []
+        self.a_children: list[list[int]] = []
+        self.a_samples: list[list[int]] = []
+        self.a_pending: list[int] = []
+        self.a_lookup: list[dict | None] = []
+
+    @property
+    def num_belief_nodes(self) -> int:
+        return len(self.b_visits)
+
+    @property
+    def num_action_nodes(self) -> int:
+        return len(self.a_visits)
+
+    @property
+    def b_parent(self) -> list[int]:
+        return [i[0] for i in self.b_info]
+
+    @property
+    def b_depth(self) -> list[int]:
+        return [i[1] for i in self.b_info]
+
+    @property
+    def b_terminal(self) -> list[bool]:
+        return [i[2] for i in self.b_info]
+
+    @property
+    def b_reward(self) -> list[float]:
+        return [i[3] for i in self.b_info]
+
+    @property
+    def b_value(self) -> list[float]:
+        return [i[4] for i in self.b_info]
+
+    @property
+    def b_actions(self) -> list[list[int]]:
+        return [[] if n is None else list(n[0]) for n in self.b_node]
+
+    def action(self, a: int) -> np.ndarray:
+        return self.actions.data[a]
+
+    def observation(self, h: int) -> np.ndarray:
+        return self.observations.data[h]
+
+    def belief(self, h: int) -> Any:
+        return self.beliefs.get(h)
+
+
+class DPWPlanner:
+    """MCTS-DPW planner over a `BeliefModel`; jitted model calls are compiled once and reused.
+
+    Args:
+      model: implements `npdpw.search.base.BeliefModel`.
+      config: a `DPWConfig`.
+
+    Example::
+
+      planner = DPWPlanner(model, DPWConfig(time_budget=1.0, discount=0.8))
+      result = planner.plan(params, jax.random.key(0), belief)   # belief: leaves without batch axis
+      result.action, result.num_simulations
+    """
+
+    def __init__(self, model: BeliefModel, config: DPWConfig = DPWConfig()):
+        if not isinstance(config, DPWConfig):
+            raise TypeError(f"config must be a DPWConfig, got {type(config).__name__}")
+        for name in ("step", "sample_actions"):
+            if not callable(getattr(model, name, None)):
+                raise TypeError(f"model must implement BeliefModel: no callable `{name}`")
+        self.model = model
+        self.config = config
+        num = config.num_proposed_actions
+        try:  # one compilation per (model, num, shapes), shared by planners of the same model
+            hash(model)
+            self._expand = functools.partial(_expand_jit, model=model, num=num)
+            self._propose = functools.partial(_propose_jit, model=model, num=num)
+        except TypeError:  # an unhashable model: compile per planner
+            self._expand = jax.jit(functools.partial(_expand_impl, model=model, num=num),
+                                   static_argnames="treedef")
+            self._propose = jax.jit(functools.partial(_propose_impl, model=model, num=num),
+                                    static_argnames="treedef")
+
+    def buckets(self) -> list[int]:
+        """Padded batch sizes the model is called with (each compiles once)."""
+        if self.config.pad_to_batch_size:
+            return [self.config.batch_size]
+        out, b = [], 1
+        while b < self.config.batch_size:
+            out.append(b)
+            b *= 2
+        return out + [self.config.batch_size]
+
+    def compile(self, params: Params, belief: Any, key: PRNGKey | None = None) -> None:
+        """Compile every jitted call for this belief's shapes and ``key``'s type (default
+        `jax.random.key`), so that a time budget buys search, not compilation."""
+        leaves, treedef = _root_leaves(belief)
+        key = jax.random.key(0) if key is None else key
+        pool = np.asarray(self._propose(params, key, 0, leaves, treedef=treedef))
+        for b in self.buckets():
+            rows = np.zeros(b, np.int64)
+            out = self._expand(params, key, 0, [x[rows] for x in leaves], pool[0, :1][rows],
+                               treedef=treedef)
+            jax.block_until_ready(out)
+
+    def plan(self, params: Params, key: PRNGKey, belief: Any) -> PlanResult:
+        """Search from ``belief`` (pytree, leaves without batch axis) and return a `PlanResult`."""
+        # The tree is many small lists: Python's cyclic GC would rescan them all repeatedly
+        # (pauses of tens of ms on big trees). Nothing in it forms cycles, so pause GC.
+        enabled = gc.isenabled()
+        gc.disable()
+        try:
+            return _search(self, params, key, belief)
+        finally:
+            if enabled:
+                gc.enable()
+
+
+def _expand_impl(params, key, counter, leaves, actions, *, model, num, treedef):
+    """The one model call per round: step B (belief, action) pairs, propose actions at the new
+    beliefs. Returns (observation [B, O], [3, B] reward / terminal / value, pool [B, K, A],
+    *leaves of the new beliefs [B, ...])."""
+    k_step, k_prop = jax.random.split(jax.random.fold_in(key, counter))
+    belief = jax.tree.unflatten(treedef, leaves)
+    tr = model.step(params, k_step, belief, actions)
+    pool = model.sample_actions(params, k_prop, tr.belief, num)
+    new_leaves, new_def = jax.tree.flatten(tr.belief)
+    batch = actions.shape[0]
+    if new_def != treedef:
+        raise ValueError(f"BeliefModel.step changed the belief structure: {treedef} -> {new_def}")
+    for x, y in zip(leaves, new_leaves):
+        if x.shape != y.shape or x.dtype != y.dtype:
+            raise ValueError(f"BeliefModel.step changed a belief leaf: {x.shape} {x.dtype} -> "
+                             f"{y.shape} {y.dtype}")
+    obs = jnp.asarray(tr.observation)
+    if obs.ndim < 1 or obs.shape[0] != batch:
+        raise ValueError(f"Transition.observation must have shape [B, O] with B={batch}, got "
+                         f"{obs.shape}")
+    obs = obs.reshape(batch, -1)
+    for name, x in (("reward", tr.reward), ("terminal", tr.terminal), ("value", tr.value)):
+        if jnp.shape(x) != (batch,):
+            raise ValueError(f"Transition.{name} must have shape [B]=({batch},), got "
+                             f"{jnp.shape(x)}")
+    if pool.shape != (batch, num, actions.shape[1]):
+        raise ValueError(f"sample_actions must return [B, num, A] = [{batch}, {num}, "
+                         f"{actions.shape[1]}], got {pool.shape}")
+    terminal = jnp.asarray(tr.terminal, bool)
+    value = jnp.where(terminal, 0.0, tr.value)
+    f = jnp.result_type(float)  # float32, or float64 with jax_enable_x64
+    scalars = jnp.stack([jnp.asarray(tr.reward, f), terminal.astype(f), jnp.asarray(value, f)])
+    return (obs, scalars, pool.astype(actions.dtype), *new_leaves)
+
+
+def _propose_impl(params, key, counter, leaves, *, model, num, treedef):
+    """Action proposals [B, K, A] at B stored beliefs (root and pool refills)."""
+    belief = jax.tree.unflatten(treedef, leaves)
+    pool = model.sample_actions(params, jax.random.fold_in(key, counter), belief, num)
+    batch = leaves[0].shape[0]
+    if pool.ndim != 3 or pool.shape[:2] != (batch, num):
+        raise ValueError(f"sample_actions must return [B, num, A] = [{batch}, {num}, A], got "
+                         f"{pool.shape}")
+    return pool
+
+
+_expand_jit = jax.jit(_expand_impl, static_argnames=("model", "num", "treedef"))
+_propose_jit = jax.jit(_propose_impl, static_argnames=("model", "num", "treedef"))
+
+
+def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> PlanResult:
+    t0 = time.perf_counter()
+    cfg = planner.config
+    deadline = t0 + cfg.time_budget if cfg.time_budget is not None else _INF
+    max_sims = cfg.num_simulations if cfg.num_simulations is not None else (1 << 62)
+    batch = cfg.batch_size
+    gamma = float(cfg.discount)
+    c = float(cfg.exploration)
+    widen_actions = cfg.action_widening
+    merge = cfg.merge_repeated_observations
+    depth_value = cfg.value_at_depth_limit
+    expand_fn, propose_fn = planner._expand, planner._propose
+
+    root_leaves, treedef = _root_leaves(belief)
+    cap = 1024 if cfg.num_simulations is None else min(max(cfg.num_simulations + 1, 16), 1 << 16)
+    tree = Tree(root_leaves, treedef, cfg.max_depth, capacity=cap)
+    rng = random.Random(_key_seed(key))
+    rand = rng.random
+    counter = [0]  # jitted calls so far (folded into the key)
+    lim_len = min(max_sims, 4095) + 1  # extended on demand (IndexError below)
+    a_lim = _widening_limits(cfg.k_action, cfg.alpha_action, lim_len)
+    o_lim = _widening_limits(cfg.k_observation, cfg.alpha_observation, lim_len)
+
+    # Local aliases: the hot loop below does list indexing only.
+    b_visits, b_info, b_node = tree.b_visits, tree.b_info, tree.b_node
+    a_visits, a_done, a_q, a_parent = tree.a_visits, tree.a_done, tree.a_q, tree.a_parent
+    a_slot, a_children, a_samples = tree.a_slot, tree.a_children, tree.a_samples
+    a_pending, a_lookup = tree.a_pending, tree.a_lookup
+    beliefs = tree.beliefs
+    sqrt, log = math.sqrt, math.log
+
+    model_time = 0.0  # seconds inside model calls (dispatch + compute + transfer)
+    propose_time = [0.0]
+
+    def propose(h):
+        t_call = time.perf_counter()
+        pool = propose_fn(params, key, counter[0], beliefs.gather([h]), treedef=treedef)
+        counter[0] += 1
+        pool = np.asarray(pool)[0]
+        propose_time[0] += time.perf_counter() - t_call
+        return pool
+
+    root_pool = propose(0)
+    b_info[0] = (-1, cfg.max_depth, False, 0.0, 0.0, root_pool[None], 0)
+    tree.actions = RowStore(root_pool.shape[1:], root_pool.dtype, cap)
+    act_store = tree.actions
+
+    def add_action(h, node):
+        """NextAction(h): take the next proposed action of node h, refilling its pool."""
+        pool = node[4]
+        j = node[5]
+        if pool is None or j >= pool.shape[0]:
+            pool = node[4] = propose(h)
+            j = 0
+        node[5] = j + 1
+        a = len(a_visits)
+        if a >= act_store.data.shape[0]:
+            act_store.reserve(a + 1 - act_store.size)
+        act_store.data[a] = pool[j]
+        act_store.size = a + 1
+        acts = node[0]
+        m = len(acts)
+        acts.append(a)
+        q = node[2]
+        if q is None:
+            node[2] = np.full(8, -_INF)
+            node[3] = np.zeros(8)
+        elif m >= q.shape[0]:
+            node[2] = np.concatenate([q, np.full(m, -_INF)])
+            node[3] = np.concatenate([node[3], np.zeros(m)])
+        a_visits.append(0)
+        a_done.append(0)
+        a_q.append(-_INF)
+        a_parent.append(h)
+        a_slot.append(m)
+        ch = []
+        a_children.append(ch)
+        a_samples.append(ch)
+        a_pending.append(0)
+        a_lookup.append(None)
+        return a
+
+    def new_node(h):
+        """State of belief node h at its first visit: [C(h), tried, Q, 1/sqrt(N), pool, next]."""
+        info = b_info[h]
+        pool = info[5]
+        return [[], 0, None, None, None if pool is None else pool[info[6]], 0]
+
+    def backup(path, rewards, total):
+        """Algorithm 1 / PFT-DPW: total <- r + gamma total; N(ha) += 1; Q += (total - Q) / N."""
+        for i in range(len(path) - 1, -1, -1):
+            a = path[i]
+            total = rewards[i] + gamma * total
+            n = a_done[a] + 1
+            a_done[a] = n
+            q = total if n == 1 else a_q[a] + (total - a_q[a]) / n
+            a_q[a] = q
+            b_node[a_parent[a]][2][a_slot[a]] = q
+
+    def rollback(path):
+        """Undo the virtual visits of a simulation abandoned at the deadline."""
+        for a in path:
+            n = a_visits[a] - 1
+            a_visits[a] = n
+            h = a_parent[a]
+            b_visits[h] -= 1
+            b_node[h][3][a_slot[a]] = 1.0 / sqrt(n) if n > 0 else 0.0
+
+    expansions: list = []  # queued expansions: (path, rewards, action id, child depth)
+    resumed: list = []  # simulations to go on next round: (path, rewards, h, d, action or -1)
+
+    def descend(path, rewards, h, d, a=-1):
+        """One simulation from belief node h at depth d (or from the observation step of action
+        a, already selected); queues its expansion, or backs it up when it ends without one."""
+        while True:
+            if a < 0:
+                if d == 0:  # Simulate(h, 0) = 0
+                    backup(path, rewards, b_info[h][4] if depth_value else 0.0)
+                    return
+                node = b_node[h]
+                if node is None:
+                    node = b_node[h] = new_node(h)
+                # ActionProgWiden(h): a new action while |C(h)| <= k_a N(h)^alpha_a.
+                n_h = b_visits[h]
+                acts = node[0]
+                m = len(acts)
+                if widen_actions:
+                    try:
+                        new = m <= a_lim[n_h]
+                    except IndexError:
+                        a_lim[:] = _widening_limits(cfg.k_action, cfg.alpha_action, 2 * n_h + 2)
+                        new = m <= a_lim[n_h]
+                else:
+                    if m == 0:  # all actions at once (a finite action set)
+                        for _ in range(cfg.num_proposed_actions):
+                            add_action(h, node)
+                        m = len(acts)
+                    new = False
+                if new:  # a new action is tried at once (N(ha) = 0 scores +inf)
+                    a = add_action(h, node)
+                    slot = m
+                    node[1] = m + 1
+                elif node[1] < m:  # untried actions first (N(ha) = 0 scores +inf)
+                    slot = node[1]
+                    node[1] = slot + 1
+                    a = acts[slot]
+                else:  # UCB: argmax Q(ha) + c sqrt(log N(h)) / sqrt(N(ha))
+                    k = c * sqrt(log(n_h)) if n_h > 1 else 0.0
+                    if m <= _SMALL_UCB:
+                        best, slot = -_INF, 0
+                        for j in range(m):
+                            aj = acts[j]
+                            v = a_q[aj] + k * (1.0 / sqrt(a_visits[aj]))
+                            if v > best:
+                                best, slot = v, j
+                    elif k == 0.0:
+                        slot = int(node[2].argmax())
+                    else:
+                        slot = int((node[2] + k * node[3]).argmax())
+                    a = acts[slot]
+                n_a = a_visits[a]
+                a_visits[a] = n_a + 1
+                b_visits[h] = n_h + 1
+                node[3][slot] = 1.0 / sqrt(n_a + 1)
+                if a_done[a] == 0:  # all its simulations in flight: rank below evaluated ones,
+                    a_q[a] = node[2][slot] = -1e300 * (n_a + 1)  # fewest in flight first
+                path.append(a)
+            else:
+                n_a = a_visits[a] - 1  # resumed: this simulation's visit is already counted
+            # Observation widening: a new observation while |C(ha)| <= k_o N(ha)^alpha_o,
+            # expansions in flight counted.
+            try:
+                lim = o_lim[n_a]
+            except IndexError:
+                o_lim[:] = _widening_limits(cfg.k_observation, cfg.alpha_observation,
+                                            2 * n_a + 2)
+                lim = o_lim[n_a]
+            samples = a_samples[a]
+            if len(a_children[a]) + a_pending[a] <= lim:
+                a_pending[a] += 1
+                expansions.append((path, rewards, a, d - 1))
+                return
+            if not samples:  # only in-flight children: wait for them (next round)
+                resumed.append((path, rewards, h, d, a))
+                return
+            h = samples[int(rand() * len(samples))]  # uniform over generated children
+            info = b_info[h]
+            rewards.append(info[3])
+            if info[2]:  # terminal: Simulate returns 0
+                backup(path, rewards, 0.0)
+                return
+            d -= 1
+            a = -1
+
+    started = 0
+    num_expansions = 0
+    obs_store = None
+    buckets = [batch if cfg.pad_to_batch_size else _bucket(n, batch) for n in range(batch + 1)]
+    perf = time.perf_counter
+    max_depth = cfg.max_depth
+
+    while True:
+        if perf() >= deadline:
+            for path, _, _, _, _ in resumed:  # abandoned: not counted as simulations
+                rollback(path)
+                started -= 1
+            resumed.clear()
+            break
+        if started >= max_sims and not resumed:
+            break
+        todo = resumed
+        resumed = []
+        for path, rewards, h, d, a in todo:
+            descend(path, rewards, h, d, a)
+        n_new = min(batch - len(todo), max_sims - started)
+        for _ in range(n_new):
+            descend([], [], 0, max_depth)
+        started += n_new
+        n = len(expansions)
+        if not n:
+            continue
+        # One batched model call for every expansion of the round, padded to a bucket size.
+        aids = [e[2] for e in expansions]
+        size = buckets[n]
+        if size > n:
+            aids += [aids[-1]] * (size - n)
+        parents = [a_parent[a] for a in aids]
+        t_call = perf()
+        out = expand_fn(params, key, counter[0], beliefs.gather(parents), act_store.data[aids],
+                        treedef=treedef)
+        counter[0] += 1
+        out = [np.asarray(x) for x in out]
+        model_time += perf() - t_call
+        obs, scalars, pool = out[:3]
+        new_leaves = out[3:]
+        rew_l, term_l, val_l = scalars.tolist()
+        if obs_store is None:
+            obs_store = tree.observations = RowStore(obs.shape[1:], obs.dtype, cap)
+            obs_store.append(np.zeros((1, *obs.shape[1:]), obs.dtype))
+        if merge:
+            obs_bytes = obs.tobytes()
+            width = obs.itemsize * obs.shape[1]
+        num_expansions += n
+        new_rows = None  # row indices of new nodes, once a row merged
+        for j in range(n):
+            path, rewards, a, dc = expansions[j]
+            a_pending[a] -= 1
+            r = rew_l[j]
+            t = term_l[j] > 0.5
+            v = val_l[j]
+            rewards.append(r)
+            if merge:
+                okey = obs_bytes[j * width:(j + 1) * width]
+                lookup = a_lookup[a]
+                if lookup is None:
+                    lookup = a_lookup[a] = {}
+                old = lookup.get(okey)
+                if old is not None:  # a repeated observation: go on from the existing child
+                    samples = a_samples[a]
+                    if samples is a_children[a]:
+                        samples = a_samples[a] = list(samples)
+                    samples.append(old)
+                    if new_rows is None:
+                        new_rows = list(range(j))
+                    if t or b_info[old][2]:
+                        backup(path, rewards, 0.0)
+                    else:
+                        resumed.append((path, rewards, old, dc, -1))
+                    continue
+                lookup[okey] = len(b_visits)
+            h = len(b_visits)
+            b_visits.append(0)
+            b_info.append((a, dc, t, r, v, pool, j))
+            b_node.append(None)
+            ch = a_children[a]
+            ch.append(h)
+            samples = a_samples[a]
+            if samples is not ch:
+                samples.append(h)
+            if new_rows is not None:
+                new_rows.append(j)
+            backup(path, rewards, v)  # total <- r + gamma Rollout(b') (value is 0 if terminal)
+        if new_rows is None:
+            beliefs.append(new_leaves, n)
+            obs_store.append(obs[:n])
+        elif new_rows:
+            rows = np.asarray(new_rows)
+            beliefs.append_rows(new_leaves, rows)
+            obs_store.append(obs[rows])
+        expansions.clear()
+
+    elapsed = time.perf_counter() - t0
+    root = [] if b_node[0] is None else b_node[0][0]
+    root_n = np.asarray([a_done[a] for a in root], np.int64)
+    root_q = np.asarray([a_q[a] if a_done[a] > 0 else math.nan for a in root], np.float64)
+    best = int(np.nanargmax(root_q)) if np.any(root_n > 0) else 0
+    root_actions = act_store.data[np.asarray(root, np.int64)] if root else act_store.data[:0]
+    if tree.observations is None:
+        tree.observations = RowStore((0,), np.float32, 1)
+        tree.observations.append(np.zeros((1, 0), np.float32))
+    return PlanResult(
+        action=np.array(root_actions[best]) if root else np.array(root_pool[0]),
+        action_index=best,
+        root_actions=np.array(root_actions),
+        root_q=root_q,
+        root_n=root_n,
+        num_simulations=started,
+        elapsed=elapsed,
+        num_belief_nodes=len(b_visits),
+        num_action_nodes=len(a_visits),
+        num_expansions=num_expansions,
+        num_model_calls=counter[0],
+        model_time=model_time + propose_time[0],
+        tree=tree,
+    )
