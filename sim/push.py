@@ -30,6 +30,9 @@ from sim.config import SimConfig, angle_wrap
 MAX_TILT_COS = float(np.cos(np.deg2rad(10.0)))
 MAX_Z_ERROR = 0.5  # fraction of the block's half height
 _ORIGIN = np.zeros(3)
+# Compiled models kept per COM by CEngine. A compiled MjModel holds ~300 kB; datagen visits the
+# objects in order and a closed-loop trial has one COM, so a short LRU keeps memory flat.
+_MODEL_CACHE = 64
 
 
 class PushNoise(NamedTuple):
@@ -255,7 +258,7 @@ class CEngine:
         base = self._by_com.pop(key, None)
         if base is None:
             base = sim_model.model_for(self.cfg, com)
-            if len(self._by_com) >= 4096:
+            if len(self._by_com) >= _MODEL_CACHE:
                 self._by_com.pop(next(iter(self._by_com)))
         self._by_com[key] = base  # most recent last
         m = copy.copy(base)

@@ -114,3 +114,15 @@ def test_save_refuses_overwrite(small):
         save_dataset(small, ds)
     assert isinstance(ds.subset(slice(0, 2)), PushDataset) and ds.subset(slice(0, 2)).n_objects == 2
     json.dumps(ds.config)
+
+
+def test_c_engine_model_cache_is_bounded():
+    """Memory stays flat as N grows: the per-COM model cache of the C engine is a short LRU."""
+    from sim import push as sim_push
+
+    cfg = SimConfig()
+    n = sim_push._MODEL_CACHE + 6
+    coms = np.stack([np.linspace(-0.04, 0.04, n), np.zeros(n)], axis=1)
+    with sim_push.CEngine(cfg, nthread=2, chunk=32) as eng:
+        eng.push(np.zeros((n, 3)), np.zeros(n), coms, sim_push.zero_noise(n))
+        assert len(eng._by_com) == sim_push._MODEL_CACHE
