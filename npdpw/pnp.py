@@ -1,0 +1,607 @@
+"""The Pushing Neural Process (PNP): an Attentive Neural Process over push histories.
+
+Paper Sec. III-A (Jain, Shaw, Roy, "Learning Attentive Neural Processes for Planning with Pushing
+Actions") after Kim et al. 2018, "Attentive Neural Processes". The *encoder* q_phi(z | x, D_t) maps
+the observable properties x and a history D_t = {(a_1, o_1), ..., (a_t, o_t)} of any length (0
+included) to a diagonal Gaussian over a latent z in R^Z; the *decoder* p_theta(o | a, x, z) maps z,
+x and a new push a to a diagonal Gaussian over its outcome o. Training maximises the paper's ELBO
+
+    E_{z ~ q(z | x, D_T)} [ sum_{(a, o) in D_T} log p(o | x, a, z) ] - KL( q(z | x, D_T) || q(z | x, D_t) )
+
+with D_t a random prefix of an object's pushes and D_T all of them (`elbo_loss`, `elbo_terms`).
+
+Architecture (Sec. IV "Our neural network architecture"): each push is embedded by an MLP, passed
+through `attention_layers` masked self-attention blocks, mean-pooled over the valid pushes and
+mapped (with x and log(1 + t)) to the mean and diagonal std of q(z | x, D_t). The decoder is an MLP.
+An optional ANP deterministic path (`PNPConfig.deterministic_path`) adds cross-attention from the
+new push to the history; it then needs the history in `decode` too.
+
+Feature layout of the public functions (raw physical units; the model normalises internally with
+the `FeatureStats` stored in its config, i.e. in every checkpoint):
+
+  history row  [4]: (angle [rad], dx [m], dy [m], dyaw [rad]): one past push and its outcome, the
+                    angle relative to the block's yaw before the push, the outcome in the block frame
+                    of the pose before the push (exactly `sim.dataset.PushDataset`'s angles/outcomes).
+  mask         []:  True where a history row is a real push; padded rows are ignored, whatever
+                    they contain (NaN included).
+  action row   [1]: (angle [rad],) the relative push angle of the push to predict.
+  properties   [P]: observable properties x (`PushDataset.properties`: half extents hx, hy, hz [m]);
+                    None means the training set's mean properties (the default block).
+  outcome      [3]: (dx [m], dy [m], dyaw [rad]).
+
+Planner use (pure `jax.jit` functions over the split NNX state; see NOTES.md for why not nnx.jit)::
+
+    pnp = load_pnp("runs/default")                       # a PNPInference (a pytree)
+    belief = pnp.encode(history, mask)                   # Gaussian(mean [B, Z], std [B, Z])
+    z = belief.mean + belief.std * jax.random.normal(key, belief.mean.shape)
+    pred = pnp.decode(z, action)                         # Gaussian(mean [B, 3], std [B, 3])
+    o = pnp.sample_outcome(key, history, mask, action)   # [B, 3], z ~ q then o ~ p
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx, struct
+
+from npdpw import checkpoint
+
+HISTORY_DIM = 4  # (angle, dx, dy, dyaw)
+ACTION_DIM = 1  # (angle,)
+OUTCOME_DIM = 3  # (dx, dy, dyaw)
+_ANGLE_FEATURES = 2  # cos, sin
+_HISTORY_FEATURES = _ANGLE_FEATURES + OUTCOME_DIM
+
+KIND = "pnp"
+
+
+# --------------------------------------------------------------------------------------------
+# Shared containers (also used by `npdpw.supervised`).
+
+
+class Gaussian(NamedTuple):
+    """A diagonal Gaussian; unpacks as ``mean, std = g``."""
+
+    mean: jax.Array  # [..., D]
+    std: jax.Array  # [..., D], > 0
+
+    def log_prob(self, x: jax.Array) -> jax.Array:
+        """log N(x; mean, diag(std^2)) summed over the last axis: [..., D] -> [...]."""
+        z = (x - self.mean) / self.std
+        return jnp.sum(-0.5 * z * z - jnp.log(self.std) - 0.5 * math.log(2 * math.pi), axis=-1)
+
+    def sample(self, key: jax.Array) -> jax.Array:
+        """One reparameterised sample, [..., D]."""
+        return self.mean + self.std * jax.random.normal(key, self.mean.shape, self.mean.dtype)
+
+
+def kl_divergence(q: Gaussian, p: Gaussian) -> jax.Array:
+    """KL(q || p) between diagonal Gaussians, summed over the last axis: [..., D] -> [...]."""
+    var_ratio = jnp.square(q.std / p.std)
+    mean_term = jnp.square((q.mean - p.mean) / p.std)
+    return 0.5 * jnp.sum(var_ratio + mean_term - 1.0 - jnp.log(var_ratio), axis=-1)
+
+
+class PushBatch(NamedTuple):
+    """Pushes of B objects, K each, in raw units (a slice of `sim.dataset.PushDataset`)."""
+
+    angles: jax.Array  # [B, K] relative push angle [rad]
+    outcomes: jax.Array  # [B, K, 3] block-frame (dx, dy, dyaw)
+    valid: jax.Array  # [B, K] bool
+    coms: jax.Array  # [B, 2] COM label [m] (only the supervised model reads it)
+    properties: jax.Array  # [B, P] observable properties x
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureStats:
+    """Normalisation constants from the training split, stored in every model config.
+
+    Outcomes are normalised per dimension as (o - outcome_mean) / outcome_std, properties and COMs
+    likewise. A dimension that is constant in the data gets std 1 (it then normalises to 0).
+    """
+
+    outcome_mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    outcome_std: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    property_mean: tuple[float, ...] = (0.05, 0.05, 0.025)
+    property_std: tuple[float, ...] = (1.0, 1.0, 1.0)
+    com_mean: tuple[float, float] = (0.0, 0.0)
+    com_std: tuple[float, float] = (1.0, 1.0)
+
+    @classmethod
+    def from_arrays(
+        cls, outcomes: np.ndarray, valid: np.ndarray, properties: np.ndarray, coms: np.ndarray
+    ) -> "FeatureStats":
+        """Statistics of outcomes [N, K, 3] (valid [N, K] only), properties [N, P], coms [N, 2]."""
+        o = np.asarray(outcomes, np.float64)[np.asarray(valid, bool)]
+        if o.shape[0] < 2:
+            raise ValueError("need at least 2 valid pushes to compute normalisation statistics")
+
+        def mean_std(a):
+            mean, std = a.mean(0), a.std(0)
+            std = np.where(std > 1e-6 * np.maximum(1.0, np.abs(mean)), std, 1.0)
+            return tuple(float(v) for v in mean), tuple(float(v) for v in std)
+
+        om, os_ = mean_std(o)
+        pm, ps = mean_std(np.asarray(properties, np.float64))
+        cm, cs = mean_std(np.asarray(coms, np.float64))
+        return cls(om, os_, pm, ps, cm, cs)
+
+    @classmethod
+    def from_dataset(cls, ds) -> "FeatureStats":
+        """Statistics of a `sim.dataset.PushDataset` (pass the training split)."""
+        return cls.from_arrays(ds.outcomes, ds.valid, ds.properties, ds.coms)
+
+
+def _const(values) -> jax.Array:
+    return jnp.asarray(np.asarray(values, np.float32))
+
+
+def angle_features(angle: jax.Array) -> jax.Array:
+    """(cos, sin) of a relative push angle: [...] -> [..., 2]."""
+    return jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)
+
+
+def history_features(stats: FeatureStats, history: jax.Array) -> jax.Array:
+    """Network input for history rows: [..., 4] raw -> [..., 5] (cos, sin, normalised dx, dy, dyaw)."""
+    o = (history[..., 1:] - _const(stats.outcome_mean)) / _const(stats.outcome_std)
+    return jnp.concatenate([angle_features(history[..., 0]), o], axis=-1)
+
+
+def property_features(stats: FeatureStats, properties: jax.Array) -> jax.Array:
+    """Normalised observable properties: [..., P] -> [..., P]."""
+    return (properties - _const(stats.property_mean)) / _const(stats.property_std)
+
+
+def normalize_outcome(stats: FeatureStats, outcome: jax.Array) -> jax.Array:
+    """[..., 3] raw -> [..., 3] normalised."""
+    return (outcome - _const(stats.outcome_mean)) / _const(stats.outcome_std)
+
+
+def denormalize_outcome(stats: FeatureStats, g: Gaussian) -> Gaussian:
+    """A Gaussian over normalised outcomes [..., 3] as one over raw outcomes [..., 3]."""
+    scale = _const(stats.outcome_std)
+    return Gaussian(g.mean * scale + _const(stats.outcome_mean), g.std * scale)
+
+
+def make_history(angles: jax.Array, outcomes: jax.Array) -> jax.Array:
+    """History rows from angles [..., T] and outcomes [..., T, 3]: -> [..., T, 4]."""
+    return jnp.concatenate([jnp.asarray(angles)[..., None], jnp.asarray(outcomes)], axis=-1)
+
+
+def default_properties(stats: FeatureStats, properties: jax.Array | None, batch_shape) -> jax.Array:
+    """`properties` [..., P], or the training mean broadcast to batch_shape + [P] when None."""
+    if properties is None:
+        return jnp.broadcast_to(_const(stats.property_mean), (*batch_shape, len(stats.property_mean)))
+    return jnp.asarray(properties, jnp.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Config and network.
+
+
+@dataclasses.dataclass(frozen=True)
+class PNPConfig:
+    """Architecture of the PNP; serialises to JSON beside every checkpoint."""
+
+    latent_dim: int = 5  # Z; the paper uses 5 although the COM has 2 dimensions
+    hidden: int = 96  # width of every layer
+    embed_layers: int = 2  # linear layers of the per-push embedding MLP
+    attention_layers: int = 2  # masked self-attention blocks over the history
+    heads: int = 4  # attention heads; must divide `hidden`
+    decoder_layers: int = 3  # hidden layers of the decoder MLP
+    deterministic_path: bool = False  # ANP deterministic path with cross-attention (Kim et al. 2018)
+    min_latent_std: float = 0.01  # std of q(z|.) is min + (1 - min) * sigmoid(.)
+    min_outcome_std: float = 0.01  # decoder std is min + softplus(.), in normalised outcome units
+    n_properties: int = 3  # P, length of x
+    stats: FeatureStats = FeatureStats()
+
+    def __post_init__(self):
+        for name in ("latent_dim", "hidden", "embed_layers", "heads", "decoder_layers", "n_properties"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PNPConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.attention_layers < 0:
+            raise ValueError(f"PNPConfig.attention_layers must be >= 0, got {self.attention_layers}")
+        if self.hidden % self.heads:
+            raise ValueError(f"PNPConfig.hidden ({self.hidden}) must be divisible by heads ({self.heads})")
+        if not 0.0 < self.min_latent_std < 1.0 or self.min_outcome_std <= 0.0:
+            raise ValueError("PNPConfig.min_latent_std must be in (0, 1) and min_outcome_std > 0")
+        if len(self.stats.property_mean) != self.n_properties:
+            raise ValueError(
+                f"PNPConfig.n_properties is {self.n_properties} but stats have "
+                f"{len(self.stats.property_mean)} properties"
+            )
+
+
+class MLP(nnx.Module):
+    """Linear layers with GELU between them (none after the last): [..., sizes[0]] -> [..., sizes[-1]]."""
+
+    def __init__(self, sizes: list[int], *, rngs: nnx.Rngs):
+        self.layers = nnx.List([nnx.Linear(i, o, rngs=rngs) for i, o in zip(sizes[:-1], sizes[1:])])
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i, layer in enumerate(self.layers):
+            x = layer(jax.nn.gelu(x) if i else x)
+        return x
+
+
+class AttentionBlock(nnx.Module):
+    """Pre-norm transformer block with masked multi-head self-attention: [B, T, H] -> [B, T, H]."""
+
+    def __init__(self, width: int, heads: int, *, rngs: nnx.Rngs):
+        self.norm_attention = nnx.LayerNorm(width, rngs=rngs)
+        self.attention = nnx.MultiHeadAttention(heads, width, decode=False, keep_rngs=False, rngs=rngs)
+        self.norm_mlp = nnx.LayerNorm(width, rngs=rngs)
+        self.mlp = MLP([width, 2 * width, width], rngs=rngs)
+
+    def __call__(self, h: jax.Array, mask: jax.Array) -> jax.Array:
+        """h [B, T, H], mask [B, T] bool: padded keys get exactly zero attention weight."""
+        h = h + self.attention(self.norm_attention(h), mask=mask[..., None, None, :])
+        return h + self.mlp(self.norm_mlp(h))
+
+
+def _masked_mean(h: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Mean of h [B, T, H] over valid rows (zeros when none) and the count [B, 1]."""
+    m = mask[..., None].astype(h.dtype)
+    count = jnp.sum(m, axis=-2)
+    return jnp.sum(h * m, axis=-2) / jnp.maximum(count, 1.0), count
+
+
+class PNP(nnx.Module):
+    """Encoder q(z | x, D_t) and decoder p(o | a, x, z), all in normalised units.
+
+    Call through the pure functions of this module (`encode`, `decode`, ...) rather than directly.
+    """
+
+    def __init__(self, config: PNPConfig, *, rngs: nnx.Rngs):
+        c = config
+        H, P, Z = c.hidden, c.n_properties, c.latent_dim
+        self.config = c
+        self.embed = MLP([_HISTORY_FEATURES + P] + [H] * c.embed_layers, rngs=rngs)
+        self.blocks = nnx.List([AttentionBlock(H, c.heads, rngs=rngs) for _ in range(c.attention_layers)])
+        self.norm = nnx.LayerNorm(H, rngs=rngs)
+        self.latent_head = MLP([H + P + 1, H, 2 * Z], rngs=rngs)
+        decoder_in = Z + _ANGLE_FEATURES + P
+        if c.deterministic_path:
+            self.det_embed = MLP([_HISTORY_FEATURES + P] + [H] * c.embed_layers, rngs=rngs)
+            self.det_blocks = nnx.List([AttentionBlock(H, c.heads, rngs=rngs) for _ in range(c.attention_layers)])
+            self.det_norm = nnx.LayerNorm(H, rngs=rngs)
+            self.query_embed = MLP([_ANGLE_FEATURES + P, H, H], rngs=rngs)
+            self.cross_attention = nnx.MultiHeadAttention(c.heads, H, decode=False, keep_rngs=False, rngs=rngs)
+            decoder_in += H
+        self.decoder = MLP([decoder_in] + [H] * c.decoder_layers + [2 * OUTCOME_DIM], rngs=rngs)
+
+    def _tokens(self, feats: jax.Array, mask: jax.Array, props: jax.Array) -> jax.Array:
+        # Zero padded rows so that garbage (NaN, inf) in them cannot leak through 0 * x.
+        feats = jnp.where(mask[..., None], feats, 0.0)
+        props_t = jnp.broadcast_to(props[..., None, :], (*feats.shape[:-1], props.shape[-1]))
+        return jnp.concatenate([feats, props_t], axis=-1)
+
+    def latent(self, feats: jax.Array, mask: jax.Array, props: jax.Array) -> Gaussian:
+        """q(z | x, D_t): feats [B, T, 5], mask [B, T] bool, props [B, P] -> Gaussian [B, Z].
+
+        An all-masked (or T = 0) history gives the learned prior q(z | x, {}).
+        """
+        h = self.embed(self._tokens(feats, mask, props))
+        for block in self.blocks:
+            h = block(h, mask)
+        pooled, count = _masked_mean(self.norm(h), mask)
+        out = self.latent_head(jnp.concatenate([pooled, props, jnp.log1p(count)], axis=-1))
+        mean, raw = jnp.split(out, 2, axis=-1)
+        s = self.config.min_latent_std
+        return Gaussian(mean, s + (1.0 - s) * jax.nn.sigmoid(raw))
+
+    def deterministic(self, feats: jax.Array, mask: jax.Array, props: jax.Array, query: jax.Array) -> jax.Array:
+        """ANP deterministic path r*: history feats [B, T, 5], mask [B, T], props [B, P] and
+        query angle features [B, M, 2] -> [B, M, H]; zero for an empty history."""
+        h = self.det_embed(self._tokens(feats, mask, props))
+        for block in self.det_blocks:
+            h = block(h, mask)
+        values = self.det_norm(h)
+        props_q = jnp.broadcast_to(props[..., None, :], (*query.shape[:-1], props.shape[-1]))
+        q = self.query_embed(jnp.concatenate([query, props_q], axis=-1))
+        props_k = jnp.broadcast_to(props[..., None, :], (*feats.shape[:-1], props.shape[-1]))
+        k = self.query_embed(jnp.concatenate([jnp.where(mask[..., None], feats[..., :2], 0.0), props_k], -1))
+        r = self.cross_attention(q, k, values, mask=mask[..., None, None, :])
+        return r * (jnp.sum(mask, axis=-1) > 0)[..., None, None].astype(r.dtype)
+
+    def outcome(self, z: jax.Array, action: jax.Array, props: jax.Array, r: jax.Array | None = None) -> Gaussian:
+        """p(o | a, x, z): z [..., Z], angle features [..., 2], props [..., P] (, r [..., H])
+        -> Gaussian over normalised outcomes [..., 3]."""
+        parts = [z, action, props] + ([r] if r is not None else [])
+        out = self.decoder(jnp.concatenate(parts, axis=-1))
+        mean, raw = jnp.split(out, 2, axis=-1)
+        return Gaussian(mean, self.config.min_outcome_std + jax.nn.softplus(raw))
+
+
+# --------------------------------------------------------------------------------------------
+# Training objective.
+
+
+def elbo_terms(model: PNP, batch: PushBatch, context: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The two terms of the paper's ELBO (Sec. III-A) for a given context D_t.
+
+    Args:
+      model: the PNP.
+      batch: B objects x K pushes; the valid ones form D_T (the targets).
+      context: [B, K] bool, the pushes in D_t (a subset of the valid ones).
+      key: PRNG key for z ~ q(z | x, D_T).
+    Returns:
+      (log_lik [B], kl [B]): sum over valid k of log p(o_k | x, a_k, z) in normalised outcome units,
+      and KL(q(z | x, D_T) || q(z | x, D_t)).
+    """
+    stats, (B, K) = model.config.stats, batch.valid.shape
+    valid = batch.valid.astype(bool)
+    context = context.astype(bool) & valid
+    feats = history_features(stats, make_history(batch.angles, batch.outcomes))
+    props = property_features(stats, batch.properties)
+    # One encoder call for both D_T and D_t.
+    q = model.latent(
+        jnp.concatenate([feats, feats]), jnp.concatenate([valid, context]), jnp.concatenate([props, props])
+    )
+    q_full = Gaussian(q.mean[:B], q.std[:B])
+    q_context = Gaussian(q.mean[B:], q.std[B:])
+    z = q_full.sample(key)  # [B, Z]
+
+    action = angle_features(batch.angles)  # [B, K, 2]
+    r = model.deterministic(feats, context, props, action) if model.config.deterministic_path else None
+    pred = model.outcome(
+        jnp.broadcast_to(z[:, None], (B, K, z.shape[-1])),
+        action,
+        jnp.broadcast_to(props[:, None], (B, K, props.shape[-1])),
+        r,
+    )
+    log_lik = jnp.where(valid, pred.log_prob(normalize_outcome(stats, batch.outcomes)), 0.0)  # [B, K]
+    return jnp.sum(log_lik, axis=1), kl_divergence(q_full, q_context)
+
+
+def sample_context(key: jax.Array, valid: jax.Array) -> jax.Array:
+    """A random D_t per object: valid [B, K] -> context [B, K] bool.
+
+    "A random prefix of the shuffled pushes, of length t ~ U{0, ..., K}", drawn without a sort: each
+    push joins with probability p ~ U(0, 1), so t ~ Binomial(K, p) is uniform on {0, ..., K}
+    (beta-binomial with a = b = 1) and, given t, every t-subset is equally likely. The encoder is
+    permutation invariant, so the two are the same distribution. Invalid pushes are never in D_t.
+    """
+    k_frac, k_pick = jax.random.split(key)
+    p = jax.random.uniform(k_frac, (valid.shape[0], 1))
+    return (jax.random.uniform(k_pick, valid.shape) < p) & valid.astype(bool)
+
+
+def elbo_loss(model: PNP, batch: PushBatch, key: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Negative ELBO of the paper (Sec. III-A), per object and divided by K pushes:
+
+        loss = -mean_b [ E_{z ~ q(z | x, D_T)} sum_{k in D_T} log p(o_k | x, a_k, z)
+                         - KL(q(z | x, D_T) || q(z | x, D_t)) ] / K
+
+    with D_t from `sample_context` and one reparameterised z per object.
+
+    Args:
+      model: the PNP.
+      batch: B objects x K pushes.
+      key: PRNG key for the contexts and z.
+    Returns:
+      (loss, metrics): metrics hold 'loss', 'nll' (per valid target, normalised units), 'kl' (per
+      object) and 'context' (mean |D_t|).
+    """
+    k_context, k_z = jax.random.split(key)
+    K = batch.valid.shape[1]
+    context = sample_context(k_context, batch.valid)
+    log_lik, kl = elbo_terms(model, batch, context, k_z)
+    loss = -jnp.mean(log_lik - kl) / K
+    metrics = {
+        "loss": loss,
+        "nll": -jnp.sum(log_lik) / jnp.maximum(jnp.sum(batch.valid), 1),
+        "kl": jnp.mean(kl),
+        "context": jnp.mean(jnp.sum(context, axis=1).astype(jnp.float32)),
+    }
+    return loss, metrics
+
+
+# --------------------------------------------------------------------------------------------
+# Inference bundle and pure functions for planners.
+
+
+@struct.dataclass
+class PNPInference:
+    """A trained PNP as a pytree: its NNX graphdef and config (static) and parameters (leaves).
+
+    Pass it to the jitted functions below (or a planner's own jitted function); the methods are
+    shortcuts for them. Build one with `PNPInference.init`, `PNPInference.from_model` or `load_pnp`.
+    """
+
+    graphdef: nnx.GraphDef = struct.field(pytree_node=False)
+    params: Any  # nested dict of arrays: the model's nnx.Param values
+    config: PNPConfig = struct.field(pytree_node=False)
+
+    @classmethod
+    def from_model(cls, model: PNP) -> "PNPInference":
+        graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+        if jax.tree_util.tree_leaves(rest):
+            raise ValueError("PNP has non-parameter state; the pure inference functions would drop it")
+        return cls(graphdef, nnx.to_pure_dict(params), model.config)
+
+    @classmethod
+    def init(cls, config: PNPConfig, seed: int = 0) -> "PNPInference":
+        """Randomly initialised parameters (for tests and planner development)."""
+        graphdef, _ = abstract_params(config)
+        return cls(graphdef, init_params(PNP, config, seed), config)
+
+    def model(self) -> PNP:
+        """A stateful NNX module with these parameters."""
+        return nnx.merge(self.graphdef, self.params)
+
+    def encode(self, history, mask, properties=None) -> Gaussian:
+        return encode(self, history, mask, properties)
+
+    def decode(self, z, action, properties=None, context=None) -> Gaussian:
+        return decode(self, z, action, properties, context)
+
+    def sample_outcome(self, key, history, mask, action, properties=None) -> jax.Array:
+        return sample_outcome(self, key, history, mask, action, properties)
+
+
+def _check_history(history: jax.Array, mask: jax.Array) -> None:
+    chex.assert_rank([history, mask], [3, 2])
+    chex.assert_axis_dimension(history, 2, HISTORY_DIM)
+    chex.assert_equal_shape_prefix([history, mask], 2)
+
+
+@jax.jit
+def encode(pnp: PNPInference, history: jax.Array, mask: jax.Array, properties: jax.Array | None = None) -> Gaussian:
+    """The belief q(z | x, D_t) over the latent.
+
+    Args:
+      pnp: the model.
+      history: [B, T, 4] rows (angle, dx, dy, dyaw) in raw units (see the module docstring).
+      mask: [B, T] True for real pushes. Any T >= 0; an all-False row gives the learned prior.
+      properties: [B, P] observable x, or None for the training mean.
+    Returns:
+      Gaussian(mean [B, Z], std [B, Z]).
+    """
+    _check_history(history, mask)
+    stats = pnp.config.stats
+    props = default_properties(stats, properties, history.shape[:1])
+    chex.assert_shape(props, (history.shape[0], pnp.config.n_properties))
+    return pnp.model().latent(
+        history_features(stats, jnp.asarray(history, jnp.float32)), mask.astype(bool), property_features(stats, props)
+    )
+
+
+@jax.jit
+def decode_targets(
+    pnp: PNPInference,
+    z: jax.Array,
+    actions: jax.Array,
+    properties: jax.Array | None = None,
+    context: tuple[jax.Array, jax.Array] | None = None,
+) -> Gaussian:
+    """p(o | a, x, z) for S latents and M pushes per object.
+
+    Args:
+      z: [B, S, Z] latent samples.
+      actions: [B, M, 1] relative push angles [rad].
+      properties: [B, P] or None.
+      context: (history [B, T, 4], mask [B, T]); required iff the config has a deterministic path.
+    Returns:
+      Gaussian(mean [B, S, M, 3], std [B, S, M, 3]) over raw outcomes.
+    """
+    chex.assert_rank([z, actions], [3, 3])
+    chex.assert_axis_dimension(actions, 2, ACTION_DIM)
+    chex.assert_axis_dimension(z, 2, pnp.config.latent_dim)
+    chex.assert_equal_shape_prefix([z, actions], 1)
+    stats, model = pnp.config.stats, pnp.model()
+    (B, S, _), M = z.shape, actions.shape[1]
+    props = property_features(stats, default_properties(stats, properties, (B,)))
+    act = angle_features(jnp.asarray(actions[..., 0], jnp.float32))  # [B, M, 2]
+    r = None
+    if pnp.config.deterministic_path:
+        if context is None:
+            raise ValueError("this PNP has a deterministic path: pass context=(history, mask) to decode")
+        history, mask = context
+        _check_history(history, mask)
+        r = model.deterministic(history_features(stats, history), mask.astype(bool), props, act)
+        r = jnp.broadcast_to(r[:, None], (B, S, M, r.shape[-1]))
+    pred = model.outcome(
+        jnp.broadcast_to(z[:, :, None], (B, S, M, z.shape[-1])),
+        jnp.broadcast_to(act[:, None], (B, S, M, act.shape[-1])),
+        jnp.broadcast_to(props[:, None, None], (B, S, M, props.shape[-1])),
+        r,
+    )
+    return denormalize_outcome(stats, pred)
+
+
+@jax.jit
+def decode(
+    pnp: PNPInference,
+    z: jax.Array,
+    action: jax.Array,
+    properties: jax.Array | None = None,
+    context: tuple[jax.Array, jax.Array] | None = None,
+) -> Gaussian:
+    """The outcome distribution p(o | a, x, z) of one push per batch row.
+
+    Args:
+      z: [B, Z] latents (e.g. sampled from `encode`'s belief).
+      action: [B, 1] relative push angle [rad].
+      properties: [B, P] or None.
+      context: (history [B, T, 4], mask [B, T]); only for a model with a deterministic path.
+    Returns:
+      Gaussian(mean [B, 3], std [B, 3]) over raw outcomes (dx [m], dy [m], dyaw [rad]).
+    """
+    chex.assert_rank([z, action], [2, 2])
+    g = decode_targets(pnp, z[:, None], action[:, None], properties, context)
+    return Gaussian(g.mean[:, 0, 0], g.std[:, 0, 0])
+
+
+@jax.jit
+def sample_outcome(
+    pnp: PNPInference,
+    key: jax.Array,
+    history: jax.Array,
+    mask: jax.Array,
+    action: jax.Array,
+    properties: jax.Array | None = None,
+) -> jax.Array:
+    """NPT-DPW's SimulateAction (Alg. 1): z ~ q(z | x, D_t), then o ~ p(o | a, x, z).
+
+    history [B, T, 4], mask [B, T], action [B, 1], properties [B, P] or None -> outcome [B, 3].
+    """
+    k_z, k_o = jax.random.split(key)
+    z = encode(pnp, history, mask, properties).sample(k_z)
+    context = (history, mask) if pnp.config.deterministic_path else None
+    return decode(pnp, z, action, properties, context).sample(k_o)
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpoints.
+
+
+def save_pnp(path: str | os.PathLike, pnp: PNPInference, extra_header: dict | None = None) -> None:
+    """Write the parameters and config to a checkpoint file (see `npdpw.checkpoint`)."""
+    header = {"kind": KIND, "config": checkpoint.config_to_dict(pnp.config), **(extra_header or {})}
+    checkpoint.save_tree(path, {"params": pnp.params}, header)
+
+
+def init_params(module_cls: type, config: Any, seed: int) -> Any:
+    """Initial parameters of `module_cls(config, rngs=nnx.Rngs(seed))` as a nested dict.
+
+    Initialised under one `jax.jit` (one compilation per config, whatever the seed, instead of
+    one per eager op and shape).
+    """
+    return _init_params(module_cls, config, jax.random.key(seed))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _init_params(module_cls, config, key):
+    return nnx.to_pure_dict(nnx.split(module_cls(config, rngs=nnx.Rngs(key)), nnx.Param)[1])
+
+
+def abstract_params(config: PNPConfig) -> tuple[nnx.GraphDef, Any]:
+    """(graphdef, params of ShapeDtypeStructs) for `config`, without allocating anything."""
+    graphdef, params = nnx.split(nnx.eval_shape(lambda: PNP(config, rngs=nnx.Rngs(0))), nnx.Param)
+    return graphdef, nnx.to_pure_dict(params)
+
+
+def load_pnp(path: str | os.PathLike, config: PNPConfig | None = None) -> PNPInference:
+    """Load a PNP from a checkpoint file, a model folder (``best.npz``) or a run folder (``pnp/best.npz``).
+
+    If `config` is given, the checkpoint's config must equal it (the error names the first
+    difference). Raises `npdpw.checkpoint.CheckpointError`.
+    """
+    file = checkpoint.resolve(path, KIND)
+    header = checkpoint.read_header(file)
+    if header.get("kind") != KIND:
+        raise checkpoint.CheckpointError(f"checkpoint {file} holds a '{header.get('kind')}' model, expected '{KIND}'")
+    stored = checkpoint.config_from_dict(PNPConfig, header.get("config"), where="config")
+    expected = checkpoint.config_to_dict(config if config is not None else stored)
+    graphdef, template = abstract_params(stored)
+    tree, _ = checkpoint.load_tree(file, {"params": template}, kind=KIND, expected_config=expected)
+    return PNPInference(graphdef, tree["params"], stored)

@@ -1,0 +1,262 @@
+"""Supervised observation model p(o | a, x, COM): the PFT-DPW baseline's model.
+
+An MLP from the push angle, the observable properties x and the centre of mass (the label the PNP
+never sees) to a diagonal Gaussian over the block-frame outcome (dx, dy, dyaw), trained by maximum
+likelihood on the same pushes (`nll_loss`). A particle filter over the COM uses it as its
+likelihood: `log_likelihood` scores one push under P COM hypotheses, `history_log_likelihood` a
+whole masked history; `sample` draws outcomes for a particle set.
+
+Feature layout (raw units, as in `npdpw.pnp`): a COM is (cx, cy) [m] in the block frame, an action
+row is (angle [rad],), an outcome (dx [m], dy [m], dyaw [rad]), a history row (angle, dx, dy, dyaw),
+properties [P] are the block's observable x (None: the training mean).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+from flax import nnx, struct
+
+from npdpw import checkpoint
+from npdpw.pnp import (
+    ACTION_DIM,
+    HISTORY_DIM,
+    MLP,
+    OUTCOME_DIM,
+    FeatureStats,
+    Gaussian,
+    PushBatch,
+    _const,
+    angle_features,
+    default_properties,
+    init_params,
+    denormalize_outcome,
+    normalize_outcome,
+    property_features,
+)
+
+KIND = "supervised"
+
+
+@dataclasses.dataclass(frozen=True)
+class SupervisedConfig:
+    """Architecture of the supervised observation model; serialises to JSON beside checkpoints."""
+
+    hidden: int = 128  # width of the hidden layers
+    layers: int = 3  # hidden layers
+    min_outcome_std: float = 0.01  # std is min + softplus(.), in normalised outcome units
+    n_properties: int = 3  # P, length of x
+    stats: FeatureStats = FeatureStats()
+
+    def __post_init__(self):
+        for name in ("hidden", "layers", "n_properties"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"SupervisedConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.min_outcome_std <= 0.0:
+            raise ValueError("SupervisedConfig.min_outcome_std must be > 0")
+        if len(self.stats.property_mean) != self.n_properties:
+            raise ValueError(
+                f"SupervisedConfig.n_properties is {self.n_properties} but stats have "
+                f"{len(self.stats.property_mean)} properties"
+            )
+
+
+class ObservationModel(nnx.Module):
+    """MLP (cos a, sin a, normalised COM, normalised x) -> Gaussian over normalised outcomes."""
+
+    def __init__(self, config: SupervisedConfig, *, rngs: nnx.Rngs):
+        self.config = config
+        sizes = [2 + 2 + config.n_properties] + [config.hidden] * config.layers + [2 * OUTCOME_DIM]
+        self.net = MLP(sizes, rngs=rngs)
+
+    def __call__(self, com: jax.Array, action: jax.Array, props: jax.Array) -> Gaussian:
+        """com [..., 2], angle features [..., 2], props [..., P] (normalised, same leading shape)
+        -> Gaussian [..., 3] over normalised outcomes."""
+        stats = self.config.stats
+        com_n = (com - _const(stats.com_mean)) / _const(stats.com_std)
+        mean, raw = jnp.split(self.net(jnp.concatenate([action, com_n, props], axis=-1)), 2, axis=-1)
+        return Gaussian(mean, self.config.min_outcome_std + jax.nn.softplus(raw))
+
+
+def nll_loss(model: ObservationModel, batch: PushBatch, key: jax.Array) -> tuple[jax.Array, dict]:
+    """Mean negative log-likelihood of the valid pushes given the true COM (normalised units).
+
+    batch: B objects x K pushes with COM labels; key is unused (deterministic objective).
+    """
+    del key
+    stats, (B, K) = model.config.stats, batch.valid.shape
+    pred = model(
+        jnp.broadcast_to(batch.coms[:, None], (B, K, 2)),
+        angle_features(batch.angles),
+        jnp.broadcast_to(property_features(stats, batch.properties)[:, None], (B, K, batch.properties.shape[-1])),
+    )
+    valid = batch.valid.astype(bool)
+    log_lik = jnp.where(valid, pred.log_prob(normalize_outcome(stats, batch.outcomes)), 0.0)
+    loss = -jnp.sum(log_lik) / jnp.maximum(jnp.sum(valid), 1)
+    return loss, {"loss": loss, "nll": loss}
+
+
+# --------------------------------------------------------------------------------------------
+# Inference bundle and pure functions for particle filters.
+
+
+@struct.dataclass
+class SupervisedInference:
+    """A trained observation model as a pytree (graphdef and config static, parameters as leaves)."""
+
+    graphdef: nnx.GraphDef = struct.field(pytree_node=False)
+    params: Any  # nested dict of arrays: the model's nnx.Param values
+    config: SupervisedConfig = struct.field(pytree_node=False)
+
+    @classmethod
+    def from_model(cls, model: ObservationModel) -> "SupervisedInference":
+        graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+        if jax.tree_util.tree_leaves(rest):
+            raise ValueError("model has non-parameter state; the pure inference functions would drop it")
+        return cls(graphdef, nnx.to_pure_dict(params), model.config)
+
+    @classmethod
+    def init(cls, config: SupervisedConfig, seed: int = 0) -> "SupervisedInference":
+        """Randomly initialised parameters (for tests)."""
+        graphdef, _ = abstract_params(config)
+        return cls(graphdef, init_params(ObservationModel, config, seed), config)
+
+    def model(self) -> ObservationModel:
+        return nnx.merge(self.graphdef, self.params)
+
+    def log_likelihood(self, coms, action, outcome, properties=None) -> jax.Array:
+        return log_likelihood(self, coms, action, outcome, properties)
+
+    def sample(self, key, coms, action, properties=None) -> jax.Array:
+        return sample(self, key, coms, action, properties)
+
+
+@jax.jit
+def predict(
+    sup: SupervisedInference, coms: jax.Array, action: jax.Array, properties: jax.Array | None = None
+) -> Gaussian:
+    """p(o | a, x, COM) with broadcasting over leading axes.
+
+    Args:
+      coms: [..., 2] COM hypotheses [m].
+      action: [..., 1] relative push angles [rad], broadcastable against coms[..., :1].
+      properties: [..., P] broadcastable, or None for the training mean.
+    Returns:
+      Gaussian(mean [..., 3], std [..., 3]) over raw outcomes; ... is the broadcast leading shape.
+    """
+    chex.assert_axis_dimension(coms, -1, 2)
+    chex.assert_axis_dimension(action, -1, ACTION_DIM)
+    stats = sup.config.stats
+    props = default_properties(stats, properties, ())
+    lead = jnp.broadcast_shapes(coms.shape[:-1], action.shape[:-1], props.shape[:-1])
+    pred = sup.model()(
+        jnp.broadcast_to(jnp.asarray(coms, jnp.float32), (*lead, 2)),
+        jnp.broadcast_to(angle_features(jnp.asarray(action[..., 0], jnp.float32)), (*lead, 2)),
+        jnp.broadcast_to(property_features(stats, props), (*lead, props.shape[-1])),
+    )
+    return denormalize_outcome(stats, pred)
+
+
+@jax.jit
+def log_likelihood(
+    sup: SupervisedInference,
+    coms: jax.Array,
+    action: jax.Array,
+    outcome: jax.Array,
+    properties: jax.Array | None = None,
+) -> jax.Array:
+    """log p(outcome | action, x, com_i) for each of P particles.
+
+    coms [P, 2], action [1], outcome [3], properties [P_x] or None -> [P] (raw units, nats).
+    """
+    chex.assert_rank([coms, action, outcome], [2, 1, 1])
+    chex.assert_shape(outcome, (OUTCOME_DIM,))
+    return predict(sup, coms, action[None], properties).log_prob(outcome)
+
+
+@jax.jit
+def log_likelihood_batch(
+    sup: SupervisedInference,
+    coms: jax.Array,
+    action: jax.Array,
+    outcome: jax.Array,
+    properties: jax.Array | None = None,
+) -> jax.Array:
+    """`log_likelihood` for B independent filters at once.
+
+    coms [B, P, 2], action [B, 1], outcome [B, 3], properties [B, P_x] or None -> [B, P].
+    """
+    chex.assert_rank([coms, action, outcome], [3, 2, 2])
+    chex.assert_equal_shape_prefix([coms, action, outcome], 1)
+    props = None if properties is None else properties[:, None]
+    return predict(sup, coms, action[:, None], props).log_prob(outcome[:, None])
+
+
+@jax.jit
+def history_log_likelihood(
+    sup: SupervisedInference,
+    coms: jax.Array,
+    history: jax.Array,
+    mask: jax.Array,
+    properties: jax.Array | None = None,
+) -> jax.Array:
+    """sum_t mask_t log p(o_t | a_t, x, com_i): the log importance weight of each particle.
+
+    coms [P, 2], history [T, 4] (angle, dx, dy, dyaw), mask [T], properties [P_x] or None -> [P].
+    """
+    chex.assert_rank([coms, history, mask], [2, 2, 1])
+    chex.assert_axis_dimension(history, 1, HISTORY_DIM)
+    history = jnp.where(mask[:, None], history, 0.0)  # padded rows may hold anything
+    pred = predict(sup, coms[:, None], history[None, :, :1], properties)  # [P, T, 3]
+    ll = pred.log_prob(history[None, :, 1:])
+    return jnp.sum(jnp.where(mask[None, :], ll, 0.0), axis=-1)
+
+
+@jax.jit
+def sample(
+    sup: SupervisedInference,
+    key: jax.Array,
+    coms: jax.Array,
+    action: jax.Array,
+    properties: jax.Array | None = None,
+) -> jax.Array:
+    """One outcome per particle: coms [P, 2], action [1], properties [P_x] or None -> [P, 3]."""
+    chex.assert_rank([coms, action], [2, 1])
+    return predict(sup, coms, action[None], properties).sample(key)
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpoints.
+
+
+def save_supervised(path: str | os.PathLike, sup: SupervisedInference, extra_header: dict | None = None) -> None:
+    """Write the parameters and config to a checkpoint file (see `npdpw.checkpoint`)."""
+    header = {"kind": KIND, "config": checkpoint.config_to_dict(sup.config), **(extra_header or {})}
+    checkpoint.save_tree(path, {"params": sup.params}, header)
+
+
+def abstract_params(config: SupervisedConfig) -> tuple[nnx.GraphDef, Any]:
+    """(graphdef, params of ShapeDtypeStructs) for `config`, without allocating anything."""
+    graphdef, params = nnx.split(nnx.eval_shape(lambda: ObservationModel(config, rngs=nnx.Rngs(0))), nnx.Param)
+    return graphdef, nnx.to_pure_dict(params)
+
+
+def load_supervised(path: str | os.PathLike, config: SupervisedConfig | None = None) -> SupervisedInference:
+    """Load from a checkpoint file, a model folder or a run folder (``supervised/best.npz``).
+
+    If `config` is given, the checkpoint's config must equal it. Raises `CheckpointError`.
+    """
+    file = checkpoint.resolve(path, KIND)
+    header = checkpoint.read_header(file)
+    if header.get("kind") != KIND:
+        raise checkpoint.CheckpointError(f"checkpoint {file} holds a '{header.get('kind')}' model, expected '{KIND}'")
+    stored = checkpoint.config_from_dict(SupervisedConfig, header.get("config"), where="config")
+    expected = checkpoint.config_to_dict(config if config is not None else stored)
+    graphdef, template = abstract_params(stored)
+    tree, _ = checkpoint.load_tree(file, {"params": template}, kind=KIND, expected_config=expected)
+    return SupervisedInference(graphdef, tree["params"], stored)
