@@ -207,6 +207,15 @@ def preset(name: str) -> SimConfig:
     return PRESETS[name]()
 
 
+def array_module(*arrays):
+    """jax.numpy if any argument is a jax array (or tracer), else numpy: for helpers that serve both."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+
+
 def angle_wrap(a):
     """Wrap angles to [-pi, pi). Works on floats, numpy and jax arrays."""
     return (a + math.pi) % (2 * math.pi) - math.pi

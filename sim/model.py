@@ -14,7 +14,7 @@ import functools
 import mujoco
 import numpy as np
 
-from sim.config import SimConfig
+from sim.config import SimConfig, array_module
 
 BLOCK_BODY = "block"
 PUSHER_BODY = "pusher"
@@ -103,9 +103,7 @@ def free_dof_invweight0(cfg: SimConfig, com3):
     rotational dofs: the translational block is 1/m + [c]x I^-1 [c]x^T, the rotational one I^-1.
     Works on numpy or jax arrays (MJX sets it per batch element when it edits the COM).
     """
-    import jax.numpy as jnp
-
-    xp = jnp if not isinstance(com3, np.ndarray) else np
+    xp = array_module(com3)
     inv_i = 1.0 / xp.asarray(block_inertia(cfg))
     cx, cy, cz = com3[0], com3[1], com3[2]
     diag_t = xp.stack([

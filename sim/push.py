@@ -25,6 +25,7 @@ from mujoco import mjx
 
 from sim import model as sim_model
 from sim.config import SimConfig, angle_wrap
+from sim.config import array_module as _xp
 
 # A push fails (valid=False) when the block tilts more than this or leaves the table plane.
 MAX_TILT_COS = float(np.cos(np.deg2rad(10.0)))
@@ -69,7 +70,7 @@ def pusher_path(cfg: SimConfig, pose, angle, contact_offset):
     The pusher starts just outside the block inflated by its radius + standoff, on the line
     through the centre (offset across by `contact_offset`), so it pushes for the whole duration.
     """
-    xp = jnp if isinstance(pose, jax.Array) else np
+    xp = _xp(pose)
     hx, hy, _ = cfg.block.half
     rel = angle - pose[2]
     u = xp.stack([xp.cos(rel), xp.sin(rel)])  # push direction, block frame
@@ -89,10 +90,6 @@ def pusher_path(cfg: SimConfig, pose, angle, contact_offset):
     world = pose[None, :2] + pts @ rot.T
     z = cfg.pusher.height * cfg.block.size[2]
     return xp.concatenate([world, xp.full((world.shape[0], 1), z)], axis=1)
-
-
-def _xp(*arrays):
-    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
 
 
 def yaw_from_quat(q):
@@ -321,7 +318,7 @@ class CEngine:
 
 def block_frame_outcome(start, end):
     """Block-frame displacement (dx, dy, dyaw) [..., 3] from world poses start, end [..., 3]."""
-    xp = jnp if isinstance(start, jax.Array) or isinstance(end, jax.Array) else np
+    xp = _xp(start, end)
     c, s = xp.cos(start[..., 2]), xp.sin(start[..., 2])
     dx, dy = end[..., 0] - start[..., 0], end[..., 1] - start[..., 1]
     return xp.stack([c * dx + s * dy, -s * dx + c * dy, angle_wrap(end[..., 2] - start[..., 2])], axis=-1)
@@ -329,7 +326,7 @@ def block_frame_outcome(start, end):
 
 def compose(pose, outcome):
     """World pose [..., 3] after a block-frame outcome [..., 3] from `pose` (inverse of block_frame_outcome)."""
-    xp = jnp if isinstance(pose, jax.Array) or isinstance(outcome, jax.Array) else np
+    xp = _xp(pose, outcome)
     c, s = xp.cos(pose[..., 2]), xp.sin(pose[..., 2])
     return xp.stack(
         [

@@ -23,9 +23,9 @@ import math
 import os
 from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
+
+from sim.config import array_module
 
 # Paper Eq. 1 weights
 DISTANCE_WEIGHT = 10.0
@@ -62,7 +62,7 @@ class Table:
 
     def on_table(self, xy):
         """True where points [..., 2] lie on the table (in a polygon and in no hole). numpy or jax."""
-        xp = jnp if isinstance(xy, jax.Array) else np
+        xp = array_module(xy)
         edges, ids, n = self._edges()
         onehot = (ids[:, None] == np.arange(n)[None, :]).astype(np.float32)  # [E, R]
         x, y = xy[..., 0:1], xy[..., 1:2]  # [..., 1]
@@ -78,7 +78,7 @@ class Table:
         return in_poly & ~in_hole
 
     def goal_distance(self, xy):
-        xp = jnp if isinstance(xy, jax.Array) else np
+        xp = array_module(xy)
         g = xp.asarray(self.goal, dtype=xy.dtype)
         return xp.sqrt(xp.sum((xy - g) ** 2, axis=-1))
 
