@@ -44,7 +44,7 @@ import dataclasses
 import functools
 import math
 import os
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import chex
 import jax
@@ -409,8 +409,37 @@ def elbo_loss(model: PNP, batch: PushBatch, key: jax.Array) -> tuple[jax.Array, 
 # Inference bundle and pure functions for planners.
 
 
+class InferenceBundle:
+    """`from_model`, `init` and `model` of the frozen inference bundles (PNP and supervised).
+
+    A subclass is a `struct.dataclass` with fields graphdef, params, config and sets the class
+    attribute `module_cls` to its NNX module.
+    """
+
+    module_cls: ClassVar[type]
+
+    @classmethod
+    def from_model(cls, model):
+        graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+        if jax.tree_util.tree_leaves(rest):
+            raise ValueError(
+                f"{type(model).__name__} has non-parameter state; the pure inference functions would drop it"
+            )
+        return cls(graphdef, nnx.to_pure_dict(params), model.config)
+
+    @classmethod
+    def init(cls, config, seed: int = 0):
+        """Randomly initialised parameters (for tests and planner development)."""
+        graphdef, _ = module_abstract_params(cls.module_cls, config)
+        return cls(graphdef, init_params(cls.module_cls, config, seed), config)
+
+    def model(self):
+        """A stateful NNX module with these parameters."""
+        return nnx.merge(self.graphdef, self.params)
+
+
 @struct.dataclass
-class PNPInference:
+class PNPInference(InferenceBundle):
     """A trained PNP as a pytree: its NNX graphdef and config (static) and parameters (leaves).
 
     Pass it to the jitted functions below (or a planner's own jitted function); the methods are
@@ -420,23 +449,7 @@ class PNPInference:
     graphdef: nnx.GraphDef = struct.field(pytree_node=False)
     params: Any  # nested dict of arrays: the model's nnx.Param values
     config: PNPConfig = struct.field(pytree_node=False)
-
-    @classmethod
-    def from_model(cls, model: PNP) -> "PNPInference":
-        graphdef, params, rest = nnx.split(model, nnx.Param, ...)
-        if jax.tree_util.tree_leaves(rest):
-            raise ValueError("PNP has non-parameter state; the pure inference functions would drop it")
-        return cls(graphdef, nnx.to_pure_dict(params), model.config)
-
-    @classmethod
-    def init(cls, config: PNPConfig, seed: int = 0) -> "PNPInference":
-        """Randomly initialised parameters (for tests and planner development)."""
-        graphdef, _ = abstract_params(config)
-        return cls(graphdef, init_params(PNP, config, seed), config)
-
-    def model(self) -> PNP:
-        """A stateful NNX module with these parameters."""
-        return nnx.merge(self.graphdef, self.params)
+    module_cls = PNP
 
     def encode(self, history, mask, properties=None) -> Gaussian:
         return encode(self, history, mask, properties)
@@ -584,10 +597,15 @@ def _init_params(module_cls, config, key):
     return nnx.to_pure_dict(nnx.split(module_cls(config, rngs=nnx.Rngs(key)), nnx.Param)[1])
 
 
+def module_abstract_params(module_cls: type, config: Any) -> tuple[nnx.GraphDef, Any]:
+    """(graphdef, params of ShapeDtypeStructs) of `module_cls(config)`, without allocating anything."""
+    graphdef, params = nnx.split(nnx.eval_shape(lambda: module_cls(config, rngs=nnx.Rngs(0))), nnx.Param)
+    return graphdef, nnx.to_pure_dict(params)
+
+
 def abstract_params(config: PNPConfig) -> tuple[nnx.GraphDef, Any]:
     """(graphdef, params of ShapeDtypeStructs) for `config`, without allocating anything."""
-    graphdef, params = nnx.split(nnx.eval_shape(lambda: PNP(config, rngs=nnx.Rngs(0))), nnx.Param)
-    return graphdef, nnx.to_pure_dict(params)
+    return module_abstract_params(PNP, config)
 
 
 def load_pnp(path: str | os.PathLike, config: PNPConfig | None = None) -> PNPInference:

@@ -30,12 +30,13 @@ from npdpw.pnp import (
     OUTCOME_DIM,
     FeatureStats,
     Gaussian,
+    InferenceBundle,
     PushBatch,
     _const,
     angle_features,
     default_properties,
-    init_params,
     denormalize_outcome,
+    module_abstract_params,
     normalize_outcome,
     property_features,
 )
@@ -106,28 +107,13 @@ def nll_loss(model: ObservationModel, batch: PushBatch, key: jax.Array) -> tuple
 
 
 @struct.dataclass
-class SupervisedInference:
+class SupervisedInference(InferenceBundle):
     """A trained observation model as a pytree (graphdef and config static, parameters as leaves)."""
 
     graphdef: nnx.GraphDef = struct.field(pytree_node=False)
     params: Any  # nested dict of arrays: the model's nnx.Param values
     config: SupervisedConfig = struct.field(pytree_node=False)
-
-    @classmethod
-    def from_model(cls, model: ObservationModel) -> "SupervisedInference":
-        graphdef, params, rest = nnx.split(model, nnx.Param, ...)
-        if jax.tree_util.tree_leaves(rest):
-            raise ValueError("model has non-parameter state; the pure inference functions would drop it")
-        return cls(graphdef, nnx.to_pure_dict(params), model.config)
-
-    @classmethod
-    def init(cls, config: SupervisedConfig, seed: int = 0) -> "SupervisedInference":
-        """Randomly initialised parameters (for tests)."""
-        graphdef, _ = abstract_params(config)
-        return cls(graphdef, init_params(ObservationModel, config, seed), config)
-
-    def model(self) -> ObservationModel:
-        return nnx.merge(self.graphdef, self.params)
+    module_cls = ObservationModel
 
     def log_likelihood(self, coms, action, outcome, properties=None) -> jax.Array:
         return log_likelihood(self, coms, action, outcome, properties)
@@ -242,8 +228,7 @@ def save_supervised(path: str | os.PathLike, sup: SupervisedInference, extra_hea
 
 def abstract_params(config: SupervisedConfig) -> tuple[nnx.GraphDef, Any]:
     """(graphdef, params of ShapeDtypeStructs) for `config`, without allocating anything."""
-    graphdef, params = nnx.split(nnx.eval_shape(lambda: ObservationModel(config, rngs=nnx.Rngs(0))), nnx.Param)
-    return graphdef, nnx.to_pure_dict(params)
+    return module_abstract_params(ObservationModel, config)
 
 
 def load_supervised(path: str | os.PathLike, config: SupervisedConfig | None = None) -> SupervisedInference:
