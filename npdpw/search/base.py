@@ -86,6 +86,19 @@ class BeliefModel(Protocol):
         ...
 
 
+# Optional third method of a `BeliefModel` (the search calls it when the model has it):
+#
+#   def prepare(self, params, belief) -> belief:
+#       """Per-node work done once, lazily: B beliefs (leaves [B, ...]) -> the same structure."""
+#
+# The search runs ``prepare`` on the root before the search and on every other node just before
+# its first expansion as a parent (batched over the round, one jitted call), and stores the
+# result in place of the node's belief. So ``step`` may rely on prepared beliefs and
+# ``Transition.belief`` can defer expensive work (NPT-DPW: the encoder's q(z | history)) to the
+# few nodes that are ever expanded; in a 1 s search most nodes are leaves that never are.
+# ``sample_actions`` may see unprepared beliefs.
+
+
 def _fail(field: str, must: str, got: Any) -> None:
     raise ValueError(f"DPWConfig.{field} must be {must}, got {got!r}")
 

@@ -206,11 +206,16 @@ class DPWPlanner:
             hash(model)
             self._expand = functools.partial(_expand_jit, model=model, num=num)
             self._propose = functools.partial(_propose_jit, model=model, num=num)
+            self._prepare = functools.partial(_prepare_jit, model=model)
         except TypeError:  # an unhashable model: compile per planner
             self._expand = jax.jit(functools.partial(_expand_impl, model=model, num=num),
                                    static_argnames="treedef")
             self._propose = jax.jit(functools.partial(_propose_impl, model=model, num=num),
                                     static_argnames="treedef")
+            self._prepare = jax.jit(functools.partial(_prepare_impl, model=model),
+                                    static_argnames="treedef")
+        if not callable(getattr(model, "prepare", None)):
+            self._prepare = None
 
     def buckets(self) -> list[int]:
         """Padded batch sizes the model is called with (each compiles once)."""
@@ -228,6 +233,10 @@ class DPWPlanner:
         leaves, treedef = _root_leaves(belief)
         key = jax.random.key(0) if key is None else key
         pool = np.asarray(self._propose(params, key, 0, leaves, treedef=treedef))
+        if self._prepare is not None:  # prepare batches are always padded to a power of two
+            for b in sorted({_bucket(n, self.config.batch_size) for n in range(1, self.config.batch_size + 1)}):
+                jax.block_until_ready(self._prepare(params, [x[np.zeros(b, np.int64)] for x in leaves],
+                                                    treedef=treedef))
         for b in self.buckets():
             rows = np.zeros(b, np.int64)
             out = self._expand(params, key, 0, [x[rows] for x in leaves], pool[0, :1][rows],
@@ -293,6 +302,15 @@ def _propose_impl(params, key, counter, leaves, *, model, num, treedef):
     return pool
 
 
+def _prepare_impl(params, leaves, *, model, treedef):
+    """`BeliefModel.prepare` on B stored beliefs: leaves of the prepared beliefs [B, ...]."""
+    new_leaves, new_def = jax.tree.flatten(model.prepare(params, jax.tree.unflatten(treedef, leaves)))
+    if new_def != treedef or any(x.shape != y.shape or x.dtype != y.dtype for x, y in zip(leaves, new_leaves)):
+        raise ValueError("BeliefModel.prepare must return beliefs of the same structure, shapes and dtypes")
+    return new_leaves
+
+
+_prepare_jit = jax.jit(_prepare_impl, static_argnames=("model", "treedef"))
 _expand_jit = jax.jit(_expand_impl, static_argnames=("model", "num", "treedef"))
 _propose_jit = jax.jit(_propose_impl, static_argnames=("model", "num", "treedef"))
 
@@ -308,9 +326,13 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
     widen_actions = cfg.action_widening
     merge = cfg.merge_repeated_observations
     depth_value = cfg.value_at_depth_limit
-    expand_fn, propose_fn = planner._expand, planner._propose
+    expand_fn, propose_fn, prepare_fn = planner._expand, planner._propose, planner._prepare
 
     root_leaves, treedef = _root_leaves(belief)
+    prepare_time = 0.0
+    if prepare_fn is not None:  # the root is prepared before the search (and counted in time)
+        root_leaves = [np.asarray(x) for x in prepare_fn(params, root_leaves, treedef=treedef)]
+        prepare_time = time.perf_counter() - t0
     cap = 1024 if cfg.num_simulations is None else min(max(cfg.num_simulations + 1, 16), 1 << 16)
     tree = Tree(root_leaves, treedef, cfg.max_depth, capacity=cap)
     rng = random.Random(_key_seed(key))
@@ -328,7 +350,8 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
     beliefs = tree.beliefs
     sqrt, log = math.sqrt, math.log
 
-    model_time = 0.0  # seconds inside model calls (dispatch + compute + transfer)
+    model_time = prepare_time  # seconds inside model calls (dispatch + compute + transfer)
+    prepared = [True]  # per belief node: BeliefModel.prepare has run on its stored belief
     propose_time = [0.0]
 
     def propose(h):
@@ -525,6 +548,16 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
             aids += [aids[-1]] * (size - n)
         parents = [a_parent[a] for a in aids]
         t_call = perf()
+        if prepare_fn is not None:  # nodes expanded for the first time: prepare them, once
+            todo_ids = sorted({p for p in parents if not prepared[p]})
+            if todo_ids:
+                m = len(todo_ids)
+                ids = todo_ids + [todo_ids[-1]] * (_bucket(m, batch) - m)  # always a power of two
+                prep = prepare_fn(params, beliefs.gather(ids), treedef=treedef)
+                beliefs.set_rows(todo_ids, [np.asarray(x)[:m] for x in prep])
+                for p in todo_ids:
+                    prepared[p] = True
+                counter[0] += 1
         out = expand_fn(params, key, counter[0], beliefs.gather(parents), act_store.data[aids],
                         treedef=treedef)
         counter[0] += 1
@@ -569,6 +602,7 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
                 lookup[okey] = len(b_visits)
             h = len(b_visits)
             b_visits.append(0)
+            prepared.append(prepare_fn is None)
             b_info.append((a, dc, t, r, v, pool, j))
             b_node.append(None)
             ch = a_children[a]

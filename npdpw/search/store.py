@@ -70,6 +70,11 @@ class BeliefStore:
         """Append ``leaves[i][rows]`` for every leaf (one fancy index per leaf)."""
         return self.append([x[rows] for x in leaves])
 
+    def set_rows(self, ids: Sequence[int], leaves: Sequence[np.ndarray]) -> None:
+        """Overwrite belief rows ``ids`` with ``leaves`` (flat list, leaves [len(ids), ...])."""
+        for store, x in zip(self.leaves, leaves):
+            store.data[ids] = x
+
     def gather(self, ids: np.ndarray) -> list[np.ndarray]:
         """Flat list of leaves [len(ids), ...] for belief rows ``ids`` (one fancy index per leaf)."""
         return [store.data[ids] for store in self.leaves]

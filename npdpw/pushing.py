@@ -1,0 +1,526 @@
+"""The pushing POMDP for the search: NPT-DPW, PFT-DPW, the oracle and the simple baselines.
+
+The problem (paper Section IV): a block at pose (x, y, yaw) on a `sim.tables.Table`; an action is
+one push, a *world-frame* angle in [0, 2 pi) (the paper samples actions uniformly in world
+coordinates); the models see the angle relative to the block, ``angle_wrap(action - yaw)``. A push
+observation is the new world pose, composed from the block-frame outcome (dx, dy, dyaw) a model
+predicts (`sim.push.compose`). The reward of a transition is Eq. 1 at the new pose
+(`Table.reward`); a belief is terminal when the block is off the table or in the goal.
+
+Belief models (each implements `npdpw.search.BeliefModel`; ``params`` is the network):
+  * `NPTBeliefModel` (NPT-DPW, Algorithm 1): the belief is the history. `NPTBelief` keeps the pose,
+    up to H (angle, outcome) rows and q(z | history) from the PNP encoder, computed once per node
+    (the search's ``prepare`` hook, just before the node's first expansion). A step samples one z
+    from the cached q, one outcome from the decoder and appends the push to the history.
+  * `pft_model` (PFT-DPW): a weighted particle set over (pose, COM) with the supervised model as
+    generative model and likelihood (`npdpw.search.particles`), the same filter on real pushes.
+    The oracle is the same model with one particle at the true COM.
+Rollouts (Algorithm 1's Rollout at a new node) run ``rollout_depth`` pushes from the new belief
+under the same model (NPT: with one z drawn from the child's q; PFT: from one sampled particle),
+either greedy (the best of ``rollout_candidates`` random angles by predicted mean reward) or
+uniformly random.
+
+Agents (what the closed-loop experiment calls) share one small interface::
+
+  agent = make_agent("npt", table, models, budget=1.0)     # or pft10/pft30/pft100/oracle/greedy/random
+  state = agent.reset(key, pose, true_com)                 # true_com is read by the oracle only
+  decision = agent.act(key, state)                         # Decision: action, simulations, time
+  state = agent.observe(key, state, decision.action, observed_pose)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from npdpw import pnp as pnp_lib
+from npdpw import supervised as sup_lib
+from npdpw.search import DPWConfig, DPWPlanner, ParticleBeliefModel, ParticleFilterConfig, ParticleModel, PlanResult
+from npdpw.search import particles as pf
+from npdpw.search.base import Transition
+from sim.config import SimConfig, angle_wrap
+from sim.push import block_frame_outcome, compose
+from sim.tables import Table
+
+TWO_PI = 2.0 * math.pi
+ROLLOUT_POLICIES = ("greedy", "random")
+
+
+# ----------------------------------------------------------------------------------------------
+# The problem: geometry, reward, terminal test, rollouts.
+
+
+@dataclasses.dataclass(frozen=True)
+class PushProblem:
+    """The static (hashable) part of the pushing POMDP shared by every belief model.
+
+    Attributes:
+      table: the table (start, goal, Eq. 1 reward).
+      com_range: half extents (hx, hy) [m] of the box the COM lies in (the block's footprint).
+      rollout_depth: pushes of the rollout estimate at a new node (0: value 0, as Algorithm 1's
+        depth-0 return).
+      rollout_policy: "greedy" (best of ``rollout_candidates`` random angles by the model's mean
+        outcome) or "random" (uniform angle).
+      rollout_candidates: angles scored per greedy rollout step.
+      discount: gamma of the rollout return (the paper's 0.8; use the planner's).
+    """
+
+    table: Table
+    com_range: tuple[float, float] = (0.05, 0.05)
+    rollout_depth: int = 3
+    rollout_policy: str = "greedy"
+    rollout_candidates: int = 8
+    discount: float = 0.8
+
+    def __post_init__(self):
+        if not isinstance(self.table, Table):
+            raise TypeError(f"PushProblem.table must be a sim.tables.Table, got {type(self.table).__name__}")
+        if not (isinstance(self.rollout_depth, int) and self.rollout_depth >= 0):
+            raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {self.rollout_depth!r}")
+        if self.rollout_policy not in ROLLOUT_POLICIES:
+            raise ValueError(f"PushProblem.rollout_policy must be one of {ROLLOUT_POLICIES}, got {self.rollout_policy!r}")
+        if not (isinstance(self.rollout_candidates, int) and self.rollout_candidates >= 1):
+            raise ValueError(f"PushProblem.rollout_candidates must be an int >= 1, got {self.rollout_candidates!r}")
+        if not (0.0 < self.discount <= 1.0):
+            raise ValueError(f"PushProblem.discount must be in (0, 1], got {self.discount!r}")
+        object.__setattr__(self, "com_range", tuple(float(v) for v in self.com_range))
+
+    def reward(self, pose: jax.Array) -> jax.Array:
+        """Eq. 1 at poses [..., 3] -> [...]."""
+        return self.table.reward(pose[..., :2])
+
+    def terminal(self, pose: jax.Array) -> jax.Array:
+        """[...] bool: off the table or in the goal, at poses [..., 3]."""
+        xy = pose[..., :2]
+        return ~self.table.on_table(xy) | self.table.in_goal(xy)
+
+    def random_angles(self, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+        """World push angles uniform in [0, 2 pi)."""
+        return jax.random.uniform(key, shape, jnp.float32, 0.0, TWO_PI)
+
+    def rollout(self, key: jax.Array, pose: jax.Array, predict) -> jax.Array:
+        """Discounted return of ``rollout_depth`` pushes from ``pose`` [3] (one belief, no batch).
+
+        ``predict(key, pose [3], angles [K]) -> (mean [K, 3], sample [K, 3])`` gives the model's
+        block-frame outcomes of K world-angle pushes from ``pose``.
+        """
+        if self.rollout_depth == 0:
+            return jnp.zeros((), jnp.float32)
+        k = self.rollout_candidates if self.rollout_policy == "greedy" else 1
+
+        def body(carry, key):
+            pose, ret, disc, alive = carry
+            k_a, k_o = jax.random.split(key)
+            angles = self.random_angles(k_a, (k,))
+            mean, draw = predict(k_o, pose, angles)
+            best = jnp.argmax(self.reward(compose(pose[None], mean))) if k > 1 else 0
+            new = compose(pose, draw[best])
+            r = self.reward(new)
+            ret = ret + jnp.where(alive, disc * r, 0.0)
+            alive = alive & ~self.terminal(new)
+            return (new, ret, disc * self.discount, alive), None
+
+        init = (pose, jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32), ~self.terminal(pose))
+        (_, ret, _, _), _ = jax.lax.scan(body, init, jax.random.split(key, self.rollout_depth))
+        return ret
+
+
+# ----------------------------------------------------------------------------------------------
+# NPT-DPW: the belief is the history, q(z | history) cached per node.
+
+
+class NPTBelief(NamedTuple):
+    """One NPT-DPW belief (a batch adds a leading [B] axis to every field).
+
+    ``history`` rows are (relative angle, dx, dy, dyaw) as the PNP reads them (`npdpw.pnp`).
+    """
+
+    pose: jax.Array  # [3] world pose (x, y, yaw) of the block
+    history: jax.Array  # [H, 4] pushes so far (the first H; rows past the mask are zeros)
+    mask: jax.Array  # [H] bool real rows
+    z_mean: jax.Array  # [Z] q(z | history) from the PNP encoder, cached at node creation
+    z_std: jax.Array  # [Z]
+
+
+def _append(history: jax.Array, mask: jax.Array, row: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Write ``row`` [4] at the first free slot of one history [H, 4] (dropped when it is full)."""
+    slot = jnp.arange(mask.shape[0]) == jnp.sum(mask)
+    return jnp.where(slot[:, None], row[None], history), mask | slot
+
+
+@jax.jit
+def npt_belief(pnp: pnp_lib.PNPInference, pose: jax.Array, history: jax.Array, mask: jax.Array) -> NPTBelief:
+    """An `NPTBelief` from a pose [3] and a history [H, 4] with mask [H] (encodes q(z | history))."""
+    q = pnp_lib.encode(pnp, history[None], mask[None])
+    return NPTBelief(jnp.asarray(pose, jnp.float32), jnp.asarray(history, jnp.float32), jnp.asarray(mask, bool),
+                     q.mean[0], q.std[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class NPTBeliefModel:
+    """`npdpw.search.BeliefModel` of NPT-DPW (Algorithm 1); ``params`` is a `PNPInference`.
+
+    ``prepare`` encodes q(z | history) into a node's belief; the search runs it once per node,
+    just before the node's first expansion, so leaves (most nodes) never pay for the encoder.
+    ``step`` draws one z from the parent's cached q, one outcome from the decoder, appends the
+    push to the history, and rolls out with the same z. The PNP must not have a deterministic
+    path (the step uses z alone, as Algorithm 1).
+    """
+
+    problem: PushProblem
+
+    def prepare(self, pnp, belief: NPTBelief) -> NPTBelief:
+        """B beliefs -> the same with q(z | history) from the encoder (leaves [B, ...])."""
+        q = pnp_lib.encode(pnp, belief.history, belief.mask)
+        return belief._replace(z_mean=q.mean, z_std=q.std)
+
+    def step(self, pnp, key, belief: NPTBelief, action) -> Transition:
+        """B prepared beliefs (leaves [B, ...]), actions [B, 1] world angles -> `Transition`
+        (observation [B, 3]: the new pose). The child's q is the parent's until it is prepared."""
+        if pnp.config.deterministic_path:
+            raise ValueError("NPT-DPW needs a PNP without a deterministic path")
+        b = action.shape[0]
+        k_z, k_o, k_r = jax.random.split(key, 3)
+        z = belief.z_mean + belief.z_std * jax.random.normal(k_z, belief.z_mean.shape)  # one z ~ q(z | h)
+        rel = angle_wrap(action[:, 0] - belief.pose[:, 2])
+        outcome = pnp_lib.decode(pnp, z, rel[:, None]).sample(k_o)  # o ~ p(o | a, z)
+        pose = compose(belief.pose, outcome)
+        row = jnp.concatenate([rel[:, None], outcome], axis=1)
+        history, mask = jax.vmap(_append)(belief.history, belief.mask, row)
+        new = belief._replace(pose=pose, history=history, mask=mask)
+        value = jax.vmap(self._rollout, in_axes=(None, 0, 0, 0))(pnp, jax.random.split(k_r, b), z, pose)
+        return Transition(pose, self.problem.reward(pose), new, self.problem.terminal(pose), value)
+
+    def sample_actions(self, pnp, key, belief: NPTBelief, num: int):
+        """[B, num, 1] world angles uniform in [0, 2 pi) (the paper's action sampling)."""
+        return self.problem.random_angles(key, (belief.pose.shape[0], num, 1))
+
+    def _rollout(self, pnp, key, z, pose):
+        """Rollout from one pose [3] with latent z [Z] (the sample that generated the push)."""
+
+        def predict(key, pose, angles):
+            rel = angle_wrap(angles - pose[2])
+            g = pnp_lib.decode_targets(pnp, z[None, None], rel[None, :, None])
+            g = pnp_lib.Gaussian(g.mean[0, 0], g.std[0, 0])
+            return g.mean, g.sample(key)
+
+        return self.problem.rollout(key, pose, predict)
+
+
+# ----------------------------------------------------------------------------------------------
+# PFT-DPW and the oracle: particles over (pose, COM), supervised model.
+
+
+def _sup_predict(sup, com, rel):
+    """p(o | a, com) for one COM [2] and relative angles [K] -> Gaussian [K, 3]."""
+    return sup_lib.predict(sup, com[None], rel[:, None])
+
+
+def pft_model(problem: PushProblem) -> ParticleModel:
+    """The `ParticleModel` of PFT-DPW: state (x, y, yaw, com_x, com_y), params a `SupervisedInference`.
+
+    The observed pose fixes a particle's pose (``propagate``); its COM never changes, and its weight
+    is the supervised likelihood of the block-frame outcome the observation implies.
+    """
+    return _pft_model(problem)
+
+
+@functools.lru_cache(maxsize=None)
+def _pft_model(problem: PushProblem) -> ParticleModel:
+    def generate(sup, key, s, a):
+        rel = angle_wrap(a[0] - s[2])
+        out = _sup_predict(sup, s[3:], rel[None]).sample(key)[0]
+        pose = compose(s[:3], out)
+        return jnp.concatenate([pose, s[3:]]), pose
+
+    def log_likelihood(sup, s, a, s2, o):
+        rel = angle_wrap(a[0] - s[2])
+        return _sup_predict(sup, s[3:], rel[None]).log_prob(block_frame_outcome(s[:3], o)[None])[0]
+
+    def propagate(sup, key, s, a, o):
+        return jnp.concatenate([o.astype(s.dtype), s[3:]])
+
+    def reward(sup, s, a, s2):
+        return problem.reward(s2[:3])
+
+    def is_terminal(sup, s):
+        return problem.terminal(s[:3])
+
+    def sample_action(sup, key, belief):
+        return problem.random_angles(key, (1,))
+
+    def rollout_action(sup, key, s):
+        if problem.rollout_policy == "random" or problem.rollout_candidates == 1:
+            return problem.random_angles(key, (1,))
+        angles = problem.random_angles(key, (problem.rollout_candidates,))
+        mean = _sup_predict(sup, s[3:], angle_wrap(angles - s[2])).mean
+        return angles[jnp.argmax(problem.reward(compose(s[None, :3], mean)))][None]
+
+    return ParticleModel(generate, log_likelihood, reward, sample_action, is_terminal, propagate, rollout_action)
+
+
+def pft_belief_model(problem: PushProblem, filter_config: ParticleFilterConfig = ParticleFilterConfig()) -> ParticleBeliefModel:
+    """`ParticleBeliefModel` for PFT-DPW and the oracle (hashable: one compilation per problem)."""
+    return ParticleBeliefModel(pft_model(problem), filter_config, problem.rollout_depth, problem.discount)
+
+
+def particle_states(pose: jax.Array, coms: jax.Array) -> jax.Array:
+    """[P, 5] particle states from one pose [3] and P COMs [P, 2]."""
+    coms = jnp.asarray(coms, jnp.float32)
+    return jnp.concatenate([jnp.broadcast_to(jnp.asarray(pose, jnp.float32), (coms.shape[0], 3)), coms], axis=1)
+
+
+def uniform_coms(key: jax.Array, n: int, com_range: tuple[float, float]) -> jax.Array:
+    """[n, 2] COMs uniform in the footprint box [-hx, hx] x [-hy, hy]."""
+    return jax.random.uniform(key, (n, 2), jnp.float32, -1.0, 1.0) * jnp.asarray(com_range, jnp.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# Models bundle.
+
+
+class Models(NamedTuple):
+    """Trained models and the simulator config of the data they were trained on."""
+
+    pnp: pnp_lib.PNPInference | None
+    sup: sup_lib.SupervisedInference | None
+    sim: SimConfig
+
+
+def load_models(run: str | os.PathLike) -> Models:
+    """The PNP, supervised model and training `SimConfig` of a training run folder (train.py's output).
+
+    Raises `npdpw.checkpoint.CheckpointError` (missing or mismatched files).
+    """
+    from npdpw.checkpoint import CheckpointError
+    from npdpw.training import load_run_split
+
+    data_cfg, _, _ = load_run_split(str(run))
+    try:
+        sim_cfg = SimConfig.from_dict(data_cfg["sim_config"]["sim"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{run}: data_config.json has no readable sim config ({e})") from None
+    return Models(pnp_lib.load_pnp(run), sup_lib.load_supervised(run), sim_cfg)
+
+
+# ----------------------------------------------------------------------------------------------
+# Agents: what a closed-loop episode calls.
+
+
+class Decision(NamedTuple):
+    """One planned push."""
+
+    action: float  # world push angle [rad]
+    num_simulations: int  # search simulations run (0 for the baselines without search)
+    elapsed: float  # planning wall-clock seconds
+    plan: PlanResult | None = None  # the search's result (None for the baselines)
+
+
+def _planner_config(dpw: DPWConfig | None, budget: float | None) -> DPWConfig:
+    dpw = dpw if dpw is not None else DEFAULT_DPW
+    if budget is not None:
+        dpw = dpw.replace(time_budget=float(budget), num_simulations=None)
+    return dpw
+
+
+# Search settings of the pushing planners: the paper's depth 3 and gamma 0.8; UCB c scaled to
+# Eq. 1 (a step's reward is about -10 x distance, the goal +10000); one compiled batch shape.
+DEFAULT_DPW = DPWConfig(
+    num_simulations=None, time_budget=1.0, max_depth=3, discount=0.8, exploration=10.0,
+    k_action=4.0, alpha_action=0.5, k_observation=2.0, alpha_observation=0.25,
+    batch_size=16, pad_to_batch_size=True,
+)
+
+
+class NPTAgent:
+    """NPT-DPW: MCTS-DPW with the PNP history belief. Keeps the first ``max_history`` real pushes."""
+
+    name = "npt"
+
+    def __init__(self, problem: PushProblem, pnp: pnp_lib.PNPInference, dpw: DPWConfig | None = None,
+                 budget: float | None = None, max_history: int = 10):
+        if max_history < 1:
+            raise ValueError(f"max_history must be >= 1, got {max_history}")
+        self.problem, self.pnp, self.max_history = problem, pnp, int(max_history)
+        self.config = _planner_config(dpw, budget)
+        self.capacity = self.max_history + self.config.max_depth  # real pushes + the tree's own
+        self.planner = DPWPlanner(NPTBeliefModel(problem), self.config)
+        self._compiled = False
+
+    def reset(self, key, pose, true_com=None) -> NPTBelief:
+        h = jnp.zeros((self.capacity, 4), jnp.float32)
+        belief = npt_belief(self.pnp, jnp.asarray(pose, jnp.float32), h, jnp.zeros((self.capacity,), bool))
+        if not self._compiled:
+            self.planner.compile(self.pnp, belief)
+            self._compiled = True
+        return belief
+
+    def act(self, key, belief: NPTBelief) -> Decision:
+        res = self.planner.plan(self.pnp, key, belief)
+        return Decision(float(res.action[0]), res.num_simulations, res.elapsed, res)
+
+    def observe(self, key, belief: NPTBelief, action: float, pose) -> NPTBelief:
+        """Add the real push (if fewer than ``max_history`` are kept) and move to the observed pose."""
+        return _npt_observe(self.pnp, belief, jnp.float32(action), jnp.asarray(pose, jnp.float32), self.max_history)
+
+
+@functools.partial(jax.jit, static_argnames="max_history")
+def _npt_observe(pnp, belief: NPTBelief, action, pose, max_history: int) -> NPTBelief:
+    rel = angle_wrap(action - belief.pose[2])
+    row = jnp.concatenate([rel[None], block_frame_outcome(belief.pose, pose)])
+    keep = jnp.sum(belief.mask) < max_history
+    history, mask = _append(belief.history, belief.mask, row)
+    history = jnp.where(keep, history, belief.history)
+    mask = jnp.where(keep, mask, belief.mask)
+    return npt_belief(pnp, pose, history, mask)
+
+
+class PFTAgent:
+    """PFT-DPW with ``num_particles`` COM particles (or the oracle: one particle at the true COM).
+
+    Between plans the belief is compacted to the active particles, rounded up to a power of two
+    (each size compiles once), so switched-off particles stop costing compute.
+    """
+
+    def __init__(self, problem: PushProblem, sup: sup_lib.SupervisedInference, num_particles: int = 100,
+                 dpw: DPWConfig | None = None, budget: float | None = None,
+                 filter_config: ParticleFilterConfig = ParticleFilterConfig(), oracle: bool = False,
+                 compact: bool = True):
+        if num_particles < 1:
+            raise ValueError(f"num_particles must be >= 1, got {num_particles}")
+        self.problem, self.sup = problem, sup
+        self.num_particles = 1 if oracle else int(num_particles)
+        self.oracle, self.compact = oracle, compact
+        self.filter_config = filter_config
+        self.config = _planner_config(dpw, budget)
+        self.belief_model = pft_belief_model(problem, filter_config)
+        self.planner = DPWPlanner(self.belief_model, self.config)
+        self.name = "oracle" if oracle else f"pft{self.num_particles}"
+        self._compiled: set[int] = set()
+
+    def reset(self, key, pose, true_com=None) -> pf.ParticleBelief:
+        if self.oracle:
+            if true_com is None:
+                raise ValueError("the oracle needs the true COM")
+            coms = jnp.asarray(true_com, jnp.float32).reshape(1, 2)
+        else:
+            coms = uniform_coms(key, self.num_particles, self.problem.com_range)
+        return self._ready(pf.init(particle_states(pose, coms)))
+
+    def _ready(self, belief: pf.ParticleBelief) -> pf.ParticleBelief:
+        if self.compact:
+            n = int(pf.num_active(belief))
+            size = min(belief.particles.shape[0], 1 << max(0, math.ceil(math.log2(max(n, 1)))))
+            if size < belief.particles.shape[0]:
+                belief = pf.compact(belief, size)
+        size = belief.particles.shape[0]
+        if size not in self._compiled:
+            self.planner.compile(self.sup, belief)
+            self._compiled.add(size)
+        return belief
+
+    def act(self, key, belief: pf.ParticleBelief) -> Decision:
+        res = self.planner.plan(self.sup, key, belief)
+        return Decision(float(res.action[0]), res.num_simulations, res.elapsed, res)
+
+    def observe(self, key, belief: pf.ParticleBelief, action: float, pose) -> pf.ParticleBelief:
+        """The filter update on the real push: every particle moves to the observed pose, reweighted."""
+        new = pf.update(self.sup, key, belief, jnp.asarray([action], jnp.float32), jnp.asarray(pose, jnp.float32),
+                        model=self.belief_model.model, config=self.filter_config)
+        return self._ready(new)
+
+
+class RandomAgent:
+    """Uniformly random world push angles: the floor of the comparison."""
+
+    name = "random"
+
+    def __init__(self, problem: PushProblem):
+        self.problem = problem
+
+    def reset(self, key, pose, true_com=None):
+        return jnp.asarray(pose, jnp.float32)
+
+    def act(self, key, pose) -> Decision:
+        t0 = time.perf_counter()
+        a = float(jax.random.uniform(key, (), jnp.float32, 0.0, TWO_PI))
+        return Decision(a, 0, time.perf_counter() - t0)
+
+    def observe(self, key, pose, action, new_pose):
+        return jnp.asarray(new_pose, jnp.float32)
+
+
+class GreedyAgent:
+    """One-step greedy on the PNP belief: the best of ``candidates`` random angles by the Eq. 1
+    reward averaged over ``samples`` (z, outcome) draws; the same history belief as NPT-DPW."""
+
+    name = "greedy"
+
+    def __init__(self, problem: PushProblem, pnp: pnp_lib.PNPInference, candidates: int = 64, samples: int = 16,
+                 max_history: int = 10):
+        self.problem, self.pnp = problem, pnp
+        self.candidates, self.samples, self.max_history = int(candidates), int(samples), int(max_history)
+
+    def reset(self, key, pose, true_com=None) -> NPTBelief:
+        h = jnp.zeros((self.max_history, 4), jnp.float32)
+        return npt_belief(self.pnp, jnp.asarray(pose, jnp.float32), h, jnp.zeros((self.max_history,), bool))
+
+    def act(self, key, belief: NPTBelief) -> Decision:
+        t0 = time.perf_counter()
+        a = float(_greedy(self.problem, self.pnp, key, belief, self.candidates, self.samples))
+        return Decision(a, 0, time.perf_counter() - t0)
+
+    def observe(self, key, belief, action, pose) -> NPTBelief:
+        return _npt_observe(self.pnp, belief, jnp.float32(action), jnp.asarray(pose, jnp.float32), self.max_history)
+
+
+@functools.partial(jax.jit, static_argnames=("problem", "candidates", "samples"))
+def _greedy(problem: PushProblem, pnp, key, belief: NPTBelief, candidates: int, samples: int):
+    k_a, k_z, k_o = jax.random.split(key, 3)
+    angles = problem.random_angles(k_a, (candidates,))
+    z = belief.z_mean + belief.z_std * jax.random.normal(k_z, (samples, belief.z_mean.shape[0]))
+    rel = angle_wrap(angles - belief.pose[2])
+    g = pnp_lib.decode_targets(pnp, z[None], rel[None, :, None])  # [1, S, K, 3]
+    out = g.sample(k_o)[0]
+    poses = compose(jnp.broadcast_to(belief.pose, out.shape), out)
+    return angles[jnp.argmax(jnp.mean(problem.reward(poses), axis=0))]
+
+
+PLANNERS = ("npt", "pft10", "pft30", "pft100", "oracle", "greedy", "random")
+
+
+def make_agent(name: str, table: Table, models: Models, budget: float | None = None, dpw: DPWConfig | None = None,
+               *, rollout_depth: int = 3, rollout_policy: str = "greedy", max_history: int = 10,
+               filter_config: ParticleFilterConfig = ParticleFilterConfig()):
+    """An agent by name: ``npt``, ``pft<N>`` (N particles), ``oracle``, ``greedy`` or ``random``.
+
+    ``budget`` is the planning time per push [s] (overrides ``dpw``'s budget); ``dpw`` defaults to
+    `DEFAULT_DPW`. Raises ValueError for an unknown name or a model the planner needs but lacks.
+    """
+    discount = (dpw or DEFAULT_DPW).discount
+    problem = PushProblem(table, models.sim.com_range, rollout_depth, rollout_policy, discount=discount)
+
+    def need(model, what):
+        if model is None:
+            raise ValueError(f"planner {name!r} needs the {what} model")
+        return model
+
+    if name == "npt":
+        return NPTAgent(problem, need(models.pnp, "PNP"), dpw, budget, max_history)
+    if name == "oracle":
+        return PFTAgent(problem, need(models.sup, "supervised"), 1, dpw, budget, filter_config, oracle=True)
+    if name.startswith("pft") and name[3:].isdigit() and int(name[3:]) >= 1:
+        return PFTAgent(problem, need(models.sup, "supervised"), int(name[3:]), dpw, budget, filter_config)
+    if name == "greedy":
+        return GreedyAgent(problem, need(models.pnp, "PNP"), max_history=max_history)
+    if name == "random":
+        return RandomAgent(problem)
+    raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)} (or pft<N> for N particles)")
