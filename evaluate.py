@@ -1,10 +1,20 @@
-"""Evaluate trained models. Subcommands:
+"""Evaluate trained models and planners. Subcommands:
 
+    python evaluate.py                       the quick closed-loop experiment (= run --preset quick)
+    python evaluate.py run [--preset quick|paper] [--maps ...] [--planners ...] [--budgets ...]
+                           [--trials N] [--seed S] [--out DIR] [--workers N | --ray ADDRESS] ...
+                                             planners push blocks to the goal in the MJX world
+    python evaluate.py report DIR            one markdown page (report.md) of a results folder
     python evaluate.py context [--run checkpoints/default] [--json]   prediction error vs context pushes
+    python evaluate.py throughput ...        planner throughput (npdpw/throughput.py)
 
-`context` reproduces the paper's figure "error vs context pushes" on the run's held-out objects
-(see `npdpw/context_eval.py`), writes a PNG and, with --json, prints the results as the last line.
-Bad input (missing or mismatched checkpoint, dataset or numbers) prints one line and exits with 2.
+`run` writes one JSON line per finished trial to DIR/results.jsonl, DIR/config.json, the summary
+(DIR/summary.md, .csv) and the figures (results.png, example_plan.png, episode.gif); re-running
+the same command on the same folder resumes (see `npdpw/experiment.py`). `context` reproduces the
+paper's figure "error vs context pushes" on the run's held-out objects (see
+`npdpw/context_eval.py`), writes a PNG and, with --json, prints the results as the last line.
+Bad input (unknown names, budgets <= 0, missing or mismatched checkpoint, dataset or results
+folder) prints one line and exits with 2, writing nothing.
 
 New subcommands register in SUBCOMMANDS: a name -> (help, add_arguments(parser), run(args) -> int).
 """
@@ -118,23 +128,152 @@ def run_context(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# run: the closed-loop experiment
+
+
+def _positive_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {s!r}") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {s!r}")
+    return v
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    from npdpw.experiment import ENGINES, PRESETS, TABLE_NAMES
+
+    p.add_argument("--preset", default="quick",
+                   help=f"experiment preset: {', '.join(PRESETS)} (default: quick, about 10 min on a 2-core CPU; "
+                        "paper: budgets 0.5 1 2 3 5 10 s, 15 trials); the flags below override it")
+    p.add_argument("--maps", nargs="+", metavar="TABLE", help=f"tables ({', '.join(TABLE_NAMES)} or a JSON file)")
+    p.add_argument("--planners", nargs="+", metavar="NAME",
+                   help="planners: npt, pft<N> (e.g. pft10 pft30 pft100), oracle, greedy, random")
+    p.add_argument("--budgets", nargs="+", type=_positive_float, metavar="B",
+                   help="planning budgets per push (seconds, or simulations with --budget-unit simulations)")
+    p.add_argument("--budget-unit", choices=("seconds", "simulations"), help="unit of --budgets (default: seconds)")
+    p.add_argument("--trials", type=_int_at_least(1), help="trials per table x planner x budget")
+    p.add_argument("--seed", type=int, help="seed of the blocks (COM), world noise and planners (default: 0)")
+    p.add_argument("--max-steps", type=_int_at_least(1), help="pushes per trial at most (default: 30)")
+    p.add_argument("--engine", choices=ENGINES, help="the world: mjx (default) or mujoco (MuJoCo C, faster on a CPU)")
+    p.add_argument("--run", dest="checkpoint", help=f"training run folder with the models (default: {SHIPPED_RUN})")
+    p.add_argument("--out", help="results folder (default: out/<preset>); an existing one of the same experiment resumes")
+    p.add_argument("--workers", type=_int_at_least(0), default=0,
+                   help="worker processes, each pinned to its share of the cores (default: 0, in this process)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run trials on a Ray cluster (auto: the running one, else a local one)")
+    p.add_argument("--retry-failed", action="store_true", help="also re-run trials the folder has recorded as failed")
+    p.add_argument("--no-figures", action="store_true", help="skip results.png, example_plan.png and episode.gif")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the summary rows as JSON on the last line")
+
+
+def run_run(args: argparse.Namespace) -> int:
+    from npdpw import experiment, report
+    from sim.cache import enable_compilation_cache
+
+    if args.workers and args.ray:
+        raise UsageError("--workers and --ray exclude each other")
+    cfg = experiment.preset(args.preset, tables=args.maps, planners=args.planners, budgets=args.budgets,
+                            budget_unit=args.budget_unit, trials=args.trials, seed=args.seed,
+                            max_steps=args.max_steps, engine=args.engine, checkpoint=args.checkpoint)
+    out = args.out or os.path.join("out", args.preset)
+    prepared = experiment.prepare_sweep(cfg, out)  # checkpoint and folder checked before anything is written
+    enable_compilation_cache()  # JAX's persistent cache, shared with the simulator's CLIs
+    n = len(cfg.specs())
+    print(f"{n} trials ({len(cfg.tables)} tables x {len(cfg.planners)} planners x {len(cfg.budgets)} budgets x "
+          f"{cfg.trials}), {len(prepared[2])} already in {out}", file=sys.stderr)
+    outcome = experiment.run_sweep(cfg, out, workers=args.workers, ray_address=args.ray,
+                                   progress=not args.no_progress, retry_failed=args.retry_failed, prepared=prepared)
+    figures = [] if args.no_figures else report.write_figures(out, outcome.rows, outcome.records)
+    stream = sys.stderr if args.json else sys.stdout
+    print(experiment.summary_markdown(outcome.rows), file=stream, end="")
+    print(f"ran {outcome.ran} trials, skipped {outcome.skipped} finished, {outcome.failed} failed; wrote "
+          f"{', '.join([experiment.RESULTS, experiment.SUMMARY_MD, experiment.SUMMARY_CSV] + figures)} in {out}",
+          file=stream)
+    if args.json:
+        print(json.dumps({"command": "run", "out": out, "ran": outcome.ran, "skipped": outcome.skipped,
+                          "failed": outcome.failed, "rows": outcome.rows}))
+    if outcome.failed:
+        print(f"evaluate.py run: {outcome.failed} trials crashed twice and are recorded as failed in "
+              f"{os.path.join(out, experiment.RESULTS)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# report
+
+
+def add_report_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dir", metavar="DIR", help="results folder of `evaluate.py run` (context.png, throughput.json "
+                                              "in it are included)")
+    p.add_argument("--no-figures", action="store_true", help="do not redraw the figures")
+
+
+def run_report(args: argparse.Namespace) -> int:
+    from npdpw import report
+
+    print(report.write_report(args.dir, figures=not args.no_figures))
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# throughput (npdpw/throughput.py owns its arguments; imported only when this command is chosen)
+
+
+def _throughput_module():
+    import importlib
+
+    try:
+        return importlib.import_module("npdpw.throughput")
+    except ModuleNotFoundError as e:
+        if e.name != "npdpw.throughput":
+            raise
+        return None
+
+
+def add_throughput_arguments(p: argparse.ArgumentParser) -> None:
+    mod = _throughput_module()
+    if mod is not None:
+        mod.add_arguments(p)
+
+
+def run_throughput(args: argparse.Namespace) -> int:
+    mod = _throughput_module()
+    if mod is None:
+        raise UsageError("the throughput benchmark (npdpw/throughput.py) is not in this tree yet")
+    return mod.run(args)
+
+
+# --------------------------------------------------------------------------------------------
 
 SUBCOMMANDS: dict[str, tuple[str, Callable, Callable]] = {
+    "run": ("closed-loop experiment: planners push blocks to the goal (paper Fig. results)", add_run_arguments, run_run),
+    "report": ("assemble a results folder into one markdown page with its figures", add_report_arguments, run_report),
     "context": ("prediction error vs number of context pushes (paper figure)", add_context_arguments, run_context),
+    "throughput": ("planner throughput: simulations per second (npdpw/throughput.py)", add_throughput_arguments,
+                   run_throughput),
 }
+# Subcommands whose arguments come from a module that is slow to import: added only when chosen.
+LAZY = {"throughput"}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p = _Parser(prog="evaluate.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, (help_text, add_arguments, _) in SUBCOMMANDS.items():
-        add_arguments(sub.add_parser(name, help=help_text, description=help_text))
+        sp = sub.add_parser(name, help=help_text, description=help_text)
+        if name not in LAZY or name == command:
+            add_arguments(sp)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command)
+    args = parser.parse_args(argv or ["run"])  # no arguments: the quick experiment, the README's main job
     if args.command is None:
         parser.print_help()
         return 0

@@ -1,0 +1,247 @@
+"""Figures and the markdown report of a results folder (`npdpw.experiment`).
+
+  results.png       the paper's "results" figure: mean progress vs planning time per step, one
+                    panel per table, one line per planner, standard-error bars
+  example_plan.png  the paper's "example plan": one NPT-DPW trial on the ring table, the block's
+                    trajectory and each push drawn at the pose it was made from
+  episode.gif       the same episode, one frame per push
+  report.md         `write_report`: the summary table, the figures, and context.png /
+                    throughput.json when the folder has them
+
+All figures use matplotlib's Agg backend (no display needed).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from typing import Any
+
+import numpy as np
+
+from npdpw import experiment as ex
+
+PLANNER_LABELS = {"npt": "NPT-DPW", "oracle": "oracle (true COM)", "greedy": "greedy (PNP)", "random": "random"}
+BLOCK = (0.10, 0.10)
+
+
+def planner_label(name: str) -> str:
+    if name.startswith("pft") and name[3:].isdigit():
+        return f"PFT-DPW ({name[3:]})"
+    return PLANNER_LABELS.get(name, name)
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_results(rows: list[dict[str, Any]], path: str) -> None:
+    """Mean progress [%] vs mean planning time per push [s], per table (panels) and planner (lines)."""
+    plt = _plt()
+    tables = list(dict.fromkeys(r["table"] for r in rows))
+    planners = list(dict.fromkeys(r["planner"] for r in rows))
+    fig, axes = plt.subplots(1, len(tables), figsize=(4.2 * len(tables), 3.6), squeeze=False, sharey=True)
+    for ax, t in zip(axes[0], tables):
+        for p in planners:
+            rs = sorted((r for r in rows if r["table"] == t and r["planner"] == p and r["progress_mean"] is not None),
+                        key=lambda r: r["budget"])
+            if not rs:
+                continue
+            x = [r["plan_time_per_step"] if r["plan_time_per_step"] else r["budget"] for r in rs]
+            y = [r["progress_mean"] for r in rs]
+            e = [r["progress_se"] or 0.0 for r in rs]
+            ax.errorbar(x, y, yerr=e, marker="o", ms=4, capsize=3, label=planner_label(p))
+        ax.set_title(t)
+        ax.set_xlabel("planning time per push [s]")
+        ax.axhline(100, color="0.7", lw=0.8, ls="--")
+        ax.grid(alpha=0.3)
+        if ax.get_lines() and min(r["budget"] for r in rows) > 0:
+            xs = [ln.get_xdata() for ln in ax.get_lines() if len(ln.get_xdata()) > 0]
+            flat = [float(v) for a in xs for v in a if v and v > 0]
+            if flat and max(flat) / min(flat) > 5:
+                ax.set_xscale("log")
+    axes[0][0].set_ylabel("progress to goal [%] (mean ± s.e.)")
+    axes[0][-1].legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def pick_example(records: list[dict[str, Any]], table: str = "ring", planner: str = "npt") -> dict[str, Any] | None:
+    """The trial to draw: on ``table`` by ``planner`` at its largest budget, the best progress;
+    falling back to any planner on the table, then to any trial."""
+    ok = [r for r in records if not r.get("failed") and r.get("steps", 0) > 0]
+    for cands in ([r for r in ok if r["table"] == table and r["planner"] == planner],
+                  [r for r in ok if r["table"] == table], ok):
+        if cands:
+            top = max(r["budget"] for r in cands)
+            return max((r for r in cands if r["budget"] == top), key=lambda r: (r["progress"], -r["trial"]))
+    return None
+
+
+def _block(ax, pose, **kw):
+    from matplotlib.patches import Rectangle
+    from matplotlib.transforms import Affine2D
+
+    w, h = BLOCK
+    rect = Rectangle((-w / 2, -h / 2), w, h, **kw)
+    rect.set_transform(Affine2D().rotate(pose[2]).translate(pose[0], pose[1]) + ax.transData)
+    ax.add_patch(rect)
+    return rect
+
+
+def _push_arrow(ax, pose, angle, **kw):
+    """The push as an arrow ending at the block's edge, along the world angle through the centre."""
+    d = np.array([math.cos(angle), math.sin(angle)])
+    tip = np.asarray(pose[:2]) - 0.055 * d
+    tail = tip - 0.09 * d
+    return ax.annotate("", xy=tip, xytext=tail, arrowprops=dict(arrowstyle="->", lw=1.2, **kw))
+
+
+def _title(r: dict[str, Any]) -> str:
+    end = "reached the goal" if r["goal"] else "fell off" if r["fell"] else "tipped" if r["tipped"] else "out of pushes"
+    unit = "s" if r.get("budget_unit", "seconds") == "seconds" else " sims"
+    return (f"{planner_label(r['planner'])}, {r['budget']:g}{unit}/push, trial {r['trial']}: {r['steps']} pushes, "
+            f"{end}, progress {100 * r['progress']:.0f}%")
+
+
+def plot_example(record: dict[str, Any], path: str) -> None:
+    """The block's trajectory on its table and each push at the pose it was made from."""
+    from sim.maps import draw_table
+    from sim.tables import get_table
+
+    plt = _plt()
+    table = get_table(record["table"])
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    draw_table(ax, table, BLOCK)
+    poses = np.asarray(record["poses"])
+    ax.plot(poses[:, 0], poses[:, 1], "-", color="#b03030", lw=1.2, label="block centre")
+    for i, p in enumerate(poses[1:]):
+        _block(ax, p, facecolor="none", edgecolor="#b03030", lw=0.7, alpha=0.4 + 0.6 * (i + 1) / len(poses))
+    for p, a in zip(poses, record["actions"]):
+        _push_arrow(ax, p, a, color="k")
+    com = record.get("com")
+    ax.set_title(_title(record) + (f"\nCOM ({1000 * com[0]:.0f}, {1000 * com[1]:.0f}) mm" if com else ""), fontsize=9)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def animate_episode(record: dict[str, Any], path: str, fps: float = 2.0) -> None:
+    """A GIF of the episode: one frame per pose, the next push drawn as an arrow."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    from sim.maps import draw_table
+    from sim.tables import get_table
+
+    plt = _plt()
+    table = get_table(record["table"])
+    poses = np.asarray(record["poses"])
+    actions = record["actions"]
+    fig, ax = plt.subplots(figsize=(5.0, 4.2))
+    draw_table(ax, table, BLOCK)
+    ax.set_title(_title(record), fontsize=7)
+    (trail,) = ax.plot([], [], "-", color="#b03030", lw=1.0)
+    artists: list[Any] = []
+
+    def frame(i):
+        for a in artists:
+            a.remove()
+        artists.clear()
+        trail.set_data(poses[: i + 1, 0], poses[: i + 1, 1])
+        artists.append(_block(ax, poses[i], facecolor="#b03030", edgecolor="k", lw=0.8, alpha=0.8))
+        if i < len(actions):
+            artists.append(_push_arrow(ax, poses[i], actions[i], color="k"))
+        artists.append(ax.text(0.02, 0.02, f"push {i}/{len(actions)}", transform=ax.transAxes, fontsize=8))
+        return [trail, *artists]
+
+    # one frame per pose; a tipped last push has no pose after it, so its arrow shows on the last frame
+    anim = FuncAnimation(fig, frame, frames=len(poses), blit=False)
+    anim.save(path, writer=PillowWriter(fps=fps), dpi=72)
+    plt.close(fig)
+
+
+def write_figures(path: str, rows: list[dict[str, Any]], records: list[dict[str, Any]]) -> list[str]:
+    """results.png, example_plan.png and episode.gif in folder ``path``; returns the files written."""
+    written = []
+    if any(r["progress_mean"] is not None for r in rows):
+        plot_results(rows, os.path.join(path, "results.png"))
+        written.append("results.png")
+    example = pick_example(records)
+    if example is not None:
+        plot_example(example, os.path.join(path, "example_plan.png"))
+        animate_episode(example, os.path.join(path, "episode.gif"))
+        written += ["example_plan.png", "episode.gif"]
+    return written
+
+
+def _throughput_section(path: str) -> list[str]:
+    """throughput.json as a table when it is a list of flat rows (or has one under "rows"), else JSON."""
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        return [f"(throughput.json unreadable: {e})", ""]
+    rows = doc.get("rows") if isinstance(doc, dict) else doc
+    if isinstance(rows, list) and rows and all(isinstance(r, dict) for r in rows):
+        cols = list(dict.fromkeys(k for r in rows for k, v in r.items() if not isinstance(v, (dict, list))))
+        out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+        for r in rows:
+            out.append("| " + " | ".join(_cell(r.get(c)) for c in cols) + " |")
+        return out + [""]
+    return ["```json", json.dumps(doc, indent=2)[:20000], "```", ""]
+
+
+def _cell(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return "" if v is None else str(v)
+
+
+def write_report(path: str, figures: bool = True) -> str:
+    """Assemble results folder ``path`` into ``path``/report.md (figures redrawn from its results).
+
+    Raises `npdpw.experiment.FolderError` when the folder is not a readable results folder.
+    """
+    doc = ex.read_config(path)
+    records = list(ex.latest_by_trial(ex.read_records(path)).values())
+    try:
+        cfg = ex.ExperimentConfig.from_dict(doc["experiment"])
+    except (TypeError, ValueError) as e:
+        raise ex.FolderError(f"{path}/{ex.CONFIG} has an unreadable experiment ({e})") from None
+    rows = ex.summarize(records, cfg)
+    ex.write_summary(path, rows)
+    made = write_figures(path, rows, records) if figures else []
+    e = doc["experiment"]
+    n_failed = sum(1 for r in records if r.get("failed"))
+    lines = [
+        "# Closed-loop pushing results", "",
+        f"Tables {', '.join(e['tables'])}; planners {', '.join(planner_label(p) for p in e['planners'])}; "
+        f"budgets {', '.join(f'{b:g}' for b in e['budgets'])} {e['budget_unit']} per push; {e['trials']} trials each "
+        f"(seed {e['seed']}, at most {e['max_steps']} pushes, world {e['engine']}, checkpoint `{e['checkpoint']}` "
+        f"{doc.get('checkpoint_fingerprint', '')}).",
+        f"{len(records)} of {len(cfg.specs())} trials recorded" + (f", {n_failed} crashed." if n_failed else "."), "",
+        "Progress: percent of the start-to-goal distance covered at the end of the trial (a fallen block where it",
+        "fell), mean ± standard error over trials. Every planner faces the same blocks (COM and world noise",
+        "derive from seed, table and trial index). A push that tips the block ends the trial (tipped).", "",
+        ex.summary_markdown(rows),
+    ]
+    if "results.png" in made:
+        lines += ["## Progress vs planning time", "", "![results](results.png)", ""]
+    if "example_plan.png" in made:
+        lines += ["## Example plan", "", "![example plan](example_plan.png)", "", "![episode](episode.gif)", ""]
+    if os.path.exists(os.path.join(path, "context.png")):
+        lines += ["## Prediction error vs context pushes", "", "![context](context.png)", ""]
+    if os.path.exists(os.path.join(path, "throughput.json")):
+        lines += ["## Planner throughput", ""] + _throughput_section(os.path.join(path, "throughput.json"))
+    out = os.path.join(path, "report.md")
+    with open(out, "w") as f:
+        f.write("\n".join(lines))
+    return out
