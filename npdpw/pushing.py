@@ -129,7 +129,7 @@ class PushProblem:
             return (new, ret, disc * self.discount, alive), None
 
         init = (pose, jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32), ~self.terminal(pose))
-        (_, ret, _, _), _ = jax.lax.scan(body, init, jax.random.split(key, self.rollout_depth))
+        (_, ret, _, _), _ = jax.lax.scan(body, init, jax.random.split(key, self.rollout_depth), unroll=True)
         return ret
 
 

@@ -415,3 +415,36 @@ def test_batch1_is_exactly_the_sequential_algorithm(toy, widening):
     q, n = reference_pft_dpw(planner, key, BELIEF, 250)
     np.testing.assert_array_equal(res.root_n, n)
     np.testing.assert_allclose(res.root_q, q, rtol=1e-12, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# The optional prepare hook (per-node work done once, lazily: NPT-DPW's encoder cache)
+
+
+class PrepareToy(KalmanToy):
+    """The Kalman toy with a ``ready`` flag that only ``prepare`` sets: the reward of a step is
+    the parent's flag, so a step from an unprepared belief shows up as reward 0."""
+
+    def prepare(self, params, belief):
+        return {**belief, "ready": jnp.ones_like(belief["ready"])}
+
+    def step(self, params, key, belief, action):
+        tr = super().step(params, key, {"mean": belief["mean"], "var": belief["var"]}, action)
+        new = {**tr.belief, "ready": jnp.zeros_like(belief["ready"])}  # children start unprepared
+        return tr._replace(reward=belief["ready"].astype(jnp.float32), belief=new)
+
+
+@pytest.mark.parametrize("batch", [1, 8])
+def test_prepare_runs_once_before_a_nodes_first_expansion(batch):
+    planner = make(PrepareToy(), batch_size=batch, num_simulations=120, k_action=1.0,
+                   k_observation=1.0, alpha_observation=0.3)
+    res = planner.plan(None, jax.random.key(3), {**BELIEF, "ready": np.float32(0.0)})
+    tree = res.tree
+    assert all(r == 1.0 for r in tree.b_reward[1:])  # every step started from a prepared parent
+    expanded = [h for h in range(tree.num_belief_nodes) if tree.b_node[h] is not None]
+    assert len(expanded) > 1  # the tree has inner nodes besides the root
+    assert res.num_prepared == len(expanded)  # once per expanded node, root included
+    ready = [float(tree.belief(h)["ready"]) for h in range(tree.num_belief_nodes)]
+    assert all(ready[h] == 1.0 for h in expanded)  # the stored belief is the prepared one
+    leaves = [h for h in range(tree.num_belief_nodes) if tree.b_node[h] is None]
+    assert leaves and all(ready[h] == 0.0 for h in leaves)  # leaves never paid for it

@@ -206,6 +206,7 @@ class PlanResult:
     num_expansions: int  # (belief, action) pairs evaluated by the model (padding excluded)
     num_model_calls: int  # jitted model dispatches (step + proposal refills)
     model_time: float = 0.0  # seconds of `elapsed` spent in model calls (the rest is the tree)
+    num_prepared: int = 0  # beliefs passed through the model's optional `prepare` (root included)
     tree: Any = None  # the `Tree` for inspection
 
     @property
@@ -222,5 +223,6 @@ class PlanResult:
             "num_expansions": self.num_expansions,
             "num_model_calls": self.num_model_calls,
             "model_time": self.model_time,
+            "num_prepared": self.num_prepared,
             "q": self.q,
         }

@@ -1,0 +1,195 @@
+"""The paper's Table I: simulations per planning call at fixed time budgets (`evaluate.py throughput`).
+
+For each planner (NPT-DPW and PFT-DPW with 10 / 30 / 100 particles by default) and each search
+batch size (1, the plain sequential algorithm, and the default batch), plan ``plans`` times from the
+table's start pose with a fresh key each time and report the mean number of simulations per plan at
+each budget, the share of the time spent inside model calls, and the batched / batch-1 ratio.
+The beliefs are those of the first push of an episode (empty history; all particles active: the
+most expensive particle belief). Compilation happens before the clock starts.
+
+  python evaluate.py throughput --json                       # the full table (about 25 min)
+  python evaluate.py throughput --budgets 1 --plans 3        # a quick look
+  python evaluate.py throughput --profile --planners npt     # cProfile of one 1 s plan per batch
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import math
+import pstats
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+# Paper Table I: simulations at 1 / 5 / 10 s (PyBullet-era planner, their machine).
+PAPER = {
+    "npt": {1.0: 325.3, 5.0: 2291.0, 10.0: 4807.0},
+    "pft10": {1.0: 157.6, 5.0: 806.6, 10.0: 1910.0},
+    "pft30": {1.0: 62.8, 5.0: 646.0, 10.0: 1410.0},
+    "pft100": {1.0: 30.2, 5.0: 322.2, 10.0: 977.1},
+}
+DEFAULT_PLANNERS = ("npt", "pft10", "pft30", "pft100")
+
+
+def measure(make, budgets, plans: int, seed: int = 0, progress=None) -> list[dict[str, Any]]:
+    """Rows {budget, sims_mean, sims_std, model_share, tree_us_per_sim, plans} for one planner.
+
+    ``make(budget) -> (agent, belief)`` builds the agent for a budget (compiled, warmed up).
+    """
+    rows = []
+    for budget in budgets:
+        agent, belief = make(budget)
+        sims, model, elapsed = [], [], []
+        for i in range(plans):
+            res = agent.act(jax.random.key(seed * 100_003 + i), belief).plan
+            sims.append(res.num_simulations)
+            model.append(res.model_time)
+            elapsed.append(res.elapsed)
+            if progress is not None:
+                progress.update(1)
+        sims_a, el = np.asarray(sims, float), np.asarray(elapsed)
+        tree = (el - np.asarray(model)) / np.maximum(sims_a, 1)
+        rows.append({
+            "budget": float(budget), "sims_mean": float(sims_a.mean()), "sims_std": float(sims_a.std()),
+            "elapsed_mean": float(el.mean()), "model_share": float(np.sum(model) / np.sum(el)),
+            "tree_us_per_sim": float(1e6 * tree.mean()), "plans": plans,
+        })
+    return rows
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", default="checkpoints/default", help="training run with the PNP and supervised model (default: the shipped checkpoints)")
+    p.add_argument("--planners", nargs="+", default=list(DEFAULT_PLANNERS), help=f"planners (default: {' '.join(DEFAULT_PLANNERS)}; any of npdpw.pushing.PLANNERS with a search)")
+    p.add_argument("--budgets", nargs="+", type=float, default=[1.0, 5.0, 10.0], help="time budgets per plan [s] (default: 1 5 10)")
+    p.add_argument("--batch", nargs="+", type=int, help="search batch sizes (default: 1 and the planners' default)")
+    p.add_argument("--plans", type=int, default=10, help="plans averaged per cell (default: 10, as the paper)")
+    p.add_argument("--table", default="open", help="table whose start pose is planned from (default: open)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the plans' keys and the particles")
+    p.add_argument("--profile", action="store_true", help="instead: cProfile one plan per planner and batch at the first budget, top 20 by own time")
+    p.add_argument("--out", help="also write the results JSON here (e.g. out/throughput.json, which `evaluate.py report` reads)")
+    p.add_argument("--json", action="store_true", help="print the results as JSON on the last line")
+
+
+def _check(args) -> None:
+    from npdpw import pushing
+
+    if any(not (math.isfinite(b) and b > 0) for b in args.budgets):
+        raise ValueError(f"--budgets must be > 0 seconds, got {args.budgets}")
+    if args.plans < 1:
+        raise ValueError(f"--plans must be >= 1, got {args.plans}")
+    if args.batch is not None and any(b < 1 for b in args.batch):
+        raise ValueError(f"--batch sizes must be >= 1, got {args.batch}")
+    for name in args.planners:
+        if name in ("greedy", "random"):
+            raise ValueError(f"planner {name!r} has no search to measure")
+        if not (name in pushing.PLANNERS or (name.startswith("pft") and name[3:].isdigit() and int(name[3:]) >= 1)):
+            raise ValueError(f"unknown planner {name!r}; choose from npt, pft<N>, oracle")
+
+
+def format_table(results: dict[str, Any]) -> str:
+    budgets = results["budgets"]
+    head = "| planner | batch | " + " | ".join(f"{b:g} s" for b in budgets) + " | model share | tree µs/sim | paper (" + " / ".join(f"{b:g}" for b in budgets) + " s) |"
+    lines = [head, "|" + "---|" * (len(budgets) + 5)]
+    for r in results["rows"]:
+        paper = PAPER.get(r["planner"], {})
+        cells = " | ".join(f"{c['sims_mean']:.0f} ± {c['sims_std']:.0f}" for c in r["cells"])
+        share = np.mean([c["model_share"] for c in r["cells"]])
+        tree = np.mean([c["tree_us_per_sim"] for c in r["cells"]])
+        ref = " / ".join(f"{paper[b]:g}" if b in paper else "-" for b in budgets)
+        lines.append(f"| {r['planner']} | {r['batch']} | {cells} | {share:.0%} | {tree:.0f} | {ref} |")
+    lines.append("")
+    for name, ratios in results["batched_over_batch1"].items():
+        lines.append(f"{name}: batched / batch 1 = " + ", ".join(f"{x:.1f}x at {b:g} s" for b, x in zip(budgets, ratios)))
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from npdpw import pushing
+    from sim.cache import enable_compilation_cache
+    from sim.tables import get_table
+
+    _check(args)
+    enable_compilation_cache()
+    models = pushing.load_models(args.run)
+    table = get_table(args.table)
+    batches = args.batch or sorted({1, pushing.DEFAULT_DPW.batch_size})
+    key = jax.random.key(args.seed)
+    pose = np.asarray(table.start, np.float32)
+    true_com = np.zeros(2, np.float32)
+    rows = []
+    total = len(args.planners) * len(batches) * (1 if args.profile else len(args.budgets) * args.plans)
+    bar = tqdm(total=total, desc="throughput", unit="plan", mininterval=1.0)
+    t0 = time.perf_counter()
+    for name in args.planners:
+        for b in batches:
+            dpw = pushing.DEFAULT_DPW.replace(batch_size=b)
+
+            def make(budget, name=name, dpw=dpw):
+                agent = pushing.make_agent(name, table, models, budget=budget, dpw=dpw)
+                belief = agent.reset(key, pose, true_com)  # compiles (once per planner and batch)
+                agent.act(jax.random.key(10**6), belief)  # one warm-up plan (caches, allocator)
+                return agent, belief
+
+            if args.profile:
+                agent, belief = make(args.budgets[0])
+                prof = cProfile.Profile()
+                prof.enable()
+                res = agent.act(jax.random.key(1), belief).plan
+                prof.disable()
+                s = io.StringIO()
+                pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(20)
+                bar.update(1)
+                bar.write(f"== {name} batch {b}: {res.num_simulations} simulations in {res.elapsed:.2f} s, "
+                          f"model calls {res.model_time:.2f} s ({res.num_model_calls} calls, {res.num_prepared} prepared)\n"
+                          + s.getvalue())
+                continue
+            rows.append({"planner": name, "batch": b, "cells": measure(make, args.budgets, args.plans, args.seed, bar)})
+    bar.close()
+    if args.profile:
+        return 0
+    ratios = {}
+    for name in args.planners:
+        by_b = {r["batch"]: r for r in rows if r["planner"] == name}
+        if 1 in by_b and len(by_b) > 1:
+            big = by_b[max(by_b)]
+            ratios[name] = [c["sims_mean"] / max(c1["sims_mean"], 1e-9) for c, c1 in zip(big["cells"], by_b[1]["cells"])]
+    results = {
+        "budgets": [float(b) for b in args.budgets], "rows": rows, "batched_over_batch1": ratios,
+        "paper": {k: {str(b): v for b, v in d.items()} for k, d in PAPER.items()},
+        "table": table.name, "run": args.run, "plans": args.plans, "seed": args.seed,
+        "dpw": pushing.DEFAULT_DPW.to_dict(), "wall_seconds": time.perf_counter() - t0,
+        "device": str(jax.devices()[0]),
+    }
+    print(format_table(results))
+    if args.out:
+        import os
+
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(results, f, indent=1)
+    if args.json:
+        print(json.dumps(results))
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m npdpw.throughput", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return run(args)
+    except (ValueError, OSError) as e:
+        print(f"throughput: error: {e}")
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
