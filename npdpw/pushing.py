@@ -495,12 +495,27 @@ def _greedy(problem: PushProblem, pnp, key, belief: NPTBelief, candidates: int, 
 
 
 PLANNERS = ("npt", "pft10", "pft30", "pft100", "oracle", "greedy", "random")
+# `pft<N>rs`: PFT-DPW whose filter resamples (ESS < P/2) with 3 mm COM jitter, in the tree and on
+# real pushes. Held-out filter accuracy (benchmarks/bench_resampling.py): after 10 pushes the
+# posterior-mean COM error falls from 22 to 10 mm with 10 particles, 12 to 5 mm with 30 and 6 to
+# 3 mm with 100, because without it the filter collapses to 1-2 active particles; but then every
+# particle stays active, so switching particles off no longer buys speed.
+RESAMPLING_FILTER = ParticleFilterConfig(resample=True, jitter_scale=(0.0, 0.0, 0.0, 0.003, 0.003))
+
+
+def parse_pft(name: str) -> int | None:
+    """N of a PFT-DPW planner name ``pft<N>`` or ``pft<N>rs`` (resampling), else None."""
+    core = name[:-2] if name.endswith("rs") else name
+    if core.startswith("pft") and core[3:].isdigit() and int(core[3:]) >= 1:
+        return int(core[3:])
+    return None
 
 
 def make_agent(name: str, table: Table, models: Models, budget: float | None = None, dpw: DPWConfig | None = None,
                *, rollout_depth: int = 3, rollout_policy: str = "greedy", max_history: int = 10,
                filter_config: ParticleFilterConfig = ParticleFilterConfig()):
-    """An agent by name: ``npt``, ``pft<N>`` (N particles), ``oracle``, ``greedy`` or ``random``.
+    """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
+    ``oracle``, ``greedy`` or ``random``.
 
     ``budget`` is the planning time per push [s] (overrides ``dpw``'s budget); ``dpw`` defaults to
     `DEFAULT_DPW`. Raises ValueError for an unknown name or a model the planner needs but lacks.
@@ -517,10 +532,14 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
         return NPTAgent(problem, need(models.pnp, "PNP"), dpw, budget, max_history)
     if name == "oracle":
         return PFTAgent(problem, need(models.sup, "supervised"), 1, dpw, budget, filter_config, oracle=True)
-    if name.startswith("pft") and name[3:].isdigit() and int(name[3:]) >= 1:
-        return PFTAgent(problem, need(models.sup, "supervised"), int(name[3:]), dpw, budget, filter_config)
+    n = parse_pft(name)
+    if n is not None:
+        fcfg = RESAMPLING_FILTER if name.endswith("rs") else filter_config
+        agent = PFTAgent(problem, need(models.sup, "supervised"), n, dpw, budget, fcfg)
+        agent.name = name
+        return agent
     if name == "greedy":
         return GreedyAgent(problem, need(models.pnp, "PNP"), max_history=max_history)
     if name == "random":
         return RandomAgent(problem)
-    raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)} (or pft<N> for N particles)")
+    raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)} (or pft<N>, pft<N>rs for N particles)")

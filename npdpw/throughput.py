@@ -87,8 +87,8 @@ def _check(args) -> None:
     for name in args.planners:
         if name in ("greedy", "random"):
             raise ValueError(f"planner {name!r} has no search to measure")
-        if not (name in pushing.PLANNERS or (name.startswith("pft") and name[3:].isdigit() and int(name[3:]) >= 1)):
-            raise ValueError(f"unknown planner {name!r}; choose from npt, pft<N>, oracle")
+        if not (name in pushing.PLANNERS or pushing.parse_pft(name) is not None):
+            raise ValueError(f"unknown planner {name!r}; choose from npt, pft<N>, pft<N>rs, oracle")
 
 
 def format_table(results: dict[str, Any]) -> str:

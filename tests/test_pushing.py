@@ -62,6 +62,8 @@ def test_make_agent_names_and_errors(models, table):
     with pytest.raises(ValueError, match="rollout_policy"):
         pushing.make_agent("npt", table, models, rollout_policy="smart")
     assert pushing.make_agent("npt", table, models, budget=2.5).config.time_budget == 2.5
+    rs = pushing.make_agent("pft30rs", table, models, dpw=DPW)
+    assert rs.num_particles == 30 and rs.filter_config.resample and rs.name == "pft30rs"
 
 
 def test_npt_step_appends_the_push_and_composes_the_pose(npt, models, table):
