@@ -626,9 +626,9 @@ def _worker_main(worker_id: int, cores: list[int], tasks, results) -> None:
         item = tasks.get()
         if item is None:
             return
-        task_id, spec, config = item
+        task_id, spec, config, fn = item
         try:
-            results.put((worker_id, task_id, True, execute(spec, config)))
+            results.put((worker_id, task_id, True, (fn or execute)(spec, config)))
         except Exception as e:  # noqa: BLE001
             results.put((worker_id, task_id, False, _error_text(e)))
 
@@ -638,13 +638,15 @@ class PoolRunner:
 
     Each worker keeps its own models, agents and compiled code (`execute`), and is handed
     trials one at a time, preferring trials of a (table, planner) it has already compiled. A
-    worker that dies (segfault, out of memory) fails its trial and is replaced.
+    worker that dies (segfault, out of memory) fails its trial and is replaced. ``execute_fn``
+    (importable by name, as pickle sends functions) replaces `execute` in the workers (tests).
     """
 
-    def __init__(self, config: ExperimentConfig, workers: int):
+    def __init__(self, config: ExperimentConfig, workers: int, execute_fn: Callable | None = None):
         import multiprocessing as mp
 
         self.config = config.to_dict()
+        self.execute_fn = execute_fn
         self.ctx = mp.get_context("spawn")  # never fork a process that has started XLA
         self.shares = core_shares(workers)
         self.results = self.ctx.Queue()
@@ -671,8 +673,9 @@ class PoolRunner:
 
     def run(self, specs: list[TrialSpec]) -> Iterator[tuple[TrialSpec, bool, Any]]:
         pending = list(specs)
-        busy: dict[int, TrialSpec] = {}
+        busy: dict[int, tuple[int, TrialSpec]] = {}  # worker -> (task id, trial)
         seen: list[set] = [set() for _ in self.procs]
+        next_id = 0
         while pending or busy:
             for i in range(len(self.procs)):
                 if i in busy or not pending:
@@ -680,21 +683,22 @@ class PoolRunner:
                 j = next((k for k, s in enumerate(pending) if (s.table, s.planner) in seen[i]), 0)
                 s = pending.pop(j)
                 seen[i].add((s.table, s.planner))
-                busy[i] = s
-                self.queues[i].put((id(s), s.to_dict(), self.config))
+                busy[i] = (next_id, s)
+                self.queues[i].put((next_id, s.to_dict(), self.config, self.execute_fn))
+                next_id += 1
             try:
-                wid, _, ok, payload = self.results.get(timeout=1.0)
+                wid, task_id, ok, payload = self.results.get(timeout=0.5)
+                if wid in busy and busy[wid][0] == task_id:
+                    yield busy.pop(wid)[1], ok, payload
             except queue.Empty:
-                for i, p in enumerate(self.procs):
-                    if i in busy and not p.is_alive():
-                        s = busy.pop(i)
-                        code = p.exitcode
-                        seen[i] = set()
-                        self._start(i)
-                        yield s, False, f"WorkerDied: worker {i} exited with code {code} during the trial"
-                continue
-            s = busy.pop(wid)
-            yield s, ok, payload
+                pass
+            for i, p in enumerate(self.procs):
+                if i in busy and not p.is_alive():
+                    _, s = busy.pop(i)
+                    code = p.exitcode
+                    seen[i] = set()
+                    self._start(i)
+                    yield s, False, f"WorkerDied: worker {i} exited with code {code} during the trial"
 
     def close(self):
         for q in self.queues:
@@ -793,7 +797,7 @@ def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_addre
     ``workers`` 0 runs in this process, N > 0 on N pinned worker processes; ``ray_address`` runs on
     Ray instead. A trial that fails is retried once, then recorded as failed with its error.
     ``retry_failed`` also re-runs trials the folder has as failed. ``execute_fn(spec, config)``
-    replaces `execute` in this process (tests).
+    replaces `execute` (tests; for workers it must be importable by name).
     """
     folder, doc, records = prepared or prepare_sweep(config, out)
     latest = latest_by_trial(records)
@@ -805,7 +809,7 @@ def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_addre
         if ray_address:
             runner = RayRunner(config, ray_address)
         elif workers > 0:
-            runner = PoolRunner(config, workers)
+            runner = PoolRunner(config, workers, execute_fn)
         else:
             runner = InProcessRunner(config, execute_fn)
         bar = _progress_bar(len(config.specs()), skipped, progress)

@@ -1,0 +1,320 @@
+"""The closed-loop experiment: trials, resumable results folder, summaries, runners, figures, CLI.
+
+Kept small: simulation-count budgets (machine-independent), 1-2 pushes, 1-2 trials, the MuJoCo C
+world where the engine does not matter (the default MJX world is exercised once, by the CLI run).
+"""
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+import evaluate
+from npdpw import experiment as ex
+from npdpw import report
+
+CKPT = os.path.join(os.path.dirname(__file__), "..", "checkpoints", "default")
+
+
+def small(**kw) -> ex.ExperimentConfig:
+    d = dict(tables=("ring",), planners=("random", "oracle"), budgets=(8,), trials=2, max_steps=2,
+             budget_unit="simulations", engine="mujoco", checkpoint=CKPT)
+    d.update(kw)
+    return ex.ExperimentConfig(**d)
+
+
+def snapshot(path):
+    """{file: bytes} of a folder (to show nothing was written)."""
+    if not os.path.isdir(path):
+        return None
+    return {f: open(os.path.join(path, f), "rb").read() for f in sorted(os.listdir(path))}
+
+
+@pytest.fixture(scope="module")
+def cli_run(tmp_path_factory):
+    """One tiny sweep through the CLI in the default MJX world: NPT, oracle, random on the ring."""
+    out = str(tmp_path_factory.mktemp("cli") / "run")
+    argv = ["run", "--maps", "ring", "--planners", "npt", "oracle", "random", "--budgets", "8",
+            "--budget-unit", "simulations", "--trials", "1", "--max-steps", "2", "--out", out, "--run", CKPT,
+            "--no-progress"]
+    rc = evaluate.main(argv)
+    return out, argv, rc
+
+
+# ---------------------------------------------------------------------------------------------- trials
+
+
+def test_trial_blocks_depend_only_on_seed_table_and_index():
+    a = ex.trial_com(0, "ring", 3, (0.05, 0.05))
+    assert np.array_equal(a, ex.trial_com(0, "ring", 3, (0.05, 0.05)))
+    assert np.all(np.abs(a) <= 0.05)
+    others = [ex.trial_com(0, "ring", 4, (0.05, 0.05)), ex.trial_com(0, "open", 3, (0.05, 0.05)),
+              ex.trial_com(1, "ring", 3, (0.05, 0.05))]
+    assert all(not np.array_equal(a, b) for b in others)
+
+
+def test_cli_run_records_every_trial_in_the_mjx_world(cli_run):
+    out, _, rc = cli_run
+    assert rc == 0
+    records = ex.read_records(out)
+    assert sorted(r["planner"] for r in records) == ["npt", "oracle", "random"]
+    assert len({tuple(r["com"]) for r in records}) == 1  # paired: the same block for every planner
+    for r in records:
+        assert r["engine"] == "mjx" and not r["failed"]
+        n = r["steps"]
+        assert 1 <= n <= 2 and len(r["actions"]) == len(r["plan_time"]) == len(r["wall_time"]) == n
+        assert len(r["poses"]) == n + 1 - r["tipped"] and r["poses"][0] == [-0.9, 0.0, 0.0]
+        assert r["simulations"] == ([0] * n if r["planner"] == "random" else [8] * n)
+        assert all(w >= p for w, p in zip(r["wall_time"], r["plan_time"]))
+        from sim.tables import get_table
+
+        assert r["progress"] == pytest.approx(float(get_table("ring").progress(np.asarray(r["final_pose"][:2]))), abs=1e-5)
+    doc = json.load(open(os.path.join(out, "config.json")))
+    assert doc["experiment"]["planners"] == ["npt", "oracle", "random"] and "sim" in doc and "dpw" in doc
+    for f in ("summary.md", "summary.csv", "results.png", "example_plan.png", "episode.gif"):
+        assert os.path.getsize(os.path.join(out, f)) > 0
+
+
+def test_cli_rerun_skips_finished_trials(cli_run, capsys):
+    out, argv, _ = cli_run
+    before = open(os.path.join(out, "results.jsonl"), "rb").read()
+    assert evaluate.main(argv) == 0
+    assert "ran 0 trials, skipped 3" in capsys.readouterr().out
+    assert open(os.path.join(out, "results.jsonl"), "rb").read() == before
+
+
+def test_cli_refuses_another_experiment_on_the_folder(cli_run, capsys):
+    out, argv, _ = cli_run
+    before = snapshot(out)
+    bad = [a if a != "1" else "2" for a in argv]  # --trials 2
+    assert evaluate.main(bad) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "another experiment" in err[0] and "trials" in err[0]
+    assert snapshot(out) == before
+
+
+# ---------------------------------------------------------------------------------------------- resume
+
+
+def test_resume_after_interruption_loses_and_duplicates_nothing(tmp_path):
+    cfg = small()
+    out = str(tmp_path / "r")
+    calls = []
+
+    def interrupted(spec, config):  # the sweep is "killed" while running its second trial
+        calls.append(spec)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return ex.execute(spec, config)
+
+    with pytest.raises(KeyboardInterrupt):
+        ex.run_sweep(cfg, out, progress=False, execute_fn=interrupted)
+    assert len(ex.read_records(out)) == 1
+    with open(os.path.join(out, "results.jsonl"), "a") as f:
+        f.write('{"table": "ring", "planner": "rand')  # a write cut short by the kill
+    res = ex.run_sweep(cfg, out, progress=False)
+    assert (res.ran, res.skipped, res.failed) == (3, 1, 0)
+    keys = [ex.record_key(r) for r in ex.read_records(out)]
+    assert len(keys) == 4 and sorted(keys) == sorted(s.key for s in cfg.specs())
+    again = ex.run_sweep(cfg, out, progress=False)
+    assert again.ran == 0 and len(ex.read_records(out)) == 4
+
+
+def test_failed_trial_is_retried_once_then_recorded(tmp_path):
+    cfg = small(planners=("random",), max_steps=1)
+    seen = []
+
+    def flaky(spec, config):  # trial 0 fails once, trial 1 always
+        seen.append(spec["trial"])
+        if spec["trial"] == 1 or seen.count(0) == 1:
+            raise RuntimeError(f"boom {spec['trial']}")
+        return ex.execute(spec, config)
+
+    res = ex.run_sweep(cfg, str(tmp_path / "f"), progress=False, execute_fn=flaky)
+    assert sorted(seen) == [0, 0, 1, 1] and res.failed == 1
+    by_trial = {r["trial"]: r for r in ex.read_records(str(tmp_path / "f"))}
+    assert not by_trial[0]["failed"]
+    assert by_trial[1]["failed"] and by_trial[1]["attempts"] == 2 and "RuntimeError: boom 1" in by_trial[1]["error"]
+    row = res.rows[0]
+    assert row["trials"] == 1 and row["crashed"] == 1
+    # --retry-failed runs it again (a fresh record; the summary uses the latest)
+    again = ex.run_sweep(cfg, str(tmp_path / "f"), progress=False, retry_failed=True)
+    assert again.ran == 1 and again.rows[0]["trials"] == 2 and again.rows[0]["crashed"] == 0
+
+
+def crash_some_trials(spec, config):
+    """Runs in a pool worker (pickled by name): trial 1 raises, trial 2 kills its worker."""
+    if spec["trial"] == 1:
+        raise RuntimeError("trial 1 always fails")
+    if spec["trial"] == 2:
+        os._exit(3)
+    rec = ex.execute(spec, config)
+    rec["worker_cores"] = os.environ.get("NPDPW_WORKER_CORES")
+    rec["affinity"] = sorted(os.sched_getaffinity(0))
+    return rec
+
+
+def test_worker_pool_retries_then_records_crashes_and_dead_workers(tmp_path):
+    cfg = small(planners=("random",), trials=3, max_steps=1)
+    res = ex.run_sweep(cfg, str(tmp_path / "w"), workers=2, progress=False, execute_fn=crash_some_trials)
+    by = {r["trial"]: r for r in ex.read_records(str(tmp_path / "w"))}
+    assert sorted(by) == [0, 1, 2] and res.failed == 2
+    assert not by[0]["failed"] and by[0]["steps"] == 1
+    assert by[0]["affinity"] == [int(c) for c in by[0]["worker_cores"].split(",")]  # pinned to its share
+    assert by[1]["failed"] and by[1]["attempts"] == 2 and "trial 1 always fails" in by[1]["error"]
+    assert by[2]["failed"] and by[2]["attempts"] == 2 and "WorkerDied" in by[2]["error"]
+
+
+def test_core_shares_and_worker_env():
+    assert ex.core_shares(2, [0, 1, 2, 3]) == [[0, 1], [2, 3]]
+    assert ex.core_shares(3, [0, 1]) == [[0], [1], [0]]
+    env = ex.worker_env([3])
+    assert "--xla_cpu_multi_thread_eigen=false" in env["XLA_FLAGS"] and env["OMP_NUM_THREADS"] == "1"
+
+
+def test_ray_runner_on_a_local_instance(tmp_path):
+    pytest.importorskip("ray", reason="Ray is the optional extra: pip install -e '.[ray]'")
+    cfg = small(planners=("random",), trials=1, max_steps=1)
+    res = ex.run_sweep(cfg, str(tmp_path / "ray"), ray_address="auto", progress=False)
+    (r,) = ex.read_records(str(tmp_path / "ray"))
+    assert res.ran == 1 and not r["failed"] and r["steps"] == 1
+    # the same trial in this process gives the same record (same block, same noise)
+    local = ex.run_sweep(cfg, str(tmp_path / "local"), progress=False)
+    (q,) = ex.read_records(str(tmp_path / "local"))
+    assert local.ran == 1 and q["poses"] == r["poses"] and q["actions"] == r["actions"]
+
+
+# ---------------------------------------------------------------------------------------------- summary
+
+
+def _rec(planner, trial, progress, fell=False, goal=False, tipped=False, sims=(10, 20), plan=(0.1, 0.3), failed=False):
+    r = {"table": "open", "planner": planner, "budget": 1.0, "trial": trial, "budget_unit": "seconds"}
+    if failed:
+        return {**r, "failed": True, "error": "x", "attempts": 2}
+    return {**r, "failed": False, "progress": progress, "fell": fell, "goal": goal, "tipped": tipped,
+            "steps": len(sims), "simulations": list(sims), "plan_time": list(plan), "wall_time": [p + 1 for p in plan]}
+
+
+def test_summary_numbers_from_known_records(tmp_path):
+    records = [_rec("npt", 0, 0.2, fell=True), _rec("npt", 1, 0.5), _rec("npt", 2, 1.0, goal=True, sims=(30,), plan=(0.2,)),
+               _rec("npt", 3, 0, failed=True), _rec("oracle", 0, 0.1, failed=True), _rec("oracle", 0, 0.9, tipped=True)]
+    rows = ex.summarize(records)
+    npt, oracle = rows
+    assert npt["trials"] == 3 and npt["crashed"] == 1
+    assert npt["progress_mean"] == pytest.approx(100 * (0.2 + 0.5 + 1.0) / 3)
+    assert npt["progress_se"] == pytest.approx(np.std([20, 50, 100], ddof=1) / math.sqrt(3))
+    assert npt["fall_rate"] == pytest.approx(1 / 3) and npt["goal_rate"] == pytest.approx(1 / 3)
+    assert npt["tipped_rate"] == 0 and npt["steps_mean"] == pytest.approx(5 / 3)
+    assert npt["sims_per_step"] == pytest.approx((10 + 20 + 10 + 20 + 30) / 5)
+    assert npt["plan_time_per_step"] == pytest.approx((0.1 + 0.3) * 2 / 5 + 0.2 / 5)
+    # the oracle's trial 0 was re-run after failing: the latest record counts
+    assert oracle["trials"] == 1 and oracle["crashed"] == 0 and oracle["progress_se"] is None
+    assert oracle["tipped_rate"] == 1.0
+    md = ex.summary_markdown(rows)
+    assert "| open | npt | 1 s | 3 | 56.7 ± 23.3 | 33 | 33 | 0 |" in md
+    ex.write_summary(str(tmp_path), rows)
+    import csv
+
+    got = list(csv.DictReader(open(tmp_path / "summary.csv")))
+    assert [g["planner"] for g in got] == ["npt", "oracle"] and float(got[0]["progress_mean"]) == pytest.approx(56.6667, 1e-4)
+
+
+def test_results_folder_rejects_corrupt_lines(tmp_path):
+    out = tmp_path / "c"
+    out.mkdir()
+    (out / "results.jsonl").write_text('{"table": "ring"}\n')
+    with pytest.raises(ex.FolderError, match="no config.json"):
+        ex.ResultsFolder(str(out)).check({"experiment": {}, "checkpoint_fingerprint": ""})
+    (out / "results.jsonl").write_text('not json\n{"a": 1}\n')
+    with pytest.raises(ex.FolderError, match="line 1"):
+        ex.read_records(str(out))
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--maps", "moon"], "unknown table"),
+    (["--planners", "npt", "alphago"], "unknown planner"),
+    (["--preset", "huge"], "unknown preset"),
+    (["--budgets", "0"], "--budgets"),
+    (["--budgets", "1", "-2"], "--budgets"),
+    (["--run", "/nonexistent/run"], "not a training run"),
+    (["--trials", "0"], "--trials"),
+    (["--workers", "1", "--ray", "auto"], "exclude"),
+])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, args, message):
+    out = str(tmp_path / "out")
+    assert evaluate.main(["run", "--out", out] + args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not os.path.exists(out)
+
+
+@pytest.mark.parametrize("kind", ["file", "corrupt", "bad-config"])
+def test_unreadable_results_folder_is_exit_2_and_untouched(tmp_path, capsys, kind):
+    out = tmp_path / "out"
+    if kind == "file":
+        out.write_text("x")
+    else:
+        out.mkdir()
+        (out / "config.json").write_text("{not json" if kind == "bad-config" else json.dumps(
+            ex.config_document(ex.preset("quick", checkpoint=CKPT))))
+        (out / "results.jsonl").write_text("garbage\n")
+    before = snapshot(str(out)) if out.is_dir() else out.read_bytes()
+    assert evaluate.main(["run", "--out", str(out), "--run", CKPT]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "error" in err[0]
+    assert (snapshot(str(out)) if out.is_dir() else out.read_bytes()) == before
+
+
+def test_no_arguments_is_the_quick_preset(monkeypatch):
+    seen = {}
+    monkeypatch.setitem(evaluate.SUBCOMMANDS, "run", (*evaluate.SUBCOMMANDS["run"][:2], lambda a: seen.setdefault("a", a) and 0))
+    assert evaluate.main([]) == 0
+    assert seen["a"].command == "run" and seen["a"].preset == "quick" and seen["a"].out is None
+    q = ex.preset("quick")
+    assert set(q.tables) == {"open", "strip", "ring"} and q.planners == ("npt", "pft10", "pft30", "pft100", "oracle")
+    p = ex.preset("paper")
+    assert p.budgets == (0.5, 1.0, 2.0, 3.0, 5.0, 10.0) and p.trials == 15
+
+
+def test_throughput_subcommand_without_its_module(monkeypatch, capsys):
+    monkeypatch.setattr(evaluate, "_throughput_module", lambda: None)
+    assert evaluate.main(["throughput"]) == 2
+    assert "throughput" in capsys.readouterr().err
+
+
+def test_help_everywhere(capsys):
+    for argv in (["--help"], ["run", "--help"], ["report", "--help"], ["context", "--help"]):
+        assert evaluate.main(argv) == 0
+    assert "--workers" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------- report
+
+
+def test_report_assembles_figures_context_and_throughput(cli_run, capsys):
+    out, _, _ = cli_run
+    for f in ("results.png", "example_plan.png", "episode.gif"):
+        os.remove(os.path.join(out, f))
+    open(os.path.join(out, "context.png"), "wb").write(open(os.path.join(out, "summary.md"), "rb").read())
+    json.dump({"rows": [{"planner": "npt", "batch": 16, "sims_per_s": 1234.5}]}, open(os.path.join(out, "throughput.json"), "w"))
+    assert evaluate.main(["report", out]) == 0
+    md = open(os.path.join(out, "report.md")).read()
+    for needle in ("![results](results.png)", "![example plan](example_plan.png)", "episode.gif",
+                   "![context](context.png)", "| npt | 16 | 1234 |", "| ring | npt | 8 sims | 1 |"):
+        assert needle in md, needle
+    from PIL import Image
+
+    gif = Image.open(os.path.join(out, "episode.gif"))
+    assert gif.n_frames >= 2
+    ex_trial = report.pick_example(ex.read_records(out))
+    assert ex_trial["planner"] == "npt" and ex_trial["table"] == "ring"
+
+
+def test_report_of_a_non_results_folder_is_exit_2(tmp_path, capsys):
+    assert evaluate.main(["report", str(tmp_path)]) == 2
+    assert "not a results folder" in capsys.readouterr().err
