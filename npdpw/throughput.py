@@ -70,6 +70,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plans", type=int, default=10, help="plans averaged per cell (default: 10, as the paper)")
     p.add_argument("--table", default="open", help="table whose start pose is planned from (default: open)")
     p.add_argument("--seed", type=int, default=0, help="seed of the plans' keys and the particles")
+    p.add_argument("--rollout-policy", default="greedy", choices=("greedy", "random"), help="rollout policy at new nodes (default: greedy)")
+    p.add_argument("--rollout-depth", type=int, default=3, help="rollout pushes at new nodes (default: 3)")
     p.add_argument("--profile", action="store_true", help="instead: cProfile one plan per planner and batch at the first budget, top 20 by own time")
     p.add_argument("--out", help="also write the results JSON here (e.g. out/throughput.json, which `evaluate.py report` reads)")
     p.add_argument("--json", action="store_true", help="print the results as JSON on the last line")
@@ -80,6 +82,8 @@ def _check(args) -> None:
 
     if any(not (math.isfinite(b) and b > 0) for b in args.budgets):
         raise ValueError(f"--budgets must be > 0 seconds, got {args.budgets}")
+    if args.rollout_depth < 0:
+        raise ValueError(f"--rollout-depth must be >= 0, got {args.rollout_depth}")
     if args.plans < 1:
         raise ValueError(f"--plans must be >= 1, got {args.plans}")
     if args.batch is not None and any(b < 1 for b in args.batch):
@@ -132,7 +136,8 @@ def run(args: argparse.Namespace) -> int:
             dpw = pushing.DEFAULT_DPW.replace(batch_size=b)
 
             def make(budget, name=name, dpw=dpw):
-                agent = pushing.make_agent(name, table, models, budget=budget, dpw=dpw)
+                agent = pushing.make_agent(name, table, models, budget=budget, dpw=dpw,
+                                           rollout_depth=args.rollout_depth, rollout_policy=args.rollout_policy)
                 belief = agent.reset(key, pose, true_com)  # compiles (once per planner and batch)
                 agent.act(jax.random.key(10**6), belief)  # one warm-up plan (caches, allocator)
                 return agent, belief
@@ -163,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
     results = {
         "budgets": [float(b) for b in args.budgets], "rows": rows, "batched_over_batch1": ratios,
         "paper": {k: {str(b): v for b, v in d.items()} for k, d in PAPER.items()},
-        "table": table.name, "run": args.run, "plans": args.plans, "seed": args.seed,
+        "table": table.name, "run": args.run, "rollout": {"policy": args.rollout_policy, "depth": args.rollout_depth}, "plans": args.plans, "seed": args.seed,
         "dpw": pushing.DEFAULT_DPW.to_dict(), "wall_seconds": time.perf_counter() - t0,
         "device": str(jax.devices()[0]),
     }

@@ -166,3 +166,18 @@ def test_terminal_off_table_and_in_goal(table):
     problem = pushing.PushProblem(table)
     poses = jnp.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [table.goal[0], table.goal[1], 0.0]])
     np.testing.assert_array_equal(problem.terminal(poses), [False, True, True])
+
+
+def test_throughput_cli_prints_table_and_json(capsys):
+    from npdpw import throughput
+
+    assert throughput.main(["--budgets", "0.05", "--plans", "2", "--planners", "npt", "--batch", "1", "4", "--json"]) == 0
+    out = capsys.readouterr().out
+    res = __import__("json").loads(out.strip().splitlines()[-1])
+    assert [r["batch"] for r in res["rows"]] == [1, 4]
+    cell = res["rows"][1]["cells"][0]
+    assert cell["plans"] == 2 and cell["sims_mean"] > 0 and 0.04 < cell["elapsed_mean"] < 0.1
+    assert "npt" in res["batched_over_batch1"] and "| npt | 4 |" in out
+    assert throughput.main(["--budgets", "0"]) == 2
+    assert throughput.main(["--planners", "random"]) == 2
+    assert "error" in capsys.readouterr().out
