@@ -159,8 +159,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--engine", choices=ENGINES, help="the world: mjx (default) or mujoco (MuJoCo C, faster on a CPU)")
     p.add_argument("--run", dest="checkpoint", help=f"training run folder with the models (default: {SHIPPED_RUN})")
     p.add_argument("--out", help="results folder (default: out/<preset>); an existing one of the same experiment resumes")
-    p.add_argument("--workers", type=_int_at_least(0), default=0,
-                   help="worker processes, each pinned to its share of the cores (default: 0, in this process)")
+    p.add_argument("--workers", type=_int_at_least(0),
+                   help="worker processes, each pinned to its share of the cores; 0: in this process "
+                        "(default: 2 for the quick preset on a machine with 2+ cores, else 0)")
     p.add_argument("--ray", metavar="ADDRESS", help="run trials on a Ray cluster (auto: the running one, else a local one)")
     p.add_argument("--retry-failed", action="store_true", help="also re-run trials the folder has recorded as failed")
     p.add_argument("--no-figures", action="store_true", help="skip results.png, example_plan.png and episode.gif")
@@ -178,12 +179,14 @@ def run_run(args: argparse.Namespace) -> int:
                             budget_unit=args.budget_unit, trials=args.trials, seed=args.seed,
                             max_steps=args.max_steps, engine=args.engine, checkpoint=args.checkpoint)
     out = args.out or os.path.join("out", args.preset)
+    workers = experiment.default_workers(args.preset) if args.workers is None and not args.ray else (args.workers or 0)
     prepared = experiment.prepare_sweep(cfg, out)  # checkpoint and folder checked before anything is written
     enable_compilation_cache()  # JAX's persistent cache, shared with the simulator's CLIs
     n = len(cfg.specs())
     print(f"{n} trials ({len(cfg.tables)} tables x {len(cfg.planners)} planners x {len(cfg.budgets)} budgets x "
-          f"{cfg.trials}), {len(prepared[2])} already in {out}", file=sys.stderr)
-    outcome = experiment.run_sweep(cfg, out, workers=args.workers, ray_address=args.ray,
+          f"{cfg.trials}), {len(prepared[2])} already in {out}; "
+          f"{f'{workers} worker processes' if workers else 'Ray' if args.ray else 'in this process'}", file=sys.stderr)
+    outcome = experiment.run_sweep(cfg, out, workers=workers, ray_address=args.ray,
                                    progress=not args.no_progress, retry_failed=args.retry_failed, prepared=prepared)
     figures = [] if args.no_figures else report.write_figures(out, outcome.rows, outcome.records)
     stream = sys.stderr if args.json else sys.stdout

@@ -150,12 +150,21 @@ class ExperimentConfig:
 
 # Presets. quick: the README's main job, about 10 minutes on the 2-core CPU from a cold start
 # (measured; see the README). paper: the paper's budgets and trial count.
+# Worker processes a preset runs on by default (capped at the usable cores; 0: in this process).
+PRESET_WORKERS = {"quick": 2, "paper": 0}
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": dict(tables=TABLE_NAMES, planners=("npt", "pft10", "pft30", "pft100", "oracle"),
                   budgets=(0.1, 0.3), trials=2, max_steps=30),
     "paper": dict(tables=TABLE_NAMES, planners=("npt", "pft10", "pft30", "pft100", "oracle"),
                   budgets=(0.5, 1.0, 2.0, 3.0, 5.0, 10.0), trials=15, max_steps=30),
 }
+
+
+def default_workers(preset_name: str) -> int:
+    """The preset's worker processes on this machine: PRESET_WORKERS capped at the usable cores
+    (0, in this process, when only one core is usable)."""
+    n = min(PRESET_WORKERS.get(preset_name, 0), len(os.sched_getaffinity(0)))
+    return n if n >= 2 else 0
 
 
 def preset(name: str, **overrides) -> ExperimentConfig:
@@ -608,15 +617,19 @@ def core_shares(workers: int, cores: list[int] | None = None) -> list[list[int]]
 
 
 def worker_env(cores: list[int]) -> dict[str, str]:
-    """Environment of a worker on ``cores``: XLA's CPU threads limited before jax is imported."""
-    env = {"OMP_NUM_THREADS": str(len(cores)), "MKL_NUM_THREADS": str(len(cores)),
-           "OPENBLAS_NUM_THREADS": str(len(cores))}
-    flags = os.environ.get("XLA_FLAGS", "")
-    if len(cores) == 1 and "xla_cpu_multi_thread_eigen" not in flags:
-        flags = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
-    env["XLA_FLAGS"] = flags
-    env["NPDPW_WORKER_CORES"] = ",".join(map(str, cores))
-    return env
+    """Environment of a worker on ``cores``, set before it imports jax.
+
+    The cores themselves are enforced by `os.sched_setaffinity` at the worker's start, before XLA
+    creates its thread pools, which it sizes to the affinity (measured: 13 threads on one core,
+    17 on two, all confined to the share). XLA_FLAGS is the parent's plus $NPDPW_WORKER_XLA_FLAGS;
+    no thread flag is added by default because any XLA flag changes JAX's persistent-cache key:
+    with --xla_cpu_multi_thread_eigen=false a worker recompiled everything the in-process runs had
+    cached (first MJX push 132 s instead of about 15 s) while its thread count stayed the same.
+    """
+    n = str(len(cores))
+    flags = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), os.environ.get("NPDPW_WORKER_XLA_FLAGS", "")) if f)
+    return {"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n, "XLA_FLAGS": flags,
+            "NPDPW_WORKER_CORES": ",".join(map(str, cores))}
 
 
 def _worker_main(worker_id: int, cores: list[int], tasks, results) -> None:
@@ -631,6 +644,16 @@ def _worker_main(worker_id: int, cores: list[int], tasks, results) -> None:
             results.put((worker_id, task_id, True, (fn or execute)(spec, config)))
         except Exception as e:  # noqa: BLE001
             results.put((worker_id, task_id, False, _error_text(e)))
+
+
+def _pick(pending: list[TrialSpec], seen: list[set], i: int) -> int:
+    """Index of the next trial for worker ``i``: one of a (table, planner) it has compiled, else
+    one no other worker has, else the first (so workers split the compilation between them)."""
+    mine = [k for k, s in enumerate(pending) if (s.table, s.planner) in seen[i]]
+    if mine:
+        return mine[0]
+    others = set().union(*(seen[w] for w in range(len(seen)) if w != i))
+    return next((k for k, s in enumerate(pending) if (s.table, s.planner) not in others), 0)
 
 
 class PoolRunner:
@@ -680,7 +703,7 @@ class PoolRunner:
             for i in range(len(self.procs)):
                 if i in busy or not pending:
                     continue
-                j = next((k for k, s in enumerate(pending) if (s.table, s.planner) in seen[i]), 0)
+                j = _pick(pending, seen, i)
                 s = pending.pop(j)
                 seen[i].add((s.table, s.planner))
                 busy[i] = (next_id, s)
@@ -732,7 +755,7 @@ class RayRunner:
         self.ray = ray
         self.config = config.to_dict()
         env = {"env_vars": {k: v for k, v in worker_env(list(range(cpus_per_trial))).items()
-                            if k != "NPDPW_WORKER_CORES"}}
+                            if v and k != "NPDPW_WORKER_CORES"}}
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         env["env_vars"]["PYTHONPATH"] = os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
         self._owns = not ray.is_initialized()

@@ -41,33 +41,45 @@ def _plt():
     return plt
 
 
+def _x(r: dict[str, Any]) -> float:
+    """Where a summary row sits on the time axis: its time budget per push, or for simulation
+    budgets the measured mean planning time per push."""
+    if r.get("budget_unit", "seconds") == "seconds":
+        return float(r["budget"])
+    return float(r["plan_time_per_step"] or r["budget"])
+
+
 def plot_results(rows: list[dict[str, Any]], path: str) -> None:
-    """Mean progress [%] vs mean planning time per push [s], per table (panels) and planner (lines)."""
+    """Mean progress [%] vs planning time per push [s], per table (panels) and planner (lines)."""
+    from matplotlib.ticker import FixedLocator, NullLocator
+
     plt = _plt()
     tables = list(dict.fromkeys(r["table"] for r in rows))
     planners = list(dict.fromkeys(r["planner"] for r in rows))
     fig, axes = plt.subplots(1, len(tables), figsize=(4.2 * len(tables), 3.6), squeeze=False, sharey=True)
     for ax, t in zip(axes[0], tables):
+        xs_all = []
         for p in planners:
             rs = sorted((r for r in rows if r["table"] == t and r["planner"] == p and r["progress_mean"] is not None),
-                        key=lambda r: r["budget"])
+                        key=_x)
             if not rs:
                 continue
-            x = [r["plan_time_per_step"] if r["plan_time_per_step"] else r["budget"] for r in rs]
-            y = [r["progress_mean"] for r in rs]
-            e = [r["progress_se"] or 0.0 for r in rs]
-            ax.errorbar(x, y, yerr=e, marker="o", ms=4, capsize=3, label=planner_label(p))
+            x = [_x(r) for r in rs]
+            xs_all += x
+            ax.errorbar(x, [r["progress_mean"] for r in rs], yerr=[r["progress_se"] or 0.0 for r in rs],
+                        marker="o", ms=4, capsize=3, label=planner_label(p))
         ax.set_title(t)
         ax.set_xlabel("planning time per push [s]")
         ax.axhline(100, color="0.7", lw=0.8, ls="--")
         ax.grid(alpha=0.3)
-        if ax.get_lines() and min(r["budget"] for r in rows) > 0:
-            xs = [ln.get_xdata() for ln in ax.get_lines() if len(ln.get_xdata()) > 0]
-            flat = [float(v) for a in xs for v in a if v and v > 0]
-            if flat and max(flat) / min(flat) > 5:
-                ax.set_xscale("log")
+        if xs_all and min(xs_all) > 0 and max(xs_all) / min(xs_all) > 4:
+            ax.set_xscale("log")
+            ticks = sorted(set(round(v, 3) for v in xs_all))
+            ax.xaxis.set_major_locator(FixedLocator(ticks))
+            ax.xaxis.set_minor_locator(NullLocator())
+            ax.set_xticklabels([f"{v:g}" for v in ticks])
     axes[0][0].set_ylabel("progress to goal [%] (mean ± s.e.)")
-    axes[0][-1].legend(fontsize=8, loc="lower right")
+    axes[0][-1].legend(fontsize=8, loc="best")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -37,7 +37,7 @@ def cli_run(tmp_path_factory):
     """One tiny sweep through the CLI in the default MJX world: NPT, oracle, random on the ring."""
     out = str(tmp_path_factory.mktemp("cli") / "run")
     argv = ["run", "--maps", "ring", "--planners", "npt", "oracle", "random", "--budgets", "8",
-            "--budget-unit", "simulations", "--trials", "1", "--max-steps", "2", "--out", out, "--run", CKPT,
+            "--budget-unit", "simulations", "--trials", "1", "--max-steps", "2", "--out", out, "--run", CKPT, "--workers", "0",
             "--no-progress"]
     rc = evaluate.main(argv)
     return out, argv, rc
@@ -167,11 +167,14 @@ def test_worker_pool_retries_then_records_crashes_and_dead_workers(tmp_path):
     assert by[2]["failed"] and by[2]["attempts"] == 2 and "WorkerDied" in by[2]["error"]
 
 
-def test_core_shares_and_worker_env():
+def test_core_shares_and_worker_env(monkeypatch):
     assert ex.core_shares(2, [0, 1, 2, 3]) == [[0, 1], [2, 3]]
     assert ex.core_shares(3, [0, 1]) == [[0], [1], [0]]
+    monkeypatch.setenv("XLA_FLAGS", "--xla_a=1")
+    monkeypatch.setenv("NPDPW_WORKER_XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
     env = ex.worker_env([3])
-    assert "--xla_cpu_multi_thread_eigen=false" in env["XLA_FLAGS"] and env["OMP_NUM_THREADS"] == "1"
+    assert env["XLA_FLAGS"] == "--xla_a=1 --xla_cpu_multi_thread_eigen=false" and env["OMP_NUM_THREADS"] == "1"
+    assert env["NPDPW_WORKER_CORES"] == "3"
 
 
 def test_ray_runner_on_a_local_instance(tmp_path):
