@@ -761,13 +761,16 @@ class RayRunner:
         self._owns = not ray.is_initialized()
         if self._owns:
             kwargs = dict(runtime_env=env, log_to_driver=False, include_dashboard=False)
-            if address == "auto":
-                try:
-                    ray.init(address="auto", **kwargs)
-                except (ConnectionError, RuntimeError):
-                    ray.init(**kwargs)  # no cluster running: a local one
-            else:
-                ray.init(address=address, **kwargs)
+            try:
+                if address == "auto":
+                    try:
+                        ray.init(address="auto", **kwargs)
+                    except (ConnectionError, RuntimeError):
+                        ray.init(**kwargs)  # no cluster running: a local one
+                else:
+                    ray.init(address=address, **kwargs)
+            except Exception as e:  # noqa: BLE001 - Ray raises several types for a bad address
+                raise ValueError(f"cannot start or reach Ray at {address!r}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
         self.remote = ray.remote(num_cpus=cpus_per_trial, max_retries=0)(_ray_execute)
 
     def run(self, specs: list[TrialSpec]) -> Iterator[tuple[TrialSpec, bool, Any]]:
@@ -826,40 +829,42 @@ def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_addre
     latest = latest_by_trial(records)
     todo = [s for s in config.specs() if s.key not in latest or (retry_failed and latest[s.key].get("failed"))]
     skipped = len(config.specs()) - len(todo)
-    folder.create(doc)
-    failed = ran = 0
-    if todo:
+    runner = None
+    if todo:  # before anything is written: a Ray that cannot start is bad input
         if ray_address:
             runner = RayRunner(config, ray_address)
         elif workers > 0:
             runner = PoolRunner(config, workers, execute_fn)
         else:
             runner = InProcessRunner(config, execute_fn)
-        bar = _progress_bar(len(config.specs()), skipped, progress)
-        attempts: dict[tuple, int] = {}
-        try:
-            queue_: list[TrialSpec] = list(todo)
-            while queue_:
-                retry: list[TrialSpec] = []
-                for spec, ok, payload in runner.run(queue_):
-                    attempts[spec.key] = attempts.get(spec.key, 0) + 1
-                    if not ok and attempts[spec.key] < 2:
-                        print(f"trial {spec.key} failed, retrying once: {payload.splitlines()[0][:200]}", file=sys.stderr)
-                        retry.append(spec)
-                        continue
-                    record = payload if ok else failed_record(spec, config, payload, attempts[spec.key])
-                    folder.append(record)
-                    latest[spec.key] = record
-                    ran += 1
-                    failed += not ok
-                    if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix_str(_postfix(record), refresh=False)
-                queue_ = retry
-        finally:
+    failed = ran = 0
+    bar = _progress_bar(len(config.specs()), skipped, progress) if runner is not None else None
+    attempts: dict[tuple, int] = {}
+    try:
+        folder.create(doc)
+        queue_: list[TrialSpec] = list(todo)
+        while queue_ and runner is not None:
+            retry: list[TrialSpec] = []
+            for spec, ok, payload in runner.run(queue_):
+                attempts[spec.key] = attempts.get(spec.key, 0) + 1
+                if not ok and attempts[spec.key] < 2:
+                    print(f"trial {spec.key} failed, retrying once: {payload.splitlines()[0][:200]}", file=sys.stderr)
+                    retry.append(spec)
+                    continue
+                record = payload if ok else failed_record(spec, config, payload, attempts[spec.key])
+                folder.append(record)
+                latest[spec.key] = record
+                ran += 1
+                failed += not ok
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(_postfix(record), refresh=False)
+            queue_ = retry
+    finally:
+        if runner is not None:
             runner.close()
-            if bar is not None:
-                bar.close()
+        if bar is not None:
+            bar.close()
     rows = summarize(latest.values(), config)
     write_summary(out, rows)
     return SweepOutcome(rows, ran, skipped, failed, list(latest.values()))
