@@ -109,8 +109,9 @@ class PushProblem:
     def rollout(self, key: jax.Array, pose: jax.Array, predict) -> jax.Array:
         """Discounted return of ``rollout_depth`` pushes from ``pose`` [3] (one belief, no batch).
 
-        ``predict(key, pose [3], angles [K]) -> (mean [K, 3], sample [K, 3])`` gives the model's
-        block-frame outcomes of K world-angle pushes from ``pose``.
+        ``predict(pose [3], angles [K]) -> Gaussian(mean [K, 3], std [K, 3])`` gives the model's
+        block-frame outcomes of K world-angle pushes from ``pose``. The greedy policy picks the
+        angle whose mean outcome has the best Eq. 1 reward, then samples that outcome.
         """
         if self.rollout_depth == 0:
             return jnp.zeros((), jnp.float32)
@@ -119,10 +120,13 @@ class PushProblem:
         def body(carry, key):
             pose, ret, disc, alive = carry
             k_a, k_o = jax.random.split(key)
-            angles = self.random_angles(k_a, (k,))
-            mean, draw = predict(k_o, pose, angles)
-            best = jnp.argmax(self.reward(compose(pose[None], mean))) if k > 1 else 0
-            new = compose(pose, draw[best])
+            g = predict(pose, self.random_angles(k_a, (k,)))
+            if k > 1:  # one-hot select (cheaper than a gather under vmap on CPU)
+                pick = jax.nn.one_hot(jnp.argmax(self.reward(compose(pose[None], g.mean))), k, dtype=g.mean.dtype)
+                mean, std = pick @ g.mean, pick @ g.std
+            else:
+                mean, std = g.mean[0], g.std[0]
+            new = compose(pose, mean + std * jax.random.normal(k_o, mean.shape, mean.dtype))
             r = self.reward(new)
             ret = ret + jnp.where(alive, disc * r, 0.0)
             alive = alive & ~self.terminal(new)
@@ -206,11 +210,9 @@ class NPTBeliefModel:
     def _rollout(self, pnp, key, z, pose):
         """Rollout from one pose [3] with latent z [Z] (the sample that generated the push)."""
 
-        def predict(key, pose, angles):
-            rel = angle_wrap(angles - pose[2])
-            g = pnp_lib.decode_targets(pnp, z[None, None], rel[None, :, None])
-            g = pnp_lib.Gaussian(g.mean[0, 0], g.std[0, 0])
-            return g.mean, g.sample(key)
+        def predict(pose, angles):
+            g = pnp_lib.decode_targets(pnp, z[None, None], angle_wrap(angles - pose[2])[None, :, None])
+            return pnp_lib.Gaussian(g.mean[0, 0], g.std[0, 0])
 
         return self.problem.rollout(key, pose, predict)
 
@@ -324,6 +326,26 @@ class Decision(NamedTuple):
     plan: PlanResult | None = None  # the search's result (None for the baselines)
 
 
+# The planners draw their randomness from XLA's RngBitGenerator ("unsafe_rbg") instead of the
+# default threefry: on this CPU a batch-1 expansion call drops from about 0.8 to 0.3 ms, because
+# threefry's many small kernels dominate a call that small. The statistical quality is fine for
+# Monte Carlo search; "unsafe" refers to weaker split/fold_in independence guarantees.
+PLANNER_KEY_IMPL = "unsafe_rbg"
+
+
+def planner_key(key) -> jax.Array:
+    """A `PLANNER_KEY_IMPL` key derived from any jax key (typed or raw uint32[2]); None gives key 0."""
+    if key is None:
+        key = jax.random.key(0)
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if str(jax.random.key_impl(key)) == PLANNER_KEY_IMPL:
+            return key
+        key = jax.random.key_data(key)
+    data = jnp.ravel(jnp.asarray(key, jnp.uint32))
+    data = jnp.concatenate([data, data ^ jnp.uint32(0x9E3779B9)])[:4]
+    return jax.random.wrap_key_data(jnp.pad(data, (0, 4 - data.shape[0])), impl=PLANNER_KEY_IMPL)
+
+
 def _planner_config(dpw: DPWConfig | None, budget: float | None) -> DPWConfig:
     dpw = dpw if dpw is not None else DEFAULT_DPW
     if budget is not None:
@@ -333,11 +355,23 @@ def _planner_config(dpw: DPWConfig | None, budget: float | None) -> DPWConfig:
 
 # Search settings of the pushing planners: the paper's depth 3 and gamma 0.8; UCB c scaled to
 # Eq. 1 (a step's reward is about -10 x distance, the goal +10000); one compiled batch shape.
+# Batch 64: on the 2-core CPU a 1 s NPT-DPW plan runs about 8,000-10,000 simulations at 64 and
+# 3,700-4,800 at 16 (`evaluate.py throughput`); a call's cost grows slowly with its batch.
 DEFAULT_DPW = DPWConfig(
     num_simulations=None, time_budget=1.0, max_depth=3, discount=0.8, exploration=10.0,
     k_action=4.0, alpha_action=0.5, k_observation=2.0, alpha_observation=0.25,
-    batch_size=16, pad_to_batch_size=True,
+    batch_size=64, pad_to_batch_size=True,
 )
+
+
+def use_sync_dispatch() -> None:
+    """Run jitted calls synchronously on the CPU (``jax_cpu_enable_async_dispatch=False``).
+
+    The search blocks on every model call, so JAX's asynchronous CPU dispatch only adds a thread
+    hand-off: turning it off doubles batch-1 throughput here (NPT-DPW 570 -> 1,140 simulations in
+    1 s). A process-wide JAX setting: the CLIs call it; call it yourself before planning.
+    """
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 
 class NPTAgent:
@@ -359,12 +393,12 @@ class NPTAgent:
         h = jnp.zeros((self.capacity, 4), jnp.float32)
         belief = npt_belief(self.pnp, jnp.asarray(pose, jnp.float32), h, jnp.zeros((self.capacity,), bool))
         if not self._compiled:
-            self.planner.compile(self.pnp, belief)
+            self.planner.compile(self.pnp, belief, planner_key(None))
             self._compiled = True
         return belief
 
     def act(self, key, belief: NPTBelief) -> Decision:
-        res = self.planner.plan(self.pnp, key, belief)
+        res = self.planner.plan(self.pnp, planner_key(key), belief)
         return Decision(float(res.action[0]), res.num_simulations, res.elapsed, res)
 
     def observe(self, key, belief: NPTBelief, action: float, pose) -> NPTBelief:
@@ -423,12 +457,12 @@ class PFTAgent:
                 belief = pf.compact(belief, size)
         size = belief.particles.shape[0]
         if size not in self._compiled:
-            self.planner.compile(self.sup, belief)
+            self.planner.compile(self.sup, belief, planner_key(None))
             self._compiled.add(size)
         return belief
 
     def act(self, key, belief: pf.ParticleBelief) -> Decision:
-        res = self.planner.plan(self.sup, key, belief)
+        res = self.planner.plan(self.sup, planner_key(key), belief)
         return Decision(float(res.action[0]), res.num_simulations, res.elapsed, res)
 
     def observe(self, key, belief: pf.ParticleBelief, action: float, pose) -> pf.ParticleBelief:

@@ -121,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
 
     _check(args)
     enable_compilation_cache()
+    pushing.use_sync_dispatch()
     models = pushing.load_models(args.run)
     table = get_table(args.table)
     batches = args.batch or sorted({1, pushing.DEFAULT_DPW.batch_size})
