@@ -74,7 +74,8 @@ def plot_results(rows: list[dict[str, Any]], path: str) -> None:
         ax.grid(alpha=0.3)
         if xs_all and min(xs_all) > 0 and max(xs_all) / min(xs_all) > 4:
             ax.set_xscale("log")
-            ticks = sorted(set(round(v, 3) for v in xs_all))
+        ticks = sorted(set(round(v, 3) for v in xs_all))
+        if 0 < len(ticks) <= 8:  # the budgets themselves
             ax.xaxis.set_major_locator(FixedLocator(ticks))
             ax.xaxis.set_minor_locator(NullLocator())
             ax.set_xticklabels([f"{v:g}" for v in ticks])
@@ -176,7 +177,7 @@ def animate_episode(record: dict[str, Any], path: str, fps: float = 2.0) -> None
 
     # one frame per pose; a tipped last push has no pose after it, so its arrow shows on the last frame
     anim = FuncAnimation(fig, frame, frames=len(poses), blit=False)
-    anim.save(path, writer=PillowWriter(fps=fps), dpi=72)
+    anim.save(path, writer=PillowWriter(fps=fps), dpi=90)
     plt.close(fig)
 
 
