@@ -276,10 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     command = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(command)
-    try:
-        args = parser.parse_args(argv or ["run"])  # no arguments: the quick experiment, the README's main job
-    except SystemExit as e:  # --help (0) or bad arguments (2, one line already printed)
-        return int(e.code or 0)
+    args = parser.parse_args(argv or ["run"])  # no arguments: the quick experiment, the README's main job
     if args.command is None:
         parser.print_help()
         return 0

@@ -25,6 +25,14 @@ def small(**kw) -> ex.ExperimentConfig:
     return ex.ExperimentConfig(**d)
 
 
+def main_code(argv) -> int:
+    """evaluate.main's exit code, whether returned or raised by argparse (SystemExit)."""
+    try:
+        return evaluate.main(argv)
+    except SystemExit as e:
+        return int(e.code or 0)
+
+
 def snapshot(path):
     """{file: bytes} of a folder (to show nothing was written)."""
     if not os.path.isdir(path):
@@ -250,7 +258,7 @@ def test_results_folder_rejects_corrupt_lines(tmp_path):
 ])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, args, message):
     out = str(tmp_path / "out")
-    assert evaluate.main(["run", "--out", out] + args) == 2
+    assert main_code(["run", "--out", out] + args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
     assert not os.path.exists(out)
@@ -292,7 +300,7 @@ def test_throughput_subcommand_without_its_module(monkeypatch, capsys):
 
 def test_help_everywhere(capsys):
     for argv in (["--help"], ["run", "--help"], ["report", "--help"], ["context", "--help"]):
-        assert evaluate.main(argv) == 0
+        assert main_code(argv) == 0
     assert "--workers" in capsys.readouterr().out
 
 
