@@ -149,7 +149,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "paper: budgets 0.5 1 2 3 5 10 s, 15 trials); the flags below override it")
     p.add_argument("--maps", nargs="+", metavar="TABLE", help=f"tables ({', '.join(TABLE_NAMES)} or a JSON file)")
     p.add_argument("--planners", nargs="+", metavar="NAME",
-                   help="planners: npt, pft<N> (e.g. pft10 pft30 pft100), oracle, greedy, random")
+                   help="planners: npt, pft<N> (e.g. pft10 pft30 pft100; pft<N>rs resamples), oracle, greedy, random")
     p.add_argument("--budgets", nargs="+", type=_positive_float, metavar="B",
                    help="planning budgets per push (seconds, or simulations with --budget-unit simulations)")
     p.add_argument("--budget-unit", choices=("seconds", "simulations"), help="unit of --budgets (default: seconds)")

@@ -61,9 +61,13 @@ class FolderError(ValueError):
 
 
 def _planner_name_ok(name: str) -> bool:
-    from npdpw.pushing import PLANNERS
+    """The names `npdpw.pushing.make_agent` accepts (checked without building an agent)."""
+    from npdpw import pushing
 
-    return name in PLANNERS or (name.startswith("pft") and name[3:].isdigit() and int(name[3:]) >= 1)
+    parse = getattr(pushing, "parse_pft", None)
+    if parse is not None:
+        return name in pushing.PLANNERS or parse(name) is not None
+    return name in pushing.PLANNERS or (name.startswith("pft") and name[3:].isdigit() and int(name[3:]) >= 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,7 +115,8 @@ class ExperimentConfig:
             if not _planner_name_ok(p):
                 from npdpw.pushing import PLANNERS
 
-                raise ValueError(f"unknown planner {p!r}; choose from {', '.join(PLANNERS)} (or pft<N> for N particles)")
+                raise ValueError(f"unknown planner {p!r}; choose from {', '.join(PLANNERS)} "
+                                 "(or pft<N>, pft<N>rs for N particles)")
         if self.budget_unit not in BUDGET_UNITS:
             raise ValueError(f"budget_unit must be one of {BUDGET_UNITS}, got {self.budget_unit!r}")
         budgets = []

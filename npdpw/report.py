@@ -29,6 +29,8 @@ BLOCK = (0.10, 0.10)
 def planner_label(name: str) -> str:
     if name.startswith("pft") and name[3:].isdigit():
         return f"PFT-DPW ({name[3:]})"
+    if name.startswith("pft") and name.endswith("rs") and name[3:-2].isdigit():
+        return f"PFT-DPW ({name[3:-2]}, resampling)"
     return PLANNER_LABELS.get(name, name)
 
 
