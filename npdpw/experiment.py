@@ -330,6 +330,7 @@ class TrialContext:
         from npdpw import pushing
         from sim.tables import get_table
 
+        pushing.use_sync_dispatch()  # the search blocks on every call: async dispatch only costs
         self.config = config
         self.models = pushing.load_models(config.checkpoint)
         self.tables = {t: get_table(t) for t in config.tables}

@@ -420,8 +420,9 @@ def _npt_observe(pnp, belief: NPTBelief, action, pose, max_history: int) -> NPTB
 class PFTAgent:
     """PFT-DPW with ``num_particles`` COM particles (or the oracle: one particle at the true COM).
 
-    Between plans the belief is compacted to the active particles, rounded up to a power of two
-    (each size compiles once), so switched-off particles stop costing compute.
+    Between plans the belief is compacted to the active particles, rounded up to a power of four
+    (each size compiles once per table: at most 5 sizes for 100 particles), so switched-off
+    particles stop costing compute.
     """
 
     def __init__(self, problem: PushProblem, sup: sup_lib.SupervisedInference, num_particles: int = 100,
@@ -452,7 +453,7 @@ class PFTAgent:
     def _ready(self, belief: pf.ParticleBelief) -> pf.ParticleBelief:
         if self.compact:
             n = int(pf.num_active(belief))
-            size = min(belief.particles.shape[0], 1 << max(0, math.ceil(math.log2(max(n, 1)))))
+            size = min(belief.particles.shape[0], 4 ** max(0, math.ceil(math.log(max(n, 1), 4) - 1e-9)))
             if size < belief.particles.shape[0]:
                 belief = pf.compact(belief, size)
         size = belief.particles.shape[0]
@@ -479,17 +480,20 @@ class RandomAgent:
 
     def __init__(self, problem: PushProblem):
         self.problem = problem
+        self._rng = np.random.default_rng(0)
 
     def reset(self, key, pose, true_com=None):
-        return jnp.asarray(pose, jnp.float32)
+        seed = 0 if key is None else int(np.asarray(jax.random.key_data(planner_key(key))).view(np.uint32)[1])
+        self._rng = np.random.default_rng(seed)  # numpy: nothing to compile inside the clock
+        return np.asarray(pose, np.float32)
 
     def act(self, key, pose) -> Decision:
         t0 = time.perf_counter()
-        a = float(jax.random.uniform(key, (), jnp.float32, 0.0, TWO_PI))
+        a = float(self._rng.uniform(0.0, TWO_PI))
         return Decision(a, 0, time.perf_counter() - t0)
 
     def observe(self, key, pose, action, new_pose):
-        return jnp.asarray(new_pose, jnp.float32)
+        return np.asarray(new_pose, np.float32)
 
 
 class GreedyAgent:

@@ -19,9 +19,13 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import contextlib
+import io
+
 import mujoco
 import numpy as np
-from mujoco import mjx
+with contextlib.redirect_stdout(io.StringIO()):  # mjx prints "Failed to import warp" to stdout
+    from mujoco import mjx
 
 from sim import model as sim_model
 from sim.config import SimConfig, angle_wrap
