@@ -60,16 +60,6 @@ class FolderError(ValueError):
 # Configuration.
 
 
-def _planner_name_ok(name: str) -> bool:
-    """The names `npdpw.pushing.make_agent` accepts (checked without building an agent)."""
-    from npdpw import pushing
-
-    parse = getattr(pushing, "parse_pft", None)
-    if parse is not None:
-        return name in pushing.PLANNERS or parse(name) is not None
-    return name in pushing.PLANNERS or (name.startswith("pft") and name[3:].isdigit() and int(name[3:]) >= 1)
-
-
 @dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
     """Everything that decides a sweep's results (what config.json records and resume compares).
@@ -111,10 +101,10 @@ class ExperimentConfig:
 
         for t in self.tables:
             get_table(t)  # raises TableError (a ValueError) naming the table
-        for p in self.planners:
-            if not _planner_name_ok(p):
-                from npdpw.pushing import PLANNERS
+        from npdpw.pushing import PLANNERS, is_planner
 
+        for p in self.planners:
+            if not is_planner(p):
                 raise ValueError(f"unknown planner {p!r}; choose from {', '.join(PLANNERS)} "
                                  "(or pft<N>, pft<N>rs for N particles)")
         if self.budget_unit not in BUDGET_UNITS:

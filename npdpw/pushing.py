@@ -160,6 +160,12 @@ def _append(history: jax.Array, mask: jax.Array, row: jax.Array) -> tuple[jax.Ar
     return jnp.where(slot[:, None], row[None], history), mask | slot
 
 
+def empty_belief(pnp: pnp_lib.PNPInference, pose, capacity: int) -> NPTBelief:
+    """An `NPTBelief` at ``pose`` [3] with no pushes yet and room for ``capacity`` of them."""
+    return npt_belief(pnp, jnp.asarray(pose, jnp.float32), jnp.zeros((capacity, 4), jnp.float32),
+                      jnp.zeros((capacity,), bool))
+
+
 @jax.jit
 def npt_belief(pnp: pnp_lib.PNPInference, pose: jax.Array, history: jax.Array, mask: jax.Array) -> NPTBelief:
     """An `NPTBelief` from a pose [3] and a history [H, 4] with mask [H] (encodes q(z | history))."""
@@ -390,8 +396,7 @@ class NPTAgent:
         self._compiled = False
 
     def reset(self, key, pose, true_com=None) -> NPTBelief:
-        h = jnp.zeros((self.capacity, 4), jnp.float32)
-        belief = npt_belief(self.pnp, jnp.asarray(pose, jnp.float32), h, jnp.zeros((self.capacity,), bool))
+        belief = empty_belief(self.pnp, pose, self.capacity)
         if not self._compiled:
             self.planner.compile(self.pnp, belief, planner_key(None))
             self._compiled = True
@@ -403,7 +408,12 @@ class NPTAgent:
 
     def observe(self, key, belief: NPTBelief, action: float, pose) -> NPTBelief:
         """Add the real push (if fewer than ``max_history`` are kept) and move to the observed pose."""
-        return _npt_observe(self.pnp, belief, jnp.float32(action), jnp.asarray(pose, jnp.float32), self.max_history)
+        return npt_observe(self.pnp, belief, action, pose, self.max_history)
+
+
+def npt_observe(pnp, belief: NPTBelief, action: float, pose, max_history: int) -> NPTBelief:
+    """The history belief after a real push: kept if fewer than ``max_history`` are, then re-encoded."""
+    return _npt_observe(pnp, belief, jnp.float32(action), jnp.asarray(pose, jnp.float32), max_history)
 
 
 @functools.partial(jax.jit, static_argnames="max_history")
@@ -508,8 +518,7 @@ class GreedyAgent:
         self.candidates, self.samples, self.max_history = int(candidates), int(samples), int(max_history)
 
     def reset(self, key, pose, true_com=None) -> NPTBelief:
-        h = jnp.zeros((self.max_history, 4), jnp.float32)
-        return npt_belief(self.pnp, jnp.asarray(pose, jnp.float32), h, jnp.zeros((self.max_history,), bool))
+        return empty_belief(self.pnp, pose, self.max_history)
 
     def act(self, key, belief: NPTBelief) -> Decision:
         t0 = time.perf_counter()
@@ -517,7 +526,7 @@ class GreedyAgent:
         return Decision(a, 0, time.perf_counter() - t0)
 
     def observe(self, key, belief, action, pose) -> NPTBelief:
-        return _npt_observe(self.pnp, belief, jnp.float32(action), jnp.asarray(pose, jnp.float32), self.max_history)
+        return npt_observe(self.pnp, belief, action, pose, self.max_history)
 
 
 @functools.partial(jax.jit, static_argnames=("problem", "candidates", "samples"))
@@ -547,6 +556,11 @@ def parse_pft(name: str) -> int | None:
     if core.startswith("pft") and core[3:].isdigit() and int(core[3:]) >= 1:
         return int(core[3:])
     return None
+
+
+def is_planner(name: str) -> bool:
+    """Whether `make_agent` accepts ``name`` (checked without building an agent)."""
+    return name in PLANNERS or parse_pft(name) is not None
 
 
 def make_agent(name: str, table: Table, models: Models, budget: float | None = None, dpw: DPWConfig | None = None,

@@ -91,7 +91,7 @@ def _check(args) -> None:
     for name in args.planners:
         if name in ("greedy", "random"):
             raise ValueError(f"planner {name!r} has no search to measure")
-        if not (name in pushing.PLANNERS or pushing.parse_pft(name) is not None):
+        if not pushing.is_planner(name):
             raise ValueError(f"unknown planner {name!r}; choose from npt, pft<N>, pft<N>rs, oracle")
 
 

@@ -516,7 +516,6 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
 
     started = 0
     num_expansions = 0
-    num_prepared = 1 if prepare_fn is not None else 0
     obs_store = None
     buckets = [batch if cfg.pad_to_batch_size else _bucket(n, batch) for n in range(batch + 1)]
     perf = time.perf_counter
@@ -559,7 +558,6 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
                 for p in todo_ids:
                     prepared[p] = True
                 counter[0] += 1
-                num_prepared += m
         out = expand_fn(params, key, counter[0], beliefs.gather(parents), act_store.data[aids],
                         treedef=treedef)
         counter[0] += 1
@@ -645,7 +643,7 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
         num_action_nodes=len(a_visits),
         num_expansions=num_expansions,
         num_model_calls=counter[0],
-        num_prepared=num_prepared,
+        num_prepared=sum(prepared) if prepare_fn is not None else 0,
         model_time=model_time + propose_time[0],
         tree=tree,
     )
