@@ -141,6 +141,16 @@ def _positive_float(s: str) -> float:
     return v
 
 
+def _setting(s: str) -> tuple[str, object]:
+    key, sep, value = s.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {s!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     from npdpw.experiment import ENGINES, PRESETS, TABLE_NAMES
 
@@ -157,12 +167,19 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="seed of the blocks (COM), world noise and planners (default: 0)")
     p.add_argument("--max-steps", type=_int_at_least(1), help="pushes per trial at most (default: 30)")
     p.add_argument("--engine", choices=ENGINES, help="the world: mjx (default) or mujoco (MuJoCo C, faster on a CPU)")
+    p.add_argument("--search", nargs="+", type=_setting, metavar="KEY=VALUE",
+                   help="search settings replacing the planners' defaults, e.g. k_action=1 final_action=visits "
+                        "rollout_extra=0 (DPWConfig fields and rollout_depth / rollout_policy / rollout_candidates "
+                        "/ rollout_extra; values are JSON: numbers, true/false, null, or text)")
     p.add_argument("--run", dest="checkpoint", help=f"training run folder with the models (default: {SHIPPED_RUN})")
     p.add_argument("--out", help="results folder (default: out/<preset>); an existing one of the same experiment resumes")
     p.add_argument("--workers", type=_int_at_least(0),
                    help="worker processes, each pinned to its share of the cores; 0: in this process "
                         "(default: 2 for the quick preset on a machine with 2+ cores, else 0)")
     p.add_argument("--ray", metavar="ADDRESS", help="run trials on a Ray cluster (auto: the running one, else a local one)")
+    p.add_argument("--trial-timeout", type=_positive_float, metavar="SECONDS",
+                   help="with --workers: a trial running longer is failed and its worker killed and replaced "
+                        "(count a planner's first compilation, tens of seconds; default: no limit)")
     p.add_argument("--retry-failed", action="store_true", help="also re-run trials the folder has recorded as failed")
     p.add_argument("--no-figures", action="store_true", help="skip results.png, example_plan.png and episode.gif")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -175,9 +192,12 @@ def run_run(args: argparse.Namespace) -> int:
 
     if args.workers and args.ray:
         raise UsageError("--workers and --ray exclude each other")
+    if args.trial_timeout is not None and (args.ray or args.workers == 0):
+        raise UsageError("--trial-timeout needs worker processes (--workers N with N >= 1)")
     cfg = experiment.preset(args.preset, tables=args.maps, planners=args.planners, budgets=args.budgets,
                             budget_unit=args.budget_unit, trials=args.trials, seed=args.seed,
-                            max_steps=args.max_steps, engine=args.engine, checkpoint=args.checkpoint)
+                            max_steps=args.max_steps, engine=args.engine, checkpoint=args.checkpoint,
+                            search=dict(args.search) if args.search else None)
     out = args.out or os.path.join("out", args.preset)
     workers = experiment.default_workers(args.preset) if args.workers is None and not args.ray else (args.workers or 0)
     prepared = experiment.prepare_sweep(cfg, out)  # checkpoint and folder checked before anything is written
@@ -187,7 +207,8 @@ def run_run(args: argparse.Namespace) -> int:
           f"{cfg.trials}), {len(prepared[2])} already in {out}; "
           f"{f'{workers} worker processes' if workers else 'Ray' if args.ray else 'in this process'}", file=sys.stderr)
     outcome = experiment.run_sweep(cfg, out, workers=workers, ray_address=args.ray,
-                                   progress=not args.no_progress, retry_failed=args.retry_failed, prepared=prepared)
+                                   progress=not args.no_progress, retry_failed=args.retry_failed, prepared=prepared,
+                                   trial_timeout=args.trial_timeout)
     figures = [] if args.no_figures else report.write_figures(out, outcome.rows, outcome.records)
     stream = sys.stderr if args.json else sys.stdout
     print(experiment.summary_markdown(outcome.rows), file=stream, end="")

@@ -41,7 +41,7 @@ from npdpw.search import (
 
 
 class TrivialModel:
-    def step(self, params, key, belief, action):
+    def step(self, params, key, belief, action, depth=None):
         x = belief["x"]
         o = x + action + 0.1 * jax.random.uniform(key, x.shape, x.dtype, -1.0, 1.0)
         r = -jnp.abs(o[:, 0])
@@ -68,7 +68,7 @@ class AttentionModel:
                 "latent": w(cls.W, 2 * cls.Z), "dec1": w(cls.Z + 1, cls.W),
                 "dec2": w(cls.W, cls.W), "out": w(cls.W, 6)}
 
-    def step(self, params, key, belief, action):
+    def step(self, params, key, belief, action, depth=None):
         hist, count = belief["history"], belief["count"]  # [B, H, 4], [B]
         mask = jnp.arange(self.H)[None, :] < count[:, None]  # [B, H]
         x = jax.nn.relu(hist @ params["embed"])

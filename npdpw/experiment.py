@@ -24,8 +24,9 @@ Re-running the same sweep on the folder skips the finished trials (a killed swee
 partial last line from a kill is dropped); another experiment on it is refused (`FolderError`).
 Trials are independent tasks: in this process (``workers=0``), on a pool of spawned worker
 processes each pinned to its share of the cores (``workers=N``), or on a Ray cluster
-(``ray_address``). A trial that raises (or whose worker dies) is retried once, then recorded as
-failed (``"failed": true`` with its error), never dropped.
+(``ray_address``). A trial that raises, whose worker dies, or that runs past ``trial_timeout``
+is retried once, then recorded as failed (``"failed": true`` with its error), never dropped
+(`npdpw.runners`).
 """
 
 from __future__ import annotations
@@ -35,14 +36,14 @@ import hashlib
 import json
 import math
 import os
-import queue
 import sys
 import time
-import traceback
 import zlib
 from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
+
+from npdpw import runners
 
 VERSION = 1
 ENGINES = ("mjx", "mujoco")
@@ -75,6 +76,8 @@ class ExperimentConfig:
       budget_unit: "seconds" (the paper's) or "simulations" (machine-independent, for tests).
       engine: the world: "mjx" (the default) or "mujoco" (MuJoCo C, same physics, faster on a CPU).
       checkpoint: training run folder with the PNP and supervised models.
+      search: search settings that replace the planners' defaults (`npdpw.pushing.search_settings`:
+        `DPWConfig` fields and rollout keywords), e.g. ``{"k_action": 1.0}``; {} for the defaults.
     """
 
     tables: tuple[str, ...]
@@ -86,6 +89,7 @@ class ExperimentConfig:
     budget_unit: str = "seconds"
     engine: str = "mjx"
     checkpoint: str = DEFAULT_CHECKPOINT
+    search: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         for name in ("tables", "planners", "budgets"):
@@ -125,6 +129,12 @@ class ExperimentConfig:
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
         if self.engine not in ENGINES:
             raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
+        if not isinstance(self.search, dict):
+            raise ValueError(f"search must be a dict of search settings, got {self.search!r}")
+        from npdpw.pushing import search_settings
+
+        search_settings(self.search)  # raises ValueError naming a bad setting
+        object.__setattr__(self, "search", dict(sorted(self.search.items())))
 
     def replace(self, **changes) -> "ExperimentConfig":
         return dataclasses.replace(self, **changes)
@@ -333,11 +343,12 @@ class TrialContext:
         k = (spec.table, spec.planner, spec.budget)
         if k not in self._agents:
             table = self.tables[spec.table]
+            dpw, rollout = pushing.search_settings(self.config.search)
             if self.config.budget_unit == "seconds":
-                self._agents[k] = pushing.make_agent(spec.planner, table, self.models, budget=spec.budget)
+                dpw = dpw.replace(time_budget=float(spec.budget), num_simulations=None)
             else:
-                dpw = pushing.DEFAULT_DPW.replace(num_simulations=int(spec.budget), time_budget=None)
-                self._agents[k] = pushing.make_agent(spec.planner, table, self.models, dpw=dpw)
+                dpw = dpw.replace(num_simulations=int(spec.budget), time_budget=None)
+            self._agents[k] = pushing.make_agent(spec.planner, table, self.models, dpw=dpw, **rollout)
         return self._agents[k]
 
     def run(self, spec: TrialSpec) -> dict[str, Any]:
@@ -393,7 +404,8 @@ class ResultsFolder:
                 raise FolderError(f"{self.path} has {RESULTS} but no {CONFIG}: not a folder this tool wrote")
             return []
         theirs = read_config(self.path)
-        diff = _first_difference(theirs.get("experiment", {}), config_doc["experiment"])
+        theirs_exp = {"search": {}, **theirs.get("experiment", {})}  # folders from before `search`
+        diff = _first_difference(theirs_exp, config_doc["experiment"])
         if diff is None and theirs.get("checkpoint_fingerprint") != config_doc["checkpoint_fingerprint"]:
             diff = "the checkpoint files differ from the ones its results were planned with"
         if diff is not None:
@@ -484,7 +496,8 @@ def config_document(config: ExperimentConfig) -> dict[str, Any]:
         "experiment": config.to_dict(),
         "checkpoint_fingerprint": checkpoint_fingerprint(config.checkpoint),
         "sim": models_sim.to_dict(),
-        "dpw": pushing.DEFAULT_DPW.to_dict(),
+        "dpw": pushing.search_settings(config.search)[0].to_dict(),
+        "rollout": pushing.search_settings(config.search)[1],
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 
@@ -576,218 +589,6 @@ def write_summary(path: str, rows: list[dict[str, Any]]) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
-# Runners: where trials execute. Each yields (spec, ok, record or error text) as trials finish.
-
-
-class InProcessRunner:
-    """Trials one after another in this process (``execute_fn`` is what runs one; tests swap it)."""
-
-    def __init__(self, config: ExperimentConfig, execute_fn: Callable | None = None):
-        self.config = config.to_dict()
-        self.execute_fn = execute_fn or execute
-
-    def run(self, specs: list[TrialSpec]) -> Iterator[tuple[TrialSpec, bool, Any]]:
-        for s in specs:
-            try:
-                yield s, True, self.execute_fn(s.to_dict(), self.config)
-            except Exception as e:  # noqa: BLE001 - a crashed trial is recorded, never dropped
-                yield s, False, _error_text(e)
-
-    def close(self):
-        pass
-
-
-def _error_text(e: BaseException) -> str:
-    tb = traceback.format_exception(type(e), e, e.__traceback__)
-    return f"{type(e).__name__}: {e} | {''.join(tb[-3:]).strip()}"[:4000]
-
-
-def core_shares(workers: int, cores: list[int] | None = None) -> list[list[int]]:
-    """Split the usable cores into ``workers`` disjoint shares (round-robin when there are more
-    workers than cores: then shares repeat)."""
-    cores = sorted(cores if cores is not None else os.sched_getaffinity(0))
-    if workers <= len(cores):
-        per = len(cores) // workers
-        return [cores[i * per:(i + 1) * per] for i in range(workers)]
-    return [[cores[i % len(cores)]] for i in range(workers)]
-
-
-def worker_env(cores: list[int]) -> dict[str, str]:
-    """Environment of a worker on ``cores``, set before it imports jax.
-
-    The cores themselves are enforced by `os.sched_setaffinity` at the worker's start, before XLA
-    creates its thread pools, which it sizes to the affinity (measured: 13 threads on one core,
-    17 on two, all confined to the share). XLA_FLAGS is the parent's plus $NPDPW_WORKER_XLA_FLAGS;
-    no thread flag is added by default because any XLA flag changes JAX's persistent-cache key:
-    with --xla_cpu_multi_thread_eigen=false a worker recompiled everything the in-process runs had
-    cached (first MJX push 132 s instead of about 15 s) while its thread count stayed the same.
-    """
-    n = str(len(cores))
-    flags = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), os.environ.get("NPDPW_WORKER_XLA_FLAGS", "")) if f)
-    return {"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n, "XLA_FLAGS": flags,
-            "NPDPW_WORKER_CORES": ",".join(map(str, cores))}
-
-
-def _worker_main(worker_id: int, cores: list[int], tasks, results) -> None:
-    """A pool worker: pin to ``cores``, then run trials from ``tasks`` until None."""
-    os.sched_setaffinity(0, cores)  # before jax initialises its thread pools (they size to this)
-    while True:
-        item = tasks.get()
-        if item is None:
-            return
-        task_id, spec, config, fn = item
-        try:
-            results.put((worker_id, task_id, True, (fn or execute)(spec, config)))
-        except Exception as e:  # noqa: BLE001
-            results.put((worker_id, task_id, False, _error_text(e)))
-
-
-def _pick(pending: list[TrialSpec], seen: list[set], i: int) -> int:
-    """Index of the next trial for worker ``i``: one of a (table, planner) it has compiled, else
-    one no other worker has, else the first (so workers split the compilation between them)."""
-    mine = [k for k, s in enumerate(pending) if (s.table, s.planner) in seen[i]]
-    if mine:
-        return mine[0]
-    others = set().union(*(seen[w] for w in range(len(seen)) if w != i))
-    return next((k for k, s in enumerate(pending) if (s.table, s.planner) not in others), 0)
-
-
-class PoolRunner:
-    """``workers`` spawned processes, each pinned to its share of the cores (`core_shares`).
-
-    Each worker keeps its own models, agents and compiled code (`execute`), and is handed
-    trials one at a time, preferring trials of a (table, planner) it has already compiled. A
-    worker that dies (segfault, out of memory) fails its trial and is replaced. ``execute_fn``
-    (importable by name, as pickle sends functions) replaces `execute` in the workers (tests).
-    """
-
-    def __init__(self, config: ExperimentConfig, workers: int, execute_fn: Callable | None = None):
-        import multiprocessing as mp
-
-        self.config = config.to_dict()
-        self.execute_fn = execute_fn
-        self.ctx = mp.get_context("spawn")  # never fork a process that has started XLA
-        self.shares = core_shares(workers)
-        self.results = self.ctx.Queue()
-        self.procs: list[Any] = [None] * workers
-        self.queues: list[Any] = [None] * workers
-        for i in range(workers):
-            self._start(i)
-
-    def _start(self, i: int) -> None:
-        q = self.ctx.Queue()
-        env = worker_env(self.shares[i])
-        saved = {k: os.environ.get(k) for k in env}
-        os.environ.update(env)  # spawned children copy the environment at start
-        try:
-            p = self.ctx.Process(target=_worker_main, args=(i, self.shares[i], q, self.results), daemon=True)
-            p.start()
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
-        self.procs[i], self.queues[i] = p, q
-
-    def run(self, specs: list[TrialSpec]) -> Iterator[tuple[TrialSpec, bool, Any]]:
-        pending = list(specs)
-        busy: dict[int, tuple[int, TrialSpec]] = {}  # worker -> (task id, trial)
-        seen: list[set] = [set() for _ in self.procs]
-        next_id = 0
-        while pending or busy:
-            for i in range(len(self.procs)):
-                if i in busy or not pending:
-                    continue
-                j = _pick(pending, seen, i)
-                s = pending.pop(j)
-                seen[i].add((s.table, s.planner))
-                busy[i] = (next_id, s)
-                self.queues[i].put((next_id, s.to_dict(), self.config, self.execute_fn))
-                next_id += 1
-            try:
-                wid, task_id, ok, payload = self.results.get(timeout=0.5)
-                if wid in busy and busy[wid][0] == task_id:
-                    yield busy.pop(wid)[1], ok, payload
-            except queue.Empty:
-                pass
-            for i, p in enumerate(self.procs):
-                if i in busy and not p.is_alive():
-                    _, s = busy.pop(i)
-                    code = p.exitcode
-                    seen[i] = set()
-                    self._start(i)
-                    yield s, False, f"WorkerDied: worker {i} exited with code {code} during the trial"
-
-    def close(self):
-        for q in self.queues:
-            try:
-                q.put(None)
-            except (OSError, ValueError):
-                pass
-        for p in self.procs:
-            p.join(timeout=10)
-            if p.is_alive():
-                p.terminate()
-
-
-def _ray_execute(spec, config):
-    try:
-        return True, execute(spec, config)
-    except Exception as e:  # noqa: BLE001
-        return False, _error_text(e)
-
-
-class RayRunner:
-    """Trials as Ray tasks (``address``: a cluster address, or "auto": the running cluster, else a
-    new local one). Each task asks for ``cpus_per_trial`` CPUs; a Ray worker process keeps its
-    models and compiled agents across the tasks it runs. Needs the ``ray`` extra."""
-
-    def __init__(self, config: ExperimentConfig, address: str, cpus_per_trial: int = 1):
-        try:
-            import ray
-        except ImportError:
-            raise ValueError("--ray needs Ray: pip install -e '.[ray]'") from None
-        self.ray = ray
-        self.config = config.to_dict()
-        env = {"env_vars": {k: v for k, v in worker_env(list(range(cpus_per_trial))).items()
-                            if v and k != "NPDPW_WORKER_CORES"}}
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        env["env_vars"]["PYTHONPATH"] = os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
-        self._owns = not ray.is_initialized()
-        if self._owns:
-            kwargs = dict(runtime_env=env, log_to_driver=False, include_dashboard=False)
-            try:
-                if address == "auto":
-                    try:
-                        ray.init(address="auto", **kwargs)
-                    except (ConnectionError, RuntimeError):
-                        ray.init(**kwargs)  # no cluster running: a local one
-                else:
-                    ray.init(address=address, **kwargs)
-            except Exception as e:  # noqa: BLE001 - Ray raises several types for a bad address
-                raise ValueError(f"cannot start or reach Ray at {address!r}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
-        self.remote = ray.remote(num_cpus=cpus_per_trial, max_retries=0)(_ray_execute)
-
-    def run(self, specs: list[TrialSpec]) -> Iterator[tuple[TrialSpec, bool, Any]]:
-        ray = self.ray
-        refs = {self.remote.remote(s.to_dict(), self.config): s for s in specs}
-        while refs:
-            done, _ = ray.wait(list(refs), num_returns=1)
-            for ref in done:
-                s = refs.pop(ref)
-                try:
-                    ok, payload = ray.get(ref)
-                except Exception as e:  # noqa: BLE001 - the worker died or Ray failed the task
-                    ok, payload = False, _error_text(e)
-                yield s, ok, payload
-
-    def close(self):
-        if self._owns:
-            self.ray.shutdown()
-
-
-# ----------------------------------------------------------------------------------------------
 # The sweep.
 
 
@@ -813,26 +614,30 @@ def prepare_sweep(config: ExperimentConfig, out: str) -> tuple[ResultsFolder, di
 
 def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_address: str | None = None,
               progress: bool = True, retry_failed: bool = False, execute_fn: Callable | None = None,
-              prepared: tuple | None = None) -> SweepOutcome:
+              prepared: tuple | None = None, trial_timeout: float | None = None) -> SweepOutcome:
     """Run the trials of ``config`` not yet in folder ``out``; return the folder's summary.
 
     ``workers`` 0 runs in this process, N > 0 on N pinned worker processes; ``ray_address`` runs on
     Ray instead. A trial that fails is retried once, then recorded as failed with its error.
     ``retry_failed`` also re-runs trials the folder has as failed. ``execute_fn(spec, config)``
-    replaces `execute` (tests; for workers it must be importable by name).
+    replaces `execute` (tests; for workers it must be importable by name). ``trial_timeout``
+    (seconds, workers only) kills a worker whose trial runs longer and fails that trial.
     """
+    if trial_timeout is not None and (workers <= 0 or ray_address):
+        raise ValueError("a trial timeout needs worker processes (--workers N with N >= 1, not --ray)")
     folder, doc, records = prepared or prepare_sweep(config, out)
     latest = latest_by_trial(records)
     todo = [s for s in config.specs() if s.key not in latest or (retry_failed and latest[s.key].get("failed"))]
     skipped = len(config.specs()) - len(todo)
     runner = None
     if todo:  # before anything is written: a Ray that cannot start is bad input
+        fn = execute_fn or execute
         if ray_address:
-            runner = RayRunner(config, ray_address)
+            runner = runners.RayRunner(config.to_dict(), ray_address, fn)
         elif workers > 0:
-            runner = PoolRunner(config, workers, execute_fn)
+            runner = runners.PoolRunner(config.to_dict(), workers, fn, trial_timeout)
         else:
-            runner = InProcessRunner(config, execute_fn)
+            runner = runners.InProcessRunner(config.to_dict(), fn)
     failed = ran = 0
     bar = _progress_bar(len(config.specs()), skipped, progress) if runner is not None else None
     attempts: dict[tuple, int] = {}

@@ -71,6 +71,9 @@ class PushProblem:
         outcome) or "random" (uniform angle).
       rollout_candidates: angles scored per greedy rollout step.
       discount: gamma of the rollout return (the paper's 0.8; use the planner's).
+      rollout_extra: None: every rollout runs ``rollout_depth`` pushes; k >= 0: the new node's
+        remaining tree depth plus k pushes, at most ``rollout_depth`` (k = 0: Algorithm 1's
+        ``Rollout(hao, d - 1)``, every return spans the tree's depth).
     """
 
     table: Table
@@ -79,6 +82,7 @@ class PushProblem:
     rollout_policy: str = "greedy"
     rollout_candidates: int = 8
     discount: float = 0.8
+    rollout_extra: int | None = None
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
@@ -91,6 +95,8 @@ class PushProblem:
             raise ValueError(f"PushProblem.rollout_candidates must be an int >= 1, got {self.rollout_candidates!r}")
         if not (0.0 < self.discount <= 1.0):
             raise ValueError(f"PushProblem.discount must be in (0, 1], got {self.discount!r}")
+        if self.rollout_extra is not None and not (isinstance(self.rollout_extra, int) and self.rollout_extra >= 0):
+            raise ValueError(f"PushProblem.rollout_extra must be None or an int >= 0, got {self.rollout_extra!r}")
         object.__setattr__(self, "com_range", tuple(float(v) for v in self.com_range))
 
     def reward(self, pose: jax.Array) -> jax.Array:
@@ -106,8 +112,9 @@ class PushProblem:
         """World push angles uniform in [0, 2 pi)."""
         return jax.random.uniform(key, shape, jnp.float32, 0.0, TWO_PI)
 
-    def rollout(self, key: jax.Array, pose: jax.Array, predict) -> jax.Array:
-        """Discounted return of ``rollout_depth`` pushes from ``pose`` [3] (one belief, no batch).
+    def rollout(self, key: jax.Array, pose: jax.Array, predict, steps=None) -> jax.Array:
+        """Discounted return of ``steps`` (scalar int <= ``rollout_depth``; None: all) pushes from
+        ``pose`` [3] (one belief, no batch); it stops at a terminal pose.
 
         ``predict(pose [3], angles [K]) -> Gaussian(mean [K, 3], std [K, 3])`` gives the model's
         block-frame outcomes of K world-angle pushes from ``pose``. The greedy policy picks the
@@ -117,8 +124,11 @@ class PushProblem:
             return jnp.zeros((), jnp.float32)
         k = self.rollout_candidates if self.rollout_policy == "greedy" else 1
 
-        def body(carry, key):
+        def body(carry, xs):
             pose, ret, disc, alive = carry
+            key, i = xs
+            if steps is not None:
+                alive = alive & (i < steps)
             k_a, k_o = jax.random.split(key)
             g = predict(pose, self.random_angles(k_a, (k,)))
             if k > 1:  # one-hot select (cheaper than a gather under vmap on CPU)
@@ -133,7 +143,8 @@ class PushProblem:
             return (new, ret, disc * self.discount, alive), None
 
         init = (pose, jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32), ~self.terminal(pose))
-        (_, ret, _, _), _ = jax.lax.scan(body, init, jax.random.split(key, self.rollout_depth), unroll=True)
+        xs = (jax.random.split(key, self.rollout_depth), jnp.arange(self.rollout_depth))
+        (_, ret, _, _), _ = jax.lax.scan(body, init, xs, unroll=True)
         return ret
 
 
@@ -192,9 +203,10 @@ class NPTBeliefModel:
         q = pnp_lib.encode(pnp, belief.history, belief.mask)
         return belief._replace(z_mean=q.mean, z_std=q.std)
 
-    def step(self, pnp, key, belief: NPTBelief, action) -> Transition:
-        """B prepared beliefs (leaves [B, ...]), actions [B, 1] world angles -> `Transition`
-        (observation [B, 3]: the new pose). The child's q is the parent's until it is prepared."""
+    def step(self, pnp, key, belief: NPTBelief, action, depth=None) -> Transition:
+        """B prepared beliefs (leaves [B, ...]), actions [B, 1] world angles, remaining depths [B]
+        of the new beliefs (None: 0) -> `Transition` (observation [B, 3]: the new pose). The
+        child's q is the parent's until it is prepared."""
         if pnp.config.deterministic_path:
             raise ValueError("NPT-DPW needs a PNP without a deterministic path")
         b = action.shape[0]
@@ -206,21 +218,23 @@ class NPTBeliefModel:
         row = jnp.concatenate([rel[:, None], outcome], axis=1)
         history, mask = jax.vmap(_append)(belief.history, belief.mask, row)
         new = belief._replace(pose=pose, history=history, mask=mask)
-        value = jax.vmap(self._rollout, in_axes=(None, 0, 0, 0))(pnp, jax.random.split(k_r, b), z, pose)
+        steps = pf.rollout_steps(self.problem.rollout_depth, self.problem.rollout_extra, depth, b)
+        value = jax.vmap(self._rollout, in_axes=(None, 0, 0, 0, 0))(pnp, jax.random.split(k_r, b), z, pose, steps)
         return Transition(pose, self.problem.reward(pose), new, self.problem.terminal(pose), value)
 
     def sample_actions(self, pnp, key, belief: NPTBelief, num: int):
         """[B, num, 1] world angles uniform in [0, 2 pi) (the paper's action sampling)."""
         return self.problem.random_angles(key, (belief.pose.shape[0], num, 1))
 
-    def _rollout(self, pnp, key, z, pose):
-        """Rollout from one pose [3] with latent z [Z] (the sample that generated the push)."""
+    def _rollout(self, pnp, key, z, pose, steps):
+        """Rollout of ``steps`` pushes from one pose [3] with latent z [Z] (the sample that
+        generated the push)."""
 
         def predict(pose, angles):
             g = pnp_lib.decode_targets(pnp, z[None, None], angle_wrap(angles - pose[2])[None, :, None])
             return pnp_lib.Gaussian(g.mean[0, 0], g.std[0, 0])
 
-        return self.problem.rollout(key, pose, predict)
+        return self.problem.rollout(key, pose, predict, steps)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -277,7 +291,8 @@ def _pft_model(problem: PushProblem) -> ParticleModel:
 
 def pft_belief_model(problem: PushProblem, filter_config: ParticleFilterConfig = ParticleFilterConfig()) -> ParticleBeliefModel:
     """`ParticleBeliefModel` for PFT-DPW and the oracle (hashable: one compilation per problem)."""
-    return ParticleBeliefModel(pft_model(problem), filter_config, problem.rollout_depth, problem.discount)
+    return ParticleBeliefModel(pft_model(problem), filter_config, problem.rollout_depth, problem.discount,
+                               problem.rollout_extra)
 
 
 def particle_states(pose: jax.Array, coms: jax.Array) -> jax.Array:
@@ -563,17 +578,45 @@ def is_planner(name: str) -> bool:
     return name in PLANNERS or parse_pft(name) is not None
 
 
+# Rollout settings of the pushing planners (`PushProblem` fields; `make_agent` keywords).
+DEFAULT_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=None)
+
+
+def search_settings(settings: dict[str, Any] | None) -> tuple[DPWConfig, dict[str, Any]]:
+    """`DEFAULT_DPW` with the `DPWConfig` fields of ``settings`` replaced, and the `make_agent`
+    rollout keywords (`DEFAULT_ROLLOUT` with the rest replaced). ValueError names a bad key or value.
+
+    Example: ``search_settings({"k_action": 1.0, "rollout_extra": 0})``.
+    """
+    settings = dict(settings or {})
+    dpw_fields = {f.name for f in dataclasses.fields(DPWConfig)} - {"num_simulations", "time_budget"}
+    unknown = set(settings) - dpw_fields - set(DEFAULT_ROLLOUT)
+    if unknown:
+        raise ValueError(f"unknown search setting(s) {sorted(unknown)}; choose from "
+                         f"{sorted(dpw_fields | set(DEFAULT_ROLLOUT))}")
+    dpw = DEFAULT_DPW.replace(**{k: v for k, v in settings.items() if k in dpw_fields})
+    rollout = {**DEFAULT_ROLLOUT, **{k: v for k, v in settings.items() if k in DEFAULT_ROLLOUT}}
+    PushProblem(Table("check", (((0, 0), (1, 0), (1, 1)),), (), (0.6, 0.3, 0.0), (0.7, 0.2)),
+                **rollout)  # raises ValueError naming a bad rollout value
+    return dpw, rollout
+
+
 def make_agent(name: str, table: Table, models: Models, budget: float | None = None, dpw: DPWConfig | None = None,
-               *, rollout_depth: int = 3, rollout_policy: str = "greedy", max_history: int = 10,
+               *, rollout_depth: int = DEFAULT_ROLLOUT["rollout_depth"],
+               rollout_policy: str = DEFAULT_ROLLOUT["rollout_policy"],
+               rollout_candidates: int = DEFAULT_ROLLOUT["rollout_candidates"],
+               rollout_extra: int | None = DEFAULT_ROLLOUT["rollout_extra"], max_history: int = 10,
                filter_config: ParticleFilterConfig = ParticleFilterConfig()):
     """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
     ``oracle``, ``greedy`` or ``random``.
 
     ``budget`` is the planning time per push [s] (overrides ``dpw``'s budget); ``dpw`` defaults to
-    `DEFAULT_DPW`. Raises ValueError for an unknown name or a model the planner needs but lacks.
+    `DEFAULT_DPW`; the rollout keywords are `PushProblem`'s. Raises ValueError for an unknown
+    name or a model the planner needs but lacks.
     """
     discount = (dpw or DEFAULT_DPW).discount
-    problem = PushProblem(table, models.sim.com_range, rollout_depth, rollout_policy, discount=discount)
+    problem = PushProblem(table, models.sim.com_range, rollout_depth, rollout_policy, rollout_candidates,
+                          discount=discount, rollout_extra=rollout_extra)
 
     def need(model, what):
         if model is None:

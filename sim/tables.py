@@ -83,14 +83,20 @@ class Table:
         return xp.sqrt(xp.sum((xy - g) ** 2, axis=-1))
 
     def reward(self, xy):
-        """Paper Eq. 1: -10 * distance - 100 * fallen + 10000 * inRange, for block centres [..., 2]."""
+        """Paper Eq. 1: -10 * distance - 100 * fallen + 10000 * inRange, for block centres [..., 2].
+
+        inRange is `in_goal`: within the goal radius *and on the table*. The goal disc may overlap
+        the table's edge (14% of it does on strip and ring); a block that fell there is fallen,
+        not at the goal, and earns -100 - 10 d, never the goal reward.
+        """
         d = self.goal_distance(xy)
-        fallen = ~self.on_table(xy)
-        in_range = d <= self.goal_radius
-        return -DISTANCE_WEIGHT * d - FALL_PENALTY * fallen + GOAL_REWARD * in_range
+        on = self.on_table(xy)
+        in_range = (d <= self.goal_radius) & on
+        return -DISTANCE_WEIGHT * d - FALL_PENALTY * ~on + GOAL_REWARD * in_range
 
     def in_goal(self, xy):
-        return self.goal_distance(xy) <= self.goal_radius
+        """True where points [..., 2] are within the goal radius and on the table. numpy or jax."""
+        return (self.goal_distance(xy) <= self.goal_radius) & self.on_table(xy)
 
     def progress(self, xy):
         """Fraction of the start-to-goal distance covered (1 at the goal, <0 if further away)."""

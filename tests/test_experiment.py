@@ -152,39 +152,6 @@ def test_failed_trial_is_retried_once_then_recorded(tmp_path):
     assert again.ran == 1 and again.rows[0]["trials"] == 2 and again.rows[0]["crashed"] == 0
 
 
-def crash_some_trials(spec, config):
-    """Runs in a pool worker (pickled by name): trial 1 raises, trial 2 kills its worker."""
-    if spec["trial"] == 1:
-        raise RuntimeError("trial 1 always fails")
-    if spec["trial"] == 2:
-        os._exit(3)
-    rec = ex.execute(spec, config)
-    rec["worker_cores"] = os.environ.get("NPDPW_WORKER_CORES")
-    rec["affinity"] = sorted(os.sched_getaffinity(0))
-    return rec
-
-
-def test_worker_pool_retries_then_records_crashes_and_dead_workers(tmp_path):
-    cfg = small(planners=("random",), trials=3, max_steps=1)
-    res = ex.run_sweep(cfg, str(tmp_path / "w"), workers=2, progress=False, execute_fn=crash_some_trials)
-    by = {r["trial"]: r for r in ex.read_records(str(tmp_path / "w"))}
-    assert sorted(by) == [0, 1, 2] and res.failed == 2
-    assert not by[0]["failed"] and by[0]["steps"] == 1
-    assert by[0]["affinity"] == [int(c) for c in by[0]["worker_cores"].split(",")]  # pinned to its share
-    assert by[1]["failed"] and by[1]["attempts"] == 2 and "trial 1 always fails" in by[1]["error"]
-    assert by[2]["failed"] and by[2]["attempts"] == 2 and "WorkerDied" in by[2]["error"]
-
-
-def test_core_shares_and_worker_env(monkeypatch):
-    assert ex.core_shares(2, [0, 1, 2, 3]) == [[0, 1], [2, 3]]
-    assert ex.core_shares(3, [0, 1]) == [[0], [1], [0]]
-    monkeypatch.setenv("XLA_FLAGS", "--xla_a=1")
-    monkeypatch.setenv("NPDPW_WORKER_XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
-    env = ex.worker_env([3])
-    assert env["XLA_FLAGS"] == "--xla_a=1 --xla_cpu_multi_thread_eigen=false" and env["OMP_NUM_THREADS"] == "1"
-    assert env["NPDPW_WORKER_CORES"] == "3"
-
-
 def test_ray_runner_on_a_local_instance(tmp_path):
     pytest.importorskip("ray", reason="Ray is the optional extra: pip install -e '.[ray]'")
     cfg = small(planners=("random",), trials=1, max_steps=1)

@@ -55,7 +55,7 @@ class BeliefModel(Protocol):
     arguments of the jitted call, not constants baked into it.
     """
 
-    def step(self, params: Params, key: PRNGKey, belief: Belief, action: Array) -> Transition:
+    def step(self, params: Params, key: PRNGKey, belief: Belief, action: Array, depth: Array) -> Transition:
         """Simulate one step from B beliefs.
 
         Args:
@@ -63,6 +63,9 @@ class BeliefModel(Protocol):
           key: a PRNG key for this call (split it over the batch yourself).
           belief: pytree, leaves [B, ...].
           action: [B, A] actions taken at those beliefs.
+          depth: [B] int32 remaining depth d - 1 >= 0 of the new beliefs: Algorithm 1's
+            ``Rollout(hao, d - 1)`` estimates the value of the next ``depth`` steps (a model may
+            roll out further, or ignore it).
 
         Returns:
           `Transition` with batch B; ``belief`` has the same structure, trailing shapes and dtypes
@@ -111,6 +114,9 @@ def _is_real(x: Any) -> bool:
     return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
 
 
+FINAL_ACTIONS = ("q", "visits")
+
+
 @dataclasses.dataclass(frozen=True)
 class DPWConfig:
     """Settings of MCTS with double progressive widening (PFT-DPW / NPT-DPW).
@@ -147,6 +153,13 @@ class DPWConfig:
     # per size); True always pads to batch_size: one compile, for models slow to compile.
     pad_to_batch_size: bool = False
     num_proposed_actions: int = 16  # K: actions asked of sample_actions per call (per node)
+    # UCB on Q normalised per node to [0, 1] by the min and max Q of its evaluated children
+    # (as MuZero / mctx normalise by min-max statistics), so ``exploration`` is in units of the
+    # node's own Q spread, whatever the scale of the rewards. False: raw Q (Sunberg's PFT-DPW).
+    normalize_q: bool = False
+    # The root action a plan returns: "q" the highest Q (PFT-DPW, MCTS.jl), "visits" the most
+    # completed simulations, ties broken by Q (the robust child; MuZero, mctx).
+    final_action: str = "q"
 
     def __post_init__(self):
         if self.num_simulations is None and self.time_budget is None:
@@ -174,8 +187,10 @@ class DPWConfig:
             v = getattr(self, name)
             if not (_is_real(v) and 0.0 <= v <= 1.0):
                 _fail(name, "in [0, 1]", v)
+        if self.final_action not in FINAL_ACTIONS:
+            _fail("final_action", f"one of {FINAL_ACTIONS}", self.final_action)
         for name in ("action_widening", "merge_repeated_observations", "value_at_depth_limit",
-                     "pad_to_batch_size"):
+                     "pad_to_batch_size", "normalize_q"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 _fail(name, "a bool", getattr(self, name))
         if not (_is_int(self.batch_size) and self.batch_size >= 1):
@@ -194,7 +209,7 @@ class DPWConfig:
 class PlanResult:
     """What one plan returns. Root children are listed in the order they were added."""
 
-    action: np.ndarray  # [A] the root action with the highest Q (PFT-DPW's final choice)
+    action: np.ndarray  # [A] the chosen root action (`DPWConfig.final_action`)
     action_index: int  # its index among the root children
     root_actions: np.ndarray  # [C, A] actions of the C root children
     root_q: np.ndarray  # [C] float64 Q(b0, a); nan for a child with no completed simulation

@@ -93,6 +93,29 @@ def _root_leaves(belief: Any) -> tuple[list[np.ndarray], Any]:
     return [np.asarray(jnp.asarray(x))[None] for x in leaves], treedef
 
 
+def _normalized_ucb(q: np.ndarray, inv_sqrt_n: np.ndarray, k: float) -> int:
+    """argmax over a node's children of Qn + k / sqrt(N), Qn = (Q - min) / (max - min) over the
+    evaluated children (Q > -1e299); children with all simulations in flight keep their virtual
+    loss (-1e300 x in flight) and rank below every evaluated one. q, inv_sqrt_n: [m]."""
+    valid = q > -1e299
+    qv = q[valid]
+    lo, hi = (float(qv.min()), float(qv.max())) if qv.size else (0.0, 0.0)
+    scale = 1.0 / (hi - lo) if hi > lo else 0.0
+    score = np.where(valid, (q - lo) * scale + k * inv_sqrt_n, q)
+    return int(score.argmax())
+
+
+def _final_action(root_q: np.ndarray, root_n: np.ndarray, rule: str) -> int:
+    """Index of the root child a plan returns: highest Q ("q") or most completed simulations,
+    ties by Q ("visits"); 0 when no child completed a simulation. root_q [C] (nan: none), root_n [C]."""
+    if not np.any(root_n > 0):
+        return 0
+    if rule == "visits":
+        top = np.flatnonzero(root_n == root_n.max())
+        return int(top[np.nanargmax(root_q[top])])
+    return int(np.nanargmax(root_q))
+
+
 def _bucket(n: int, cap: int) -> int:
     """Padded batch size for n expansions: the next power of two, at most ``cap``."""
     b = 1
@@ -240,7 +263,7 @@ class DPWPlanner:
         for b in self.buckets():
             rows = np.zeros(b, np.int64)
             out = self._expand(params, key, 0, [x[rows] for x in leaves], pool[0, :1][rows],
-                               treedef=treedef)
+                               np.zeros(b, np.int32), treedef=treedef)
             jax.block_until_ready(out)
 
     def plan(self, params: Params, key: PRNGKey, belief: Any) -> PlanResult:
@@ -256,13 +279,13 @@ class DPWPlanner:
                 gc.enable()
 
 
-def _expand_impl(params, key, counter, leaves, actions, *, model, num, treedef):
-    """The one model call per round: step B (belief, action) pairs, propose actions at the new
-    beliefs. Returns (observation [B, O], [3, B] reward / terminal / value, pool [B, K, A],
-    *leaves of the new beliefs [B, ...])."""
+def _expand_impl(params, key, counter, leaves, actions, depths, *, model, num, treedef):
+    """The one model call per round: step B (belief, action) pairs whose new beliefs have
+    ``depths`` [B] remaining depth, propose actions at the new beliefs. Returns (observation
+    [B, O], [3, B] reward / terminal / value, pool [B, K, A], *leaves of the new beliefs [B, ...])."""
     k_step, k_prop = jax.random.split(jax.random.fold_in(key, counter))
     belief = jax.tree.unflatten(treedef, leaves)
-    tr = model.step(params, k_step, belief, actions)
+    tr = model.step(params, k_step, belief, actions, depths)
     pool = model.sample_actions(params, k_prop, tr.belief, num)
     new_leaves, new_def = jax.tree.flatten(tr.belief)
     batch = actions.shape[0]
@@ -326,6 +349,7 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
     widen_actions = cfg.action_widening
     merge = cfg.merge_repeated_observations
     depth_value = cfg.value_at_depth_limit
+    normalize = cfg.normalize_q
     expand_fn, propose_fn, prepare_fn = planner._expand, planner._propose, planner._prepare
 
     root_leaves, treedef = _root_leaves(belief)
@@ -466,6 +490,10 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
                     slot = node[1]
                     node[1] = slot + 1
                     a = acts[slot]
+                elif normalize:  # UCB on Q min-max normalised over the node's evaluated children
+                    k = c * sqrt(log(n_h)) if n_h > 1 else 0.0
+                    slot = _normalized_ucb(node[2][:m], node[3][:m], k)
+                    a = acts[slot]
                 else:  # UCB: argmax Q(ha) + c sqrt(log N(h)) / sqrt(N(ha))
                     k = c * sqrt(log(n_h)) if n_h > 1 else 0.0
                     if m <= _SMALL_UCB:
@@ -558,7 +586,8 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
                 for p in todo_ids:
                     prepared[p] = True
                 counter[0] += 1
-        out = expand_fn(params, key, counter[0], beliefs.gather(parents), act_store.data[aids],
+        depths = np.asarray([e[3] for e in expansions] + [expansions[-1][3]] * (size - n), np.int32)
+        out = expand_fn(params, key, counter[0], beliefs.gather(parents), act_store.data[aids], depths,
                         treedef=treedef)
         counter[0] += 1
         out = [np.asarray(x) for x in out]
@@ -626,7 +655,7 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
     root = [] if b_node[0] is None else b_node[0][0]
     root_n = np.asarray([a_done[a] for a in root], np.int64)
     root_q = np.asarray([a_q[a] if a_done[a] > 0 else math.nan for a in root], np.float64)
-    best = int(np.nanargmax(root_q)) if np.any(root_n > 0) else 0
+    best = _final_action(root_q, root_n, cfg.final_action)
     root_actions = act_store.data[np.asarray(root, np.int64)] if root else act_store.data[:0]
     if tree.observations is None:
         tree.observations = RowStore((0,), np.float32, 1)

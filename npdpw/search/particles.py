@@ -300,15 +300,18 @@ class ParticleBeliefModel:
     Attributes:
       model: the problem's `ParticleModel`.
       filter: `ParticleFilterConfig` of the belief update inside the tree.
-      rollout_depth: steps of the rollout estimate at a new node (separate from the tree depth;
-        0 gives a value of 0).
+      rollout_depth: the most steps of the rollout estimate at a new node (0 gives a value of 0).
       rollout_discount: discount of the rollout return (use the planner's discount).
+      rollout_extra: None: always ``rollout_depth`` steps (separate from the tree depth); k >= 0:
+        the new node's remaining depth plus k steps, at most ``rollout_depth`` (k = 0 is
+        Algorithm 1's ``Rollout(hao, d - 1)``: every return spans the tree's depth).
     """
 
     model: ParticleModel
     filter: ParticleFilterConfig = ParticleFilterConfig()
     rollout_depth: int = 10
     rollout_discount: float = 0.8
+    rollout_extra: int | None = None
 
     def __post_init__(self):
         if not (isinstance(self.rollout_depth, int) and self.rollout_depth >= 0):
@@ -317,11 +320,17 @@ class ParticleBeliefModel:
         if not (0.0 < self.rollout_discount <= 1.0):
             raise ValueError(f"ParticleBeliefModel.rollout_discount must be in (0, 1], got "
                              f"{self.rollout_discount!r}")
+        if self.rollout_extra is not None and not (isinstance(self.rollout_extra, int) and self.rollout_extra >= 0):
+            raise ValueError(f"ParticleBeliefModel.rollout_extra must be None or an int >= 0, got "
+                             f"{self.rollout_extra!r}")
 
-    def step(self, params, key, belief: ParticleBelief, action) -> Transition:
-        """B particle beliefs (leaves [B, P, ...]) and actions [B, A] -> `Transition`."""
-        keys = jax.random.split(key, action.shape[0])
-        return jax.vmap(self._step_one, in_axes=(None, 0, 0, 0))(params, keys, belief, action)
+    def step(self, params, key, belief: ParticleBelief, action, depth=None) -> Transition:
+        """B particle beliefs (leaves [B, P, ...]), actions [B, A], remaining depths [B] of the new
+        beliefs (None: 0) -> `Transition`."""
+        b = action.shape[0]
+        keys = jax.random.split(key, b)
+        steps = rollout_steps(self.rollout_depth, self.rollout_extra, depth, b)
+        return jax.vmap(self._step_one, in_axes=(None, 0, 0, 0, 0))(params, keys, belief, action, steps)
 
     def sample_actions(self, params, key, belief: ParticleBelief, num: int):
         """[B, num, A] actions from ``model.sample_action``."""
@@ -335,7 +344,7 @@ class ParticleBeliefModel:
             return jnp.zeros(states.shape[:1], bool)
         return jax.vmap(self.model.is_terminal, in_axes=(None, 0))(params, states).astype(bool)
 
-    def _step_one(self, params, key, belief: ParticleBelief, action) -> Transition:
+    def _step_one(self, params, key, belief: ParticleBelief, action, steps) -> Transition:
         m = self.model
         k_pick, k_gen, k_prop, k_res, k_roll = jax.random.split(key, 5)
         # s_o ~ b, o ~ G(s_o, a)
@@ -349,11 +358,11 @@ class ParticleBeliefModel:
         reward = jnp.sum(jnp.where(new.active, w * rewards, 0.0))
         terminal = jnp.all(self._terminal(params, particles) | ~new.active)
         new = _maybe_resample(k_res, new, self.filter)
-        value = self._rollout(params, k_roll, new)
+        value = self._rollout(params, k_roll, new, steps)
         return Transition(jnp.reshape(obs, (-1,)), reward, new, terminal, value)
 
-    def _rollout(self, params, key, belief: ParticleBelief):
-        """Discounted return of ``rollout_depth`` steps from a state drawn from the belief."""
+    def _rollout(self, params, key, belief: ParticleBelief, steps):
+        """Discounted return of ``steps`` (<= ``rollout_depth``) steps from a state drawn from the belief."""
         if self.rollout_depth == 0:
             return jnp.zeros((), belief.particles.dtype)
         m = self.model
@@ -361,8 +370,10 @@ class ParticleBeliefModel:
         s = sample(k0, belief)
         dtype = belief.particles.dtype
 
-        def body(carry, k):
+        def body(carry, xs):
             s, ret, disc, alive = carry
+            k, i = xs
+            alive = alive & (i < steps)
             k_a, k_g = jax.random.split(k)
             if m.rollout_action is not None:
                 a = m.rollout_action(params, k_a, s)
@@ -378,9 +389,18 @@ class ParticleBeliefModel:
         init_carry = (s, jnp.zeros((), dtype), jnp.ones((), dtype), jnp.ones((), bool))
         if m.is_terminal is not None:
             init_carry = init_carry[:3] + (~m.is_terminal(params, s).astype(bool),)
-        (_, ret, _, _), _ = jax.lax.scan(body, init_carry,
-                                         jax.random.split(key, self.rollout_depth))
+        (_, ret, _, _), _ = jax.lax.scan(body, init_carry, (jax.random.split(key, self.rollout_depth),
+                                                            jnp.arange(self.rollout_depth)))
         return ret.astype(dtype)
+
+
+def rollout_steps(rollout_depth: int, rollout_extra: int | None, depth, batch: int):
+    """[B] int32 rollout steps of B new nodes: ``rollout_depth`` (``rollout_extra`` None), else
+    min(depth + rollout_extra, rollout_depth) with ``depth`` [B] their remaining tree depth."""
+    if rollout_extra is None or depth is None:
+        full = rollout_depth if rollout_extra is None else min(rollout_extra, rollout_depth)
+        return jnp.full((batch,), full, jnp.int32)
+    return jnp.minimum(jnp.asarray(depth, jnp.int32) + rollout_extra, rollout_depth)
 
 
 def batch_beliefs(beliefs: list[ParticleBelief]) -> ParticleBelief:

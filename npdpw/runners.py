@@ -1,0 +1,344 @@
+"""Where a sweep's trials execute: in this process, on a pool of worker processes, or on Ray.
+
+Each runner's ``run(specs)`` yields ``(spec, ok, record or error text)`` once per trial, in the
+order trials finish; ``close()`` releases the workers. ``execute_fn(spec_dict, config_dict)``
+runs one trial (`npdpw.experiment.execute`; tests pass scripted ones, importable by name for the
+pool, as pickle sends functions by reference).
+
+The pool (`PoolRunner`) gives every worker process its own duplex pipe: the parent sends a
+trial, the worker runs it and sends the result back on the same pipe from its main thread.
+Nothing is shared between workers, so a worker that dies at any point (raises, exits, is killed
+with SIGKILL before, during or after sending its result) can only lose its own trial, and the
+parent finds out from the pipe (end of file) or the process sentinel, never by waiting. The
+earlier design shared one `multiprocessing.Queue` for all results: its writes go through a
+feeder thread that holds a lock shared by every worker, and a worker that died while its feeder
+held that lock (or was halfway through writing a message) left the queue unusable for all of
+them, so the parent waited forever for a result that no worker could send (issue 9).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import traceback
+from typing import Any, Callable, Iterator
+
+
+def error_text(e: BaseException) -> str:
+    """One trial's error for its failed record: type, message and the last frames (<= 4000 chars)."""
+    tb = traceback.format_exception(type(e), e, e.__traceback__)
+    return f"{type(e).__name__}: {e} | {''.join(tb[-3:]).strip()}"[:4000]
+
+
+class InProcessRunner:
+    """Trials one after another in this process."""
+
+    def __init__(self, config: dict[str, Any], execute_fn: Callable):
+        self.config, self.execute_fn = config, execute_fn
+
+    def run(self, specs) -> Iterator[tuple[Any, bool, Any]]:
+        for s in specs:
+            try:
+                yield s, True, self.execute_fn(s.to_dict(), self.config)
+            except Exception as e:  # noqa: BLE001 - a crashed trial is recorded, never dropped
+                yield s, False, error_text(e)
+
+    def close(self):
+        pass
+
+
+def core_shares(workers: int, cores: list[int] | None = None) -> list[list[int]]:
+    """Split the usable cores into ``workers`` disjoint shares (round-robin when there are more
+    workers than cores: then shares repeat)."""
+    cores = sorted(cores if cores is not None else os.sched_getaffinity(0))
+    if workers <= len(cores):
+        per = len(cores) // workers
+        return [cores[i * per:(i + 1) * per] for i in range(workers)]
+    return [[cores[i % len(cores)]] for i in range(workers)]
+
+
+def worker_env(cores: list[int]) -> dict[str, str]:
+    """Environment of a worker on ``cores``, set before it imports jax.
+
+    The cores themselves are enforced by `os.sched_setaffinity` at the worker's start, before XLA
+    creates its thread pools, which it sizes to the affinity (measured: 13 threads on one core,
+    17 on two, all confined to the share). XLA_FLAGS is the parent's plus $NPDPW_WORKER_XLA_FLAGS;
+    no thread flag is added by default because any XLA flag changes JAX's persistent-cache key:
+    with --xla_cpu_multi_thread_eigen=false a worker recompiled everything the in-process runs had
+    cached (first MJX push 132 s instead of about 15 s) while its thread count stayed the same.
+    """
+    n = str(len(cores))
+    flags = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), os.environ.get("NPDPW_WORKER_XLA_FLAGS", "")) if f)
+    return {"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n, "XLA_FLAGS": flags,
+            "NPDPW_WORKER_CORES": ",".join(map(str, cores))}
+
+
+def _worker_main(cores: list[int], conn) -> None:
+    """A pool worker: pin to ``cores``, then run the trials sent on ``conn`` until None or EOF.
+
+    Each result is sent synchronously from this thread (no feeder thread, no shared lock): when
+    ``send`` returns, the whole message is in the pipe.
+    """
+    os.sched_setaffinity(0, cores)  # before jax initialises its thread pools (they size to this)
+    while True:
+        try:
+            item = conn.recv()
+        except (EOFError, OSError):  # the parent is gone
+            return
+        if item is None:
+            return
+        task_id, spec, config, fn = item  # unpickling fn may import modules: not the trial's time
+        try:
+            conn.send(("start", task_id))  # the trial's clock (``trial_timeout``) starts now
+            out = ("done", task_id, True, fn(spec, config))
+        except (EOFError, OSError):
+            return
+        except Exception as e:  # noqa: BLE001
+            out = ("done", task_id, False, error_text(e))
+        try:
+            conn.send(out)  # pickles first: a result that cannot be pickled raises here, unsent
+        except (EOFError, OSError):
+            return
+        except Exception as e:  # noqa: BLE001
+            conn.send(("done", task_id, False, f"the trial's result could not be sent: {error_text(e)}"))
+
+
+def _pick(pending: list, seen: list[set], i: int) -> int:
+    """Index of the next trial for worker ``i``: one of a (table, planner) it has compiled, else
+    one no other worker has, else the first (so workers split the compilation between them)."""
+    mine = [k for k, s in enumerate(pending) if (s.table, s.planner) in seen[i]]
+    if mine:
+        return mine[0]
+    others = set().union(*(seen[w] for w in range(len(seen)) if w != i))
+    return next((k for k, s in enumerate(pending) if (s.table, s.planner) not in others), 0)
+
+
+STARTUP_GRACE_S = 120.0  # the longest a worker may take to start a trial it was sent
+
+
+class _Worker:
+    """One pool worker: its process, the parent's end of its pipe, and its trial in flight."""
+
+    __slots__ = ("proc", "conn", "task", "seen")
+
+    def __init__(self, proc, conn):
+        self.proc, self.conn = proc, conn
+        self.task: list | None = None  # [task id, spec, deadline of the trial timeout]
+        self.seen: set = set()  # (table, planner) pairs it has compiled
+
+
+class PoolRunner:
+    """``workers`` spawned processes, each pinned to its share of the cores (`core_shares`).
+
+    Each worker keeps its own models, agents and compiled code, and is handed trials one at a
+    time over its own pipe, preferring trials of a (table, planner) it has already compiled.
+    Whatever a worker does, every trial is yielded exactly once:
+      * the trial raises: its error is sent back (ok False);
+      * the worker dies (exit, segfault, SIGKILL, out of memory) at any point: its trial in
+        flight fails with ``WorkerDied`` (unless its whole result had arrived first), and a new
+        worker with a new pipe replaces it; an idle worker that dies is replaced too;
+      * the trial runs longer than ``trial_timeout`` seconds (None: no limit): the worker is
+        killed and replaced, and the trial fails with ``TrialTimeout``. Count the first trial's
+        compilation (tens of seconds per planner) in the limit.
+    ``poll_s`` bounds how long the parent sleeps between checks.
+    """
+
+    def __init__(self, config: dict[str, Any], workers: int, execute_fn: Callable,
+                 trial_timeout: float | None = None, poll_s: float = 0.5):
+        import multiprocessing as mp
+
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        if trial_timeout is not None and not trial_timeout > 0:
+            raise ValueError(f"trial_timeout must be > 0 seconds, got {trial_timeout!r}")
+        self.config, self.execute_fn = config, execute_fn
+        self.trial_timeout, self.poll_s = trial_timeout, poll_s
+        self.ctx = mp.get_context("spawn")  # never fork a process that has started XLA
+        self.shares = core_shares(workers)
+        self.workers: list[_Worker | None] = [None] * workers
+        self.restarts = 0  # workers replaced after dying or timing out
+        for i in range(workers):
+            self._start(i)
+
+    @property
+    def procs(self) -> list:
+        return [w.proc for w in self.workers]
+
+    def _start(self, i: int) -> None:
+        parent_end, child_end = self.ctx.Pipe(duplex=True)
+        env = worker_env(self.shares[i])
+        saved = {k: os.environ.get(k) for k in env}
+        os.environ.update(env)  # spawned children copy the environment at start
+        try:
+            p = self.ctx.Process(target=_worker_main, args=(self.shares[i], child_end), daemon=True)
+            p.start()
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+        child_end.close()  # only the child holds it now: its death is EOF on parent_end
+        self.workers[i] = _Worker(p, parent_end)
+
+    def _replace(self, i: int) -> None:
+        """Kill worker i (if still running), drop its pipe and start a fresh one."""
+        w = self.workers[i]
+        if w.proc.is_alive():
+            w.proc.kill()
+        w.proc.join(timeout=5)
+        try:
+            w.conn.close()
+        except OSError:
+            pass
+        self.restarts += 1
+        self._start(i)
+
+    def _receive(self, i: int):
+        """The message on worker i's pipe, or None when the pipe is broken (the worker died)."""
+        try:
+            return self.workers[i].conn.recv()
+        except Exception:  # noqa: BLE001 - EOF, a torn message, anything: the worker is lost
+            return None
+
+    def run(self, specs) -> Iterator[tuple[Any, bool, Any]]:
+        from multiprocessing.connection import wait
+
+        pending = list(specs)
+        next_id = 0
+        while pending or any(w.task is not None for w in self.workers):
+            for i, w in enumerate(self.workers):  # hand a trial to every idle worker
+                if w.task is not None or not pending:
+                    continue
+                s = pending.pop(_pick(pending, [x.seen for x in self.workers], i))
+                w.seen.add((s.table, s.planner))
+                # until the worker says it started the trial (a new worker first starts Python and
+                # imports), the limit is generous; from then on it is ``trial_timeout``
+                w.task = [next_id, s, time.monotonic() + max(self.trial_timeout or 0.0, STARTUP_GRACE_S)]
+                next_id += 1
+                try:
+                    w.conn.send((w.task[0], s.to_dict(), self.config, self.execute_fn))
+                except Exception:  # noqa: BLE001 - a dead worker: found below, its trial failed
+                    pass
+            timeout = self.poll_s
+            if self.trial_timeout is not None:
+                now = time.monotonic()
+                ends = [w.task[2] - now for w in self.workers if w.task is not None]
+                timeout = max(0.0, min([timeout, *ends]))
+            by_handle = {}
+            for i, w in enumerate(self.workers):
+                by_handle[w.conn] = i
+                by_handle[w.proc.sentinel] = i
+            ready = {by_handle[h] for h in wait(list(by_handle), timeout)}
+            for i in sorted(ready):
+                w = self.workers[i]
+                lost = False  # its pipe is broken: EOF or a torn message
+                while w.conn.poll(0):  # messages first, even from a worker that died after sending
+                    msg = self._receive(i)
+                    if msg is None:
+                        lost = True
+                        break
+                    if w.task is None or msg[1] != w.task[0]:
+                        continue  # not the trial in flight (cannot happen with one pipe a worker)
+                    elif msg[0] == "start":
+                        if self.trial_timeout is not None:
+                            w.task[2] = time.monotonic() + self.trial_timeout
+                    else:
+                        s = w.task[1]
+                        w.task = None
+                        yield s, bool(msg[2]), msg[3]
+                if lost or not w.proc.is_alive():
+                    code = w.proc.exitcode
+                    if w.task is not None:
+                        s = w.task[1]
+                        w.task = None
+                        self._replace(i)
+                        how = f"exited with code {code}" if code is not None else "sent an unreadable message"
+                        yield s, False, f"WorkerDied: worker {i} {how} during the trial (replaced)"
+                    else:
+                        self._replace(i)
+            if self.trial_timeout is not None:
+                now = time.monotonic()
+                for i, w in enumerate(self.workers):
+                    if w.task is not None and now >= w.task[2]:
+                        s = w.task[1]
+                        w.task = None
+                        self._replace(i)
+                        yield s, False, (f"TrialTimeout: the trial ran over {self.trial_timeout:g} s; "
+                                         f"worker {i} was killed and replaced")
+
+    def close(self):
+        for w in self.workers:
+            if w is None:
+                continue
+            try:
+                w.conn.send(None)
+            except Exception:  # noqa: BLE001
+                pass
+        for w in self.workers:
+            if w is None:
+                continue
+            w.proc.join(timeout=10)
+            if w.proc.is_alive():
+                w.proc.kill()
+                w.proc.join(timeout=5)
+            try:
+                w.conn.close()
+            except OSError:
+                pass
+
+
+def _ray_execute(execute_fn, spec, config):
+    try:
+        return True, execute_fn(spec, config)
+    except Exception as e:  # noqa: BLE001
+        return False, error_text(e)
+
+
+class RayRunner:
+    """Trials as Ray tasks (``address``: a cluster address, or "auto": the running cluster, else a
+    new local one). Each task asks for ``cpus_per_trial`` CPUs; a Ray worker process keeps its
+    models and compiled agents across the tasks it runs. Needs the ``ray`` extra."""
+
+    def __init__(self, config: dict[str, Any], address: str, execute_fn: Callable, cpus_per_trial: int = 1):
+        try:
+            import ray
+        except ImportError:
+            raise ValueError("--ray needs Ray: pip install -e '.[ray]'") from None
+        self.ray = ray
+        self.config, self.execute_fn = config, execute_fn
+        env = {"env_vars": {k: v for k, v in worker_env(list(range(cpus_per_trial))).items()
+                            if v and k != "NPDPW_WORKER_CORES"}}
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env["env_vars"]["PYTHONPATH"] = os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
+        self._owns = not ray.is_initialized()
+        if self._owns:
+            kwargs = dict(runtime_env=env, log_to_driver=False, include_dashboard=False)
+            try:
+                if address == "auto":
+                    try:
+                        ray.init(address="auto", **kwargs)
+                    except (ConnectionError, RuntimeError):
+                        ray.init(**kwargs)  # no cluster running: a local one
+                else:
+                    ray.init(address=address, **kwargs)
+            except Exception as e:  # noqa: BLE001 - Ray raises several types for a bad address
+                raise ValueError(f"cannot start or reach Ray at {address!r}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+        self.remote = ray.remote(num_cpus=cpus_per_trial, max_retries=0)(_ray_execute)
+
+    def run(self, specs) -> Iterator[tuple[Any, bool, Any]]:
+        ray = self.ray
+        refs = {self.remote.remote(self.execute_fn, s.to_dict(), self.config): s for s in specs}
+        while refs:
+            done, _ = ray.wait(list(refs), num_returns=1)
+            for ref in done:
+                s = refs.pop(ref)
+                try:
+                    ok, payload = ray.get(ref)
+                except Exception as e:  # noqa: BLE001 - the worker died or Ray failed the task
+                    ok, payload = False, error_text(e)
+                yield s, ok, payload
+
+    def close(self):
+        if self._owns:
+            self.ray.shutdown()

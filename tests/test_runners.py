@@ -1,0 +1,159 @@
+"""The trial runners: the worker pool ends every trial exactly once, whatever its workers do.
+
+The stress tests script trials that kill their worker at random moments (before the trial, while
+sending a large result, right after sending it), raise, or hang past the trial timeout, and check
+that every trial is reported exactly once (finished or failed), nothing duplicated, in bounded
+time. The shared-results-queue pool they replace hung in about 1 run in 8 of the small test below
+(issue 9); these scripts hit the window in most runs.
+"""
+
+import json
+import os
+import random
+import signal
+import threading
+import time
+
+import pytest
+
+from npdpw import experiment as ex
+from npdpw import runners
+
+CKPT = os.path.join(os.path.dirname(__file__), "..", "checkpoints", "default")
+
+
+def small(**kw) -> ex.ExperimentConfig:
+    d = dict(tables=("ring",), planners=("random",), budgets=(8,), trials=3, max_steps=1,
+             budget_unit="simulations", engine="mujoco", checkpoint=CKPT)
+    d.update(kw)
+    return ex.ExperimentConfig(**d)
+
+
+def crash_some_trials(spec, config):
+    """Runs in a pool worker (pickled by name): trial 1 raises, trial 2 kills its worker."""
+    if spec["trial"] == 1:
+        raise RuntimeError("trial 1 always fails")
+    if spec["trial"] == 2:
+        os._exit(3)
+    rec = ex.execute(spec, config)
+    rec["worker_cores"] = os.environ.get("NPDPW_WORKER_CORES")
+    rec["affinity"] = sorted(os.sched_getaffinity(0))
+    return rec
+
+
+def test_worker_pool_retries_then_records_crashes_and_dead_workers(tmp_path):
+    cfg = small()
+    res = ex.run_sweep(cfg, str(tmp_path / "w"), workers=2, progress=False, execute_fn=crash_some_trials)
+    by = {r["trial"]: r for r in ex.read_records(str(tmp_path / "w"))}
+    assert sorted(by) == [0, 1, 2] and res.failed == 2
+    assert not by[0]["failed"] and by[0]["steps"] == 1
+    assert by[0]["affinity"] == [int(c) for c in by[0]["worker_cores"].split(",")]  # pinned to its share
+    assert by[1]["failed"] and by[1]["attempts"] == 2 and "trial 1 always fails" in by[1]["error"]
+    assert by[2]["failed"] and by[2]["attempts"] == 2 and "WorkerDied" in by[2]["error"]
+
+
+def test_core_shares_and_worker_env(monkeypatch):
+    assert runners.core_shares(2, [0, 1, 2, 3]) == [[0, 1], [2, 3]]
+    assert runners.core_shares(3, [0, 1]) == [[0], [1], [0]]
+    monkeypatch.setenv("XLA_FLAGS", "--xla_a=1")
+    monkeypatch.setenv("NPDPW_WORKER_XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+    env = runners.worker_env([3])
+    assert env["XLA_FLAGS"] == "--xla_a=1 --xla_cpu_multi_thread_eigen=false" and env["OMP_NUM_THREADS"] == "1"
+    assert env["NPDPW_WORKER_CORES"] == "3"
+
+
+# ---------------------------------------------------------------------------------------------- stress
+
+PAD_SIZES = (10, 100_000, 400_000)  # bytes; a pipe buffer holds 64 KB, so large sends take a while
+
+
+def scripted_record(spec) -> dict:
+    """A finished trial's record with the fields the sweep's summary reads (no physics)."""
+    return {**spec, "budget_unit": "simulations", "seed": 0, "engine": "mujoco", "failed": False, "steps": 1,
+            "progress": 0.01 * spec["trial"], "fell": False, "goal": False, "tipped": False,
+            "simulations": [1], "plan_time": [0.0], "wall_time": [0.0], "pid": os.getpid()}
+
+
+def chaos_trial(spec, config):
+    """Runs in a pool worker (pickled by name). A fresh coin per call decides what happens:
+    the worker exits at once (12%), the trial raises (10%), hangs past any timeout (4%), the
+    worker is SIGKILLed by a timer 0-4 ms after the trial returns a record of 10 B to 400 KB, so
+    before, while or right after the result is sent (29%), or it simply returns (45%)."""
+    rng = random.Random(os.urandom(16))
+    u = rng.random()
+    if u < 0.12:
+        os._exit(3)
+    if u < 0.22:
+        raise RuntimeError("scripted failure")
+    if u < 0.26:
+        time.sleep(3600)
+    rec = scripted_record(spec)
+    rec["pad"] = "x" * rng.choice(PAD_SIZES)
+    if u < 0.55:
+        threading.Timer(rng.uniform(0.0, 0.004), os.kill, (os.getpid(), signal.SIGKILL)).start()
+    return rec
+
+
+EXPECTED_ERRORS = ("WorkerDied", "TrialTimeout", "RuntimeError: scripted failure")
+
+
+def test_pool_ends_every_trial_exactly_once_while_workers_die_at_random():
+    cfg = small(trials=30)
+    specs = cfg.specs()
+    t_end = time.monotonic() + 12.0  # rounds for a bounded time (at least one)
+    rounds = ok_total = 0
+    kinds: set[str] = set()
+    while rounds == 0 or time.monotonic() < t_end:
+        pool = runners.PoolRunner(cfg.to_dict(), 2, chaos_trial, trial_timeout=1.0, poll_s=0.2)
+        seen: dict[tuple, int] = {}
+        try:
+            for spec, ok, payload in pool.run(specs):
+                seen[spec.key] = seen.get(spec.key, 0) + 1
+                if ok:
+                    ok_total += 1
+                    assert payload["trial"] == spec.trial and len(payload["pad"]) in PAD_SIZES
+                else:
+                    kind = next((k for k in EXPECTED_ERRORS if payload.startswith(k)), None)
+                    assert kind is not None, payload
+                    kinds.add(kind)
+        finally:
+            pool.close()
+        assert sorted(seen) == sorted(s.key for s in specs) and set(seen.values()) == {1}
+        assert all(not w.proc.is_alive() for w in pool.workers)
+        rounds += 1
+    assert ok_total > 0 and {"WorkerDied", "RuntimeError: scripted failure"} <= kinds
+
+
+def test_sweep_on_a_chaotic_pool_records_each_trial_once(tmp_path):
+    cfg = small(trials=16)
+    out = str(tmp_path / "chaos")
+    res = ex.run_sweep(cfg, out, workers=2, progress=False, execute_fn=chaos_trial, trial_timeout=1.0)
+    with open(os.path.join(out, ex.RESULTS)) as f:
+        keys = [ex.record_key(json.loads(line)) for line in f]
+    assert sorted(keys) == sorted(s.key for s in cfg.specs())  # every trial once: none lost or repeated
+    assert res.ran == 16 and res.rows[0]["trials"] + res.rows[0]["crashed"] == 16
+
+
+def hang_once(spec, config):
+    """Trial 0 hangs on its first attempt only (a marker file in the config's folder says so)."""
+    marker = os.path.join(os.environ["NPDPW_TEST_MARKERS"], f"t{spec['trial']}")
+    if spec["trial"] == 0 and not os.path.exists(marker):
+        open(marker, "w").close()
+        time.sleep(3600)
+    return scripted_record(spec)
+
+
+def test_trial_timeout_kills_the_hung_worker_and_the_retry_finishes(tmp_path, monkeypatch):
+    monkeypatch.setenv("NPDPW_TEST_MARKERS", str(tmp_path))
+    cfg = small(trials=2)
+    t0 = time.monotonic()
+    res = ex.run_sweep(cfg, str(tmp_path / "h"), workers=2, progress=False, execute_fn=hang_once, trial_timeout=1.5)
+    assert time.monotonic() - t0 < 60
+    by = {r["trial"]: r for r in ex.read_records(str(tmp_path / "h"))}
+    assert res.failed == 0 and not by[0]["failed"] and not by[1]["failed"]
+
+
+def test_trial_timeout_needs_workers(tmp_path):
+    with pytest.raises(ValueError, match="trial timeout needs worker processes"):
+        ex.run_sweep(small(), str(tmp_path / "x"), workers=0, progress=False, trial_timeout=1.0)
+    assert not os.path.exists(tmp_path / "x")
