@@ -212,12 +212,14 @@ def run_run(args: argparse.Namespace) -> int:
     figures = [] if args.no_figures else report.write_figures(out, outcome.rows, outcome.records)
     stream = sys.stderr if args.json else sys.stdout
     print(experiment.summary_markdown(outcome.rows), file=stream, end="")
+    if outcome.paired:
+        print("\n" + experiment.paired_markdown(outcome.paired), file=stream, end="")
     print(f"ran {outcome.ran} trials, skipped {outcome.skipped} finished, {outcome.failed} failed; wrote "
           f"{', '.join([experiment.RESULTS, experiment.SUMMARY_MD, experiment.SUMMARY_CSV] + figures)} in {out}",
           file=stream)
     if args.json:
         print(json.dumps({"command": "run", "out": out, "ran": outcome.ran, "skipped": outcome.skipped,
-                          "failed": outcome.failed, "rows": outcome.rows}))
+                          "failed": outcome.failed, "rows": outcome.rows, "paired": outcome.paired}))
     if outcome.failed:
         print(f"evaluate.py run: {outcome.failed} trials crashed twice and are recorded as failed in "
               f"{os.path.join(out, experiment.RESULTS)}", file=sys.stderr)

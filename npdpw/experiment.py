@@ -10,7 +10,10 @@ push) or after ``max_steps`` pushes. Its progress is `Table.progress` of the fin
 a fallen block scored where it fell, unclipped.
 
 Paired comparison: a trial's COM, the world noise of each push and the agents' keys derive only
-from (seed, table name, trial index), so every planner and budget faces the same blocks.
+from (seed, table name, trial index), so every planner and budget faces the same blocks. A table is
+named by its `Table.name` (a built-in's name, or the "name" of a JSON file), never by how its path
+was written: trials, records and summaries use the name. `paired_differences` compares planners
+trial by trial.
 
 A *sweep* (`run_sweep`) runs every (table, planner, budget, trial) of an `ExperimentConfig` into an
 output folder (`ResultsFolder`):
@@ -18,7 +21,9 @@ output folder (`ResultsFolder`):
   config.json      the experiment, the checkpoint's fingerprint, the simulator and search configs
   results.jsonl    one JSON line per finished trial, appended and flushed as each finishes
   summary.md/.csv  mean progress +- standard error, fall / goal / tipped rates, simulations and
-                   planning time per step, per table x planner x budget (`summarize`)
+                   planning time per step, per table x planner x budget (`summarize`); then, in
+                   summary.md and paired.csv, the paired differences of every two planners per
+                   table x budget with bootstrap intervals (`paired_differences`)
 
 Re-running the same sweep on the folder skips the finished trials (a killed sweep resumes; a
 partial last line from a kill is dropped); another experiment on it is refused (`FolderError`).
@@ -51,6 +56,7 @@ BUDGET_UNITS = ("seconds", "simulations")
 TABLE_NAMES = ("open", "strip", "ring")
 DEFAULT_CHECKPOINT = "checkpoints/default"
 RESULTS, CONFIG, SUMMARY_MD, SUMMARY_CSV = "results.jsonl", "config.json", "summary.md", "summary.csv"
+PAIRED_CSV = "paired.csv"
 
 
 class FolderError(ValueError):
@@ -66,7 +72,9 @@ class ExperimentConfig:
     """Everything that decides a sweep's results (what config.json records and resume compares).
 
     Attributes:
-      tables: table names (`sim.tables.get_table`: open, strip, ring, or a JSON file).
+      tables: what `sim.tables.get_table` loads: open, strip, ring, or a JSON file's path. Trials
+        and records use each table's name (`table_names`); two entries with one name (the same
+        table twice, or two tables sharing a name) are refused.
       planners: agent names (`npdpw.pushing.make_agent`: npt, pft<N>, oracle, greedy, random).
       budgets: planning budget per push, in ``budget_unit`` (seconds of the planner's clock, or
         search simulations).
@@ -103,8 +111,15 @@ class ExperimentConfig:
                 raise ValueError(f"{name} has repeated entries: {list(getattr(self, name))}")
         from sim.tables import get_table
 
+        loaded: dict[str, tuple[str, Any]] = {}  # table name -> (entry, Table)
         for t in self.tables:
-            get_table(t)  # raises TableError (a ValueError) naming the table
+            table = get_table(t)  # raises TableError (a ValueError) naming the table
+            if table.name in loaded:
+                first, other = loaded[table.name]
+                what = "the same table" if other == table else f"two different tables both named {table.name!r}"
+                raise ValueError(f"tables {first!r} and {t!r} are {what}; a sweep names its trials by table name")
+            loaded[table.name] = (t, table)
+        object.__setattr__(self, "_tables", {name: table for name, (_, table) in loaded.items()})
         from npdpw.pushing import PLANNERS, is_planner
 
         for p in self.planners:
@@ -136,6 +151,15 @@ class ExperimentConfig:
         search_settings(self.search)  # raises ValueError naming a bad setting
         object.__setattr__(self, "search", dict(sorted(self.search.items())))
 
+    @property
+    def table_names(self) -> tuple[str, ...]:
+        """The tables' names (`Table.name`), in ``tables`` order: what trials and records use."""
+        return tuple(self._tables)
+
+    def table(self, name: str):
+        """The `sim.tables.Table` named ``name`` (KeyError if the sweep has none)."""
+        return self._tables[name]
+
     def replace(self, **changes) -> "ExperimentConfig":
         return dataclasses.replace(self, **changes)
 
@@ -149,7 +173,7 @@ class ExperimentConfig:
 
     def specs(self) -> list["TrialSpec"]:
         """Every trial, grouped by planner and table (agents and compiled code are reused)."""
-        return [TrialSpec(t, p, b, i) for p in self.planners for t in self.tables for b in self.budgets
+        return [TrialSpec(t, p, b, i) for p in self.planners for t in self.table_names for b in self.budgets
                 for i in range(self.trials)]
 
 
@@ -183,7 +207,7 @@ def preset(name: str, **overrides) -> ExperimentConfig:
 
 @dataclasses.dataclass(frozen=True, order=True)
 class TrialSpec:
-    """One trial of a sweep: which block (table, trial index) and which agent (planner, budget)."""
+    """One trial of a sweep: which block (table name, trial index) and which agent (planner, budget)."""
 
     table: str
     planner: str
@@ -222,7 +246,8 @@ def _name_hash(name: str) -> int:
 
 
 def trial_key(seed: int, table: str, trial: int):
-    """The jax key of trial ``trial`` on ``table``: every random draw of the trial derives from it."""
+    """The jax key of trial ``trial`` on the table named ``table`` (`Table.name`, not a path): every
+    random draw of the trial derives from it."""
     import jax
 
     return jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), _name_hash(table)), trial)
@@ -271,6 +296,8 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
     """
     import jax
 
+    if table.name != spec.table:
+        raise ValueError(f"trial of table {spec.table!r} given the table named {table.name!r}")
     t_start = time.perf_counter()
     key = trial_key(config.seed, spec.table, spec.trial)
     k_world, k_reset, k_act, k_obs = (jax.random.fold_in(key, i) for i in (1, 2, 3, 4))
@@ -328,12 +355,11 @@ class TrialContext:
 
     def __init__(self, config: ExperimentConfig):
         from npdpw import pushing
-        from sim.tables import get_table
 
         pushing.use_sync_dispatch()  # the search blocks on every call: async dispatch only costs
         self.config = config
         self.models = pushing.load_models(config.checkpoint)
-        self.tables = {t: get_table(t) for t in config.tables}
+        self.tables = {name: config.table(name) for name in config.table_names}
         self.world = World(self.models.sim, config.engine)
         self._agents: dict[tuple, Any] = {}
 
@@ -522,7 +548,7 @@ def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None
     latest = latest_by_trial(records)
     groups: dict[tuple, list[dict]] = {}
     if config is not None:
-        for t in config.tables:
+        for t in config.table_names:
             for p in config.planners:
                 for b in config.budgets:
                     groups[(t, p, float(b))] = []
@@ -560,9 +586,12 @@ def _fmt(v, spec):
     return "-" if v is None else format(v, spec)
 
 
+_UNIT = {"seconds": "s", "simulations": "sims"}
+
+
 def summary_markdown(rows: list[dict[str, Any]]) -> str:
     """The summary as a markdown table (progress in % +- standard error, rates in %)."""
-    unit = {"seconds": "s", "simulations": "sims"}
+    unit = _UNIT
     out = ["| table | planner | budget | trials | progress % | fell % | goal % | tipped % | steps | sims / step "
            "| plan s / step | wall s / step | crashed |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -575,17 +604,113 @@ def summary_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out) + "\n"
 
 
-def write_summary(path: str, rows: list[dict[str, Any]]) -> None:
-    """summary.md and summary.csv in results folder ``path``."""
+PAIRED_FIELDS = ("table", "budget", "budget_unit", "planner_a", "planner_b", "pairs", "progress_diff",
+                 "progress_lo", "progress_hi", "fall_diff", "fall_lo", "fall_hi", "goal_diff", "goal_lo", "goal_hi",
+                 "verdict")
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def paired_differences(records: Iterable[dict[str, Any]], config: ExperimentConfig | None = None,
+                       resamples: int = BOOTSTRAP_RESAMPLES) -> list[dict[str, Any]]:
+    """Planner A minus planner B, trial by trial, per table x budget (trial i is the same block).
+
+    One row per table x budget and pair of planners both present there (A before B in config
+    order if given, else first-seen order), over the trials both finished (``pairs``; crashed
+    trials are left out): the mean per-trial difference of progress (``progress_diff``,
+    percentage points of the start-to-goal distance), of fell and of goal (``fall_diff``,
+    ``goal_diff``: differences of rates in percentage points), each with a 95% percentile
+    bootstrap interval (``*_lo``, ``*_hi``; ``resamples`` resamples of the pairs, the same for
+    the three, from ``numpy.random.default_rng(0)`` per row, so reproducible; None for fewer than
+    2 pairs). ``verdict`` reads the progress interval: "<A> better" when it lies above 0,
+    "<B> better" below 0, else "undecided".
+    """
+    latest = list(latest_by_trial(records).values())
+    cells: dict[tuple, list[dict]] = {}
+    for r in latest:
+        cells.setdefault((r["table"], float(r["budget"]), r["planner"]), []).append(r)
+
+    def ordered(seen, first):
+        return list(dict.fromkeys([*first, *seen]))
+
+    tables = ordered((r["table"] for r in latest), config.table_names if config else ())
+    budgets = ordered((float(r["budget"]) for r in latest), config.budgets if config else ())
+    planners = ordered((r["planner"] for r in latest), config.planners if config else ())
+    rows = []
+    for t in tables:
+        for b in budgets:
+            present = [p for p in planners if (t, b, p) in cells]
+            for i, a in enumerate(present):
+                for other in present[i + 1:]:
+                    rows.append(_paired_row(t, b, a, other, cells[(t, b, a)], cells[(t, b, other)], resamples))
+    return rows
+
+
+def _paired_row(table, budget, a, b, records_a, records_b, resamples) -> dict[str, Any]:
+    fin_a = {int(r["trial"]): r for r in records_a if not r.get("failed")}
+    fin_b = {int(r["trial"]): r for r in records_b if not r.get("failed")}
+    common = sorted(set(fin_a) & set(fin_b))
+    d = 100.0 * np.asarray([[float(fin_a[i][k]) - float(fin_b[i][k]) for k in ("progress", "fell", "goal")]
+                            for i in common], np.float64).reshape(-1, 3)  # [pairs, 3] percentage points
+    n = len(common)
+    mean = d.mean(axis=0).tolist() if n else [None] * 3
+    lo = hi = [None] * 3
+    if n >= 2:
+        idx = np.random.default_rng(0).integers(0, n, size=(resamples, n))
+        lo, hi = (v.tolist() for v in np.percentile(d[idx].mean(axis=1), [2.5, 97.5], axis=0))
+    verdict = "undecided"
+    if lo[0] is not None and lo[0] > 0:
+        verdict = f"{a} better"
+    elif hi[0] is not None and hi[0] < 0:
+        verdict = f"{b} better"
+    unit = (records_a + records_b)[0].get("budget_unit")
+    row = {"table": table, "budget": budget, "budget_unit": unit, "planner_a": a, "planner_b": b, "pairs": n}
+    for k, name in enumerate(("progress", "fall", "goal")):
+        row.update({f"{name}_diff": mean[k], f"{name}_lo": lo[k], f"{name}_hi": hi[k]})
+    return {**row, "verdict": verdict}
+
+
+def _interval(row: dict[str, Any], name: str) -> str:
+    """"+12.3 [+3.1, +20.5]*": the mean difference, its interval, * when the interval excludes 0."""
+    m, lo, hi = row[f"{name}_diff"], row[f"{name}_lo"], row[f"{name}_hi"]
+    if lo is None:
+        return _fmt(m, "+.1f")
+    return f"{m:+.1f} [{lo:+.1f}, {hi:+.1f}]" + ("*" if lo > 0 or hi < 0 else "")
+
+
+def paired_markdown(rows: list[dict[str, Any]]) -> str:
+    """The paired differences (`paired_differences`) as a markdown section."""
+    out = ["## Paired differences (A minus B)", "",
+           "Per trial, A minus B over the trials both finished, in percentage points: mean [95% bootstrap "
+           "interval]; * marks an interval that excludes 0.", "",
+           "| table | budget | A | B | pairs | progress pp | fell pp | goal pp |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['table']} | {r['budget']:g} {_UNIT.get(r['budget_unit'], '')} | {r['planner_a']} "
+                   f"| {r['planner_b']} | {r['pairs']} | {_interval(r, 'progress')} | {_interval(r, 'fall')} "
+                   f"| {_interval(r, 'goal')} |")
+    return "\n".join(out) + "\n"
+
+
+def _write_csv(path: str, fields: tuple[str, ...], rows: list[dict[str, Any]]) -> None:
     import csv
 
-    with open(os.path.join(path, SUMMARY_MD), "w") as f:
-        f.write(summary_markdown(rows))
-    with open(os.path.join(path, SUMMARY_CSV), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=SUMMARY_FIELDS)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
         for r in rows:
-            w.writerow({k: "" if r[k] is None else r[k] for k in SUMMARY_FIELDS})
+            w.writerow({k: "" if r[k] is None else r[k] for k in fields})
+
+
+def write_summary(path: str, rows: list[dict[str, Any]], paired: list[dict[str, Any]] | None = None) -> None:
+    """summary.md and summary.csv in results folder ``path``; with ``paired`` (`paired_differences`)
+    also paired.csv and the paired section of summary.md (after the per-cell table)."""
+    md = summary_markdown(rows)
+    if paired:
+        md += "\n" + paired_markdown(paired)
+    with open(os.path.join(path, SUMMARY_MD), "w") as f:
+        f.write(md)
+    _write_csv(os.path.join(path, SUMMARY_CSV), SUMMARY_FIELDS, rows)
+    if paired is not None:
+        _write_csv(os.path.join(path, PAIRED_CSV), PAIRED_FIELDS, paired)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -599,6 +724,7 @@ class SweepOutcome:
     skipped: int  # trials already finished in the folder
     failed: int  # trials of this call recorded as failed after the retry
     records: list[dict[str, Any]]  # every record in the folder (latest per trial)
+    paired: list[dict[str, Any]] = dataclasses.field(default_factory=list)  # `paired_differences` of the records
 
 
 def prepare_sweep(config: ExperimentConfig, out: str) -> tuple[ResultsFolder, dict[str, Any], list[dict]]:
@@ -667,8 +793,9 @@ def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_addre
         if bar is not None:
             bar.close()
     rows = summarize(latest.values(), config)
-    write_summary(out, rows)
-    return SweepOutcome(rows, ran, skipped, failed, list(latest.values()))
+    paired = paired_differences(latest.values(), config)
+    write_summary(out, rows, paired)
+    return SweepOutcome(rows, ran, skipped, failed, list(latest.values()), paired)
 
 
 def _postfix(r: dict[str, Any]) -> str:

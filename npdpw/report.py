@@ -5,8 +5,9 @@
   example_plan.png  the paper's "example plan": one NPT-DPW trial on the ring table, the block's
                     trajectory and each push drawn at the pose it was made from
   episode.gif       the same episode, one frame per push
-  report.md         `write_report`: the summary table, the figures, and context.png /
-                    throughput.json when the folder has them
+  report.md         `write_report`: the summary table, the paired differences of the planners
+                    with a verdict per pair, the figures, and context.png / throughput.json when
+                    the folder has them
 
 All figures use matplotlib's Agg backend (no display needed).
 """
@@ -126,13 +127,30 @@ def _title(r: dict[str, Any]) -> str:
             f"{end}, progress {100 * r['progress']:.0f}%")
 
 
-def plot_example(record: dict[str, Any], path: str) -> None:
-    """The block's trajectory on its table and each push at the pose it was made from."""
-    from sim.maps import draw_table
+def _table(record: dict[str, Any], table=None):
+    """The record's table: ``table`` if given, else the built-in table of that name."""
     from sim.tables import get_table
 
+    return table if table is not None else get_table(record["table"])
+
+
+def folder_tables(path: str) -> dict[str, Any]:
+    """{table name: `sim.tables.Table`} of results folder ``path``'s experiment ({} when its
+    config.json or a table file it names cannot be read)."""
+    try:
+        cfg = ex.ExperimentConfig.from_dict(ex.read_config(path)["experiment"])
+    except (TypeError, ValueError):  # FolderError and TableError are ValueErrors
+        return {}
+    return {name: cfg.table(name) for name in cfg.table_names}
+
+
+def plot_example(record: dict[str, Any], path: str, table=None) -> None:
+    """The block's trajectory on its table (``table``, else the built-in of the record's table
+    name) and each push at the pose it was made from."""
+    from sim.maps import draw_table
+
     plt = _plt()
-    table = get_table(record["table"])
+    table = _table(record, table)
     fig, ax = plt.subplots(figsize=(6.4, 5.2))
     draw_table(ax, table, BLOCK)
     poses = np.asarray(record["poses"])
@@ -149,15 +167,15 @@ def plot_example(record: dict[str, Any], path: str) -> None:
     plt.close(fig)
 
 
-def animate_episode(record: dict[str, Any], path: str, fps: float = 2.0) -> None:
-    """A GIF of the episode: one frame per pose, the next push drawn as an arrow."""
+def animate_episode(record: dict[str, Any], path: str, fps: float = 2.0, table=None) -> None:
+    """A GIF of the episode: one frame per pose, the next push drawn as an arrow (``table`` as in
+    `plot_example`)."""
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     from sim.maps import draw_table
-    from sim.tables import get_table
 
     plt = _plt()
-    table = get_table(record["table"])
+    table = _table(record, table)
     poses = np.asarray(record["poses"])
     actions = record["actions"]
     fig, ax = plt.subplots(figsize=(5.0, 4.2))
@@ -183,16 +201,19 @@ def animate_episode(record: dict[str, Any], path: str, fps: float = 2.0) -> None
     plt.close(fig)
 
 
-def write_figures(path: str, rows: list[dict[str, Any]], records: list[dict[str, Any]]) -> list[str]:
-    """results.png, example_plan.png and episode.gif in folder ``path``; returns the files written."""
+def write_figures(path: str, rows: list[dict[str, Any]], records: list[dict[str, Any]],
+                  tables: dict[str, Any] | None = None) -> list[str]:
+    """results.png, example_plan.png and episode.gif in folder ``path``; returns the files written.
+    ``tables`` maps the records' table names to tables (default: the folder's `folder_tables`)."""
     written = []
     if any(r["progress_mean"] is not None for r in rows):
         plot_results(rows, os.path.join(path, "results.png"))
         written.append("results.png")
     example = pick_example(records)
     if example is not None:
-        plot_example(example, os.path.join(path, "example_plan.png"))
-        animate_episode(example, os.path.join(path, "episode.gif"))
+        table = (folder_tables(path) if tables is None else tables).get(example["table"])
+        plot_example(example, os.path.join(path, "example_plan.png"), table)
+        animate_episode(example, os.path.join(path, "episode.gif"), table=table)
         written += ["example_plan.png", "episode.gif"]
     return written
 
@@ -220,6 +241,19 @@ def _cell(v) -> str:
     return "" if v is None else str(v)
 
 
+def paired_verdicts(paired: list[dict[str, Any]]) -> list[str]:
+    """One markdown line per `npdpw.experiment.paired_differences` row: which planner makes more
+    progress on the same blocks, or "undecided" when the 95% interval contains 0."""
+    out = []
+    for r in paired:
+        unit = "s" if r["budget_unit"] == "seconds" else " sims"
+        ci = "" if r["progress_lo"] is None else f" [{r['progress_lo']:+.1f}, {r['progress_hi']:+.1f}]"
+        diff = "no pairs" if r["progress_diff"] is None else f"{r['progress_diff']:+.1f} pp{ci}, {r['pairs']} pairs"
+        out.append(f"- {r['table']}, {r['budget']:g}{unit}: {r['planner_a']} vs {r['planner_b']}: "
+                   f"**{r['verdict']}** (progress {diff})")
+    return out
+
+
 def write_report(path: str, figures: bool = True) -> str:
     """Assemble results folder ``path`` into ``path``/report.md (figures redrawn from its results).
 
@@ -232,13 +266,16 @@ def write_report(path: str, figures: bool = True) -> str:
     except (TypeError, ValueError) as e:
         raise ex.FolderError(f"{path}/{ex.CONFIG} has an unreadable experiment ({e})") from None
     rows = ex.summarize(records, cfg)
-    ex.write_summary(path, rows)
-    made = write_figures(path, rows, records) if figures else []
+    paired = ex.paired_differences(records, cfg)
+    ex.write_summary(path, rows, paired)
+    tables = {name: cfg.table(name) for name in cfg.table_names}
+    made = write_figures(path, rows, records, tables) if figures else []
     e = doc["experiment"]
     n_failed = sum(1 for r in records if r.get("failed"))
+    names = [n if n == t else f"{n} ({t})" for n, t in zip(cfg.table_names, cfg.tables)]
     lines = [
         "# Closed-loop pushing results", "",
-        f"Tables {', '.join(e['tables'])}; planners {', '.join(planner_label(p) for p in e['planners'])}; "
+        f"Tables {', '.join(names)}; planners {', '.join(planner_label(p) for p in e['planners'])}; "
         f"budgets {', '.join(f'{b:g}' for b in e['budgets'])} {e['budget_unit']} per push; {e['trials']} trials each "
         f"(seed {e['seed']}, at most {e['max_steps']} pushes, world {e['engine']}, checkpoint `{e['checkpoint']}` "
         f"{doc.get('checkpoint_fingerprint', '')}).",
@@ -248,6 +285,10 @@ def write_report(path: str, figures: bool = True) -> str:
         "derive from seed, table and trial index). A push that tips the block ends the trial (tipped).", "",
         ex.summary_markdown(rows),
     ]
+    if paired:
+        lines += [ex.paired_markdown(paired),
+                  "Verdicts on progress (A better: the interval lies above 0; B better: below 0):", "",
+                  *paired_verdicts(paired), ""]
     if "results.png" in made:
         lines += ["## Progress vs planning time", "", "![results](results.png)", ""]
     if "example_plan.png" in made:

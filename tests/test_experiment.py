@@ -14,8 +14,12 @@ import pytest
 import evaluate
 from npdpw import experiment as ex
 from npdpw import report
+from npdpw.pushing import Decision
+from sim.tables import get_table
 
 CKPT = os.path.join(os.path.dirname(__file__), "..", "checkpoints", "default")
+BEND = os.path.join(os.path.dirname(__file__), "..", "sim", "tables_json", "bend.json")
+BEND_AGAIN = os.path.join(os.path.dirname(__file__), "..", "sim", "..", "sim", "tables_json", "bend.json")
 
 
 def small(**kw) -> ex.ExperimentConfig:
@@ -101,6 +105,123 @@ def test_cli_refuses_another_experiment_on_the_folder(cli_run, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "another experiment" in err[0] and "trials" in err[0]
     assert snapshot(out) == before
+
+
+class ScriptedAgent:
+    """An agent that always pushes along 0.5 rad and remembers what it observed."""
+
+    def __init__(self):
+        self.observed = []
+
+    def reset(self, key, pose, true_com=None):
+        return "belief"
+
+    def act(self, key, state):
+        return Decision(action=0.5, num_simulations=7, elapsed=0.01)
+
+    def observe(self, key, state, action, pose):
+        self.observed.append(np.asarray(pose).tolist())
+        return state
+
+
+class ScriptedWorld:
+    """A world that moves the block to the scripted (x, y) of each push, with a valid flag; the
+    observation is the true pose shifted by 1 mm."""
+
+    def __init__(self, outcomes):
+        self.outcomes, self.starts = list(outcomes), []
+
+    def push(self, key, pose, angle, com):
+        self.starts.append(np.asarray(pose).tolist())
+        (x, y), valid = self.outcomes.pop(0)
+        return np.array([x, y, 0.1]), np.array([x + 0.001, y, 0.1]), valid
+
+
+# On 'strip' the goal disc (0.75, 0), radius 0.2, overlaps the 0.3 m wide strip's edge at |y| = 0.15.
+@pytest.mark.parametrize("case, outcomes, max_steps, flags", [
+    ("goal", [((0.0, 0.0), True), ((0.75, 0.05), True)], 5, dict(fell=False, goal=True, tipped=False)),
+    ("fell in the goal disc", [((0.75, 0.18), True)], 5, dict(fell=True, goal=False, tipped=False)),
+    ("tipped", [((0.0, 0.0), True), ((5.0, 5.0), False)], 5, dict(fell=False, goal=False, tipped=True)),
+    ("out of pushes", [((-0.6, 0.0), True), ((-0.4, 0.0), True), ((-0.2, 0.0), True)], 3,
+     dict(fell=False, goal=False, tipped=False)),
+])
+def test_run_trial_flags_and_rewards_with_a_scripted_world(case, outcomes, max_steps, flags):
+    table = get_table("strip")
+    cfg = small(tables=("strip",), planners=("random",), trials=1, max_steps=max_steps)
+    agent, world = ScriptedAgent(), ScriptedWorld(outcomes)
+    r = ex.run_trial(ex.TrialSpec("strip", "random", 8.0, 0), agent, world, table, cfg, (0.05, 0.05))
+    assert {k: r[k] for k in flags} == flags
+    valid_xy = [xy for xy, ok in outcomes if ok]
+    assert r["steps"] == len(outcomes) and not world.outcomes  # every scripted push was made, no more
+    assert r["poses"] == [[-0.75, 0.0, 0.0]] + [[x, y, 0.1] for x, y in valid_xy]  # a tipped push adds no pose
+    assert r["final_pose"] == r["poses"][-1] and world.starts == [p for p in r["poses"][:len(outcomes)]]
+    assert r["actions"] == [0.5] * r["steps"] and r["simulations"] == [7] * r["steps"]
+    assert r["rewards"] == pytest.approx([float(table.reward(np.asarray(xy))) for xy in valid_xy], abs=1e-4)
+    assert r["progress"] == pytest.approx(float(table.progress(np.asarray(r["final_pose"][:2]))), abs=1e-6)
+    # the agent observes every push but the last (after which the trial ends), noisy poses not true ones
+    n_obs = len(valid_xy) - (1 if r["fell"] or r["goal"] or r["steps"] == max_steps else 0)
+    assert agent.observed == [[x + 0.001, y, 0.1] for x, y in valid_xy[:n_obs]]
+    if case == "goal":
+        assert r["rewards"][-1] == pytest.approx(10000 - 10 * 0.05, abs=1e-4)
+    if case == "fell in the goal disc":
+        xy = np.asarray(valid_xy[0])
+        assert table.goal_distance(xy) < table.goal_radius and not table.on_table(xy)  # the premise
+        assert r["rewards"] == pytest.approx([-100 - 10 * 0.18], abs=1e-4)  # fallen, never the goal reward
+
+
+def test_run_trial_refuses_a_table_of_another_name():
+    with pytest.raises(ValueError, match="ring"):
+        ex.run_trial(ex.TrialSpec("strip", "random", 8.0, 0), ScriptedAgent(), ScriptedWorld([]), get_table("ring"),
+                     small(), (0.05, 0.05))
+
+
+# ---------------------------------------------------------------------------------------------- JSON tables
+
+
+def test_json_table_trials_are_named_by_the_table_not_the_path(tmp_path):
+    cfg = small(tables=(BEND, "ring"), planners=("random",), max_steps=1)
+    again = small(tables=(BEND_AGAIN,), planners=("random",), max_steps=1)
+    assert cfg.table_names == ("bend", "ring") and again.table_names == ("bend",)
+    assert cfg.tables == (BEND, "ring")  # what the user wrote, to load them
+    assert {s.table for s in cfg.specs()} == {"bend", "ring"}
+    res = ex.run_sweep(cfg, str(tmp_path / "a"), progress=False)
+    res_again = ex.run_sweep(again, str(tmp_path / "b"), progress=False)
+    assert res.ran == 4 and res_again.ran == 2 and res.failed == res_again.failed == 0
+    bend = {r["trial"]: r for r in res.records if r["table"] == "bend"}
+    assert sorted(bend) == [0, 1] and {r["table"] for r in res.records} == {"bend", "ring"}
+    for r in res_again.records:  # the same blocks and the same pushes, however the path is written
+        assert r["table"] == "bend"
+        assert r["com"] == bend[r["trial"]]["com"] and r["poses"] == bend[r["trial"]]["poses"]
+        assert r["com"] == pytest.approx(ex.trial_com(0, "bend", r["trial"], (0.05, 0.05)).tolist(), abs=1e-6)
+    assert [(row["table"], row["trials"]) for row in res.rows] == [("bend", 2), ("ring", 2)]
+    # resume finds the finished trials by name
+    resumed = ex.run_sweep(cfg, str(tmp_path / "a"), progress=False)
+    assert (resumed.ran, resumed.skipped) == (0, 4) and len(ex.read_records(str(tmp_path / "a"))) == 4
+    # the figures draw the JSON table, found through the folder's config (its name is not a built-in)
+    assert report.folder_tables(str(tmp_path / "a"))["bend"] == get_table(BEND)
+    made = report.write_figures(str(tmp_path / "a"), res.rows, list(bend.values()))
+    assert made == ["results.png", "example_plan.png", "episode.gif"]
+    report.write_report(str(tmp_path / "a"), figures=False)
+    assert "Tables bend (" in open(tmp_path / "a" / "report.md").read()
+
+
+def _table_file(tmp_path, name, geometry_of):
+    d = get_table(geometry_of).to_dict()
+    path = tmp_path / f"{name}_{os.path.basename(geometry_of)}.json"
+    path.write_text(json.dumps({**d, "name": name}))
+    return str(path)
+
+
+@pytest.mark.parametrize("which, message", [
+    ("path twice", "the same table"), ("builtin as JSON", "the same table"),
+    ("another table named ring", "two different tables both named 'ring'"),
+])
+def test_two_entries_with_one_table_name_are_refused(tmp_path, which, message):
+    tables = {"path twice": (BEND, BEND_AGAIN), "builtin as JSON": ("ring", _table_file(tmp_path, "ring", "ring")),
+              "another table named ring": ("ring", _table_file(tmp_path, "ring", BEND))}[which]
+    with pytest.raises(ValueError, match=message) as e:
+        small(tables=tables)
+    assert all(repr(t) in str(e.value) for t in tables)
 
 
 # ---------------------------------------------------------------------------------------------- resume
@@ -197,6 +318,69 @@ def test_summary_numbers_from_known_records(tmp_path):
 
     got = list(csv.DictReader(open(tmp_path / "summary.csv")))
     assert [g["planner"] for g in got] == ["npt", "oracle"] and float(got[0]["progress_mean"]) == pytest.approx(56.6667, 1e-4)
+
+
+def test_paired_differences_from_known_records(tmp_path):
+    # progress per trial: npt 20 50 100 (trial 3 crashed); oracle 40 50 60 90; random only on trial 0
+    records = [_rec("npt", 0, 0.2, fell=True), _rec("npt", 1, 0.5), _rec("npt", 2, 1.0, goal=True),
+               _rec("npt", 3, 0, failed=True), _rec("oracle", 0, 0.4), _rec("oracle", 1, 0.5), _rec("oracle", 2, 0.6),
+               _rec("oracle", 3, 0.9), _rec("random", 0, 0.1)]
+    cfg = small(tables=("open",), planners=("oracle", "greedy", "npt", "random"), budgets=(1.0,), budget_unit="seconds")
+    rows = ex.paired_differences(records, cfg)
+    assert [(r["planner_a"], r["planner_b"], r["pairs"]) for r in rows] == [  # config order; greedy has no records
+        ("oracle", "npt", 3), ("oracle", "random", 1), ("npt", "random", 1)]
+    on = rows[0]  # oracle minus npt over trials 0-2: progress +20 0 -40, fell 0 0 -100 pp, goal 0 0 -100 pp
+    assert on["progress_diff"] == pytest.approx(-20 / 3) and on["fall_diff"] == pytest.approx(-100 / 3)
+    assert on["goal_diff"] == pytest.approx(-100 / 3) and on["budget_unit"] == "seconds"
+    assert -40 <= on["progress_lo"] < on["progress_diff"] < on["progress_hi"] <= 20 and on["verdict"] == "undecided"
+    assert on["fall_lo"] == pytest.approx(-100) and on["fall_hi"] == 0  # resamples of (0, 0, -100)
+    assert ex.paired_differences(records, cfg) == rows  # a fixed seed: the same intervals every time
+    assert rows[1]["progress_diff"] == pytest.approx(30) and rows[1]["progress_lo"] is None  # one pair: no interval
+    assert rows[1]["verdict"] == "undecided"
+    # without a config: first-seen order, the same numbers
+    assert [(r["planner_a"], r["planner_b"]) for r in ex.paired_differences(records)][0] == ("npt", "oracle")
+    assert ex.paired_differences(records)[0]["progress_diff"] == pytest.approx(20 / 3)
+
+    # an interval above 0 says A is better, below 0 that B is; the summary marks both
+    clear = [_rec(p, i, 0.5 + (0.1 * i + 0.2 if p == "npt" else 0)) for p in ("pft30", "npt") for i in range(4)]
+    (c,) = ex.paired_differences(clear)
+    assert (c["planner_a"], c["planner_b"], c["verdict"]) == ("pft30", "npt", "npt better")
+    assert c["progress_hi"] < 0 and c["progress_diff"] == pytest.approx(-35)
+    (c,) = ex.paired_differences(clear[4:] + clear[:4])
+    assert c["verdict"] == "npt better" and c["progress_lo"] > 0
+
+    ex.write_summary(str(tmp_path), ex.summarize(records, cfg), rows)
+    md = open(tmp_path / "summary.md").read()
+    assert md.index("| open | npt | 1 s | 3 |") < md.index("## Paired differences (A minus B)")
+    assert "| open | 1 s | oracle | npt | 3 | -6.7 [" in md and "| open | 1 s | oracle | random | 1 | +30.0 | +0.0 | +0.0 |" in md
+    assert md.count("]*") == 0  # no interval here excludes 0
+    ex.write_summary(str(tmp_path), ex.summarize(clear), ex.paired_differences(clear))
+    assert "| pft30 | npt | 4 | -35.0 [" in open(tmp_path / "summary.md").read() and "]*" in open(tmp_path / "summary.md").read()
+    import csv
+
+    got = list(csv.DictReader(open(tmp_path / "paired.csv")))
+    assert len(got) == 1 and got[0]["verdict"] == "npt better" and float(got[0]["progress_diff"]) == pytest.approx(-35)
+
+
+def test_sweep_and_report_carry_the_paired_differences(tmp_path):
+    cfg = small(tables=("open",), planners=("random", "oracle"))
+
+    def scripted(spec, config):  # the oracle makes 10 points more progress on every block
+        r = _rec(spec["planner"], spec["trial"], 0.3 + 0.2 * spec["trial"] + (0.1 if spec["planner"] == "oracle" else 0))
+        return {**r, "budget": spec["budget"], "budget_unit": "simulations", "steps": 1, "poses": [[-0.75, 0, 0], [-0.6, 0, 0]],
+                "actions": [0.0], "com": [0.0, 0.0], "final_pose": [-0.6, 0, 0]}
+
+    out = str(tmp_path / "p")
+    res = ex.run_sweep(cfg, out, progress=False, execute_fn=scripted)
+    (row,) = res.paired
+    assert (row["planner_a"], row["planner_b"], row["pairs"]) == ("random", "oracle", 2)
+    assert row["progress_diff"] == pytest.approx(-10) and row["verdict"] == "oracle better"
+    assert "## Paired differences (A minus B)" in open(os.path.join(out, "summary.md")).read()
+    assert len(open(os.path.join(out, "paired.csv")).read().splitlines()) == 2
+    report.write_report(out, figures=False)
+    md = open(os.path.join(out, "report.md")).read()
+    assert md.index("| open | random | 8 sims | 2 |") < md.index("## Paired differences (A minus B)")
+    assert "- open, 8 sims: random vs oracle: **oracle better** (progress -10.0 pp [-10.0, -10.0], 2 pairs)" in md
 
 
 def test_results_folder_rejects_corrupt_lines(tmp_path):

@@ -282,3 +282,63 @@ def test_pft_dpw_finds_best_first_action(pft_plans):
     assert np.mean(errs) < 0.2, errs
     res = pft_plans[0]
     assert res.num_simulations == 400 == int(res.root_n.sum())
+
+
+# Deterministic line: s' = s + 1, observed exactly; the reward is the new state, so each return
+# shows which steps were summed; terminal beyond 4.5.
+LINE = ParticleModel(
+    generate=lambda p, k, s, a: (s + a, s + a),
+    log_likelihood=lambda p, s, a, s2, o: -jnp.sum((o - s2) ** 2),
+    reward=lambda p, s, a, s2: s2[0],
+    sample_action=lambda p, k, b: jnp.ones((1,)),
+    is_terminal=lambda p, s: s[0] > 4.5,
+)
+
+
+def _line_return(s, steps, discount=0.5):
+    """Hand-computed rollout from state s: rewards s + 1, s + 2, ... discounted, stopping after the
+    first terminal state (> 4.5), which still counts."""
+    ret, disc = 0.0, 1.0
+    if s > 4.5:
+        return 0.0
+    for _ in range(steps):
+        s += 1.0
+        ret += disc * s
+        disc *= discount
+        if s > 4.5:
+            break
+    return ret
+
+
+@pytest.mark.parametrize("extra", [None, 0, 1])
+def test_rollout_steps_follow_the_remaining_depth(extra):
+    """step(..., depth): the rollout runs depth + rollout_extra steps (at most rollout_depth; all
+    of them when rollout_extra is None), discounted, stopping after a terminal state."""
+    depth_limit = 3
+    bm = ParticleBeliefModel(LINE, rollout_depth=depth_limit, rollout_discount=0.5, rollout_extra=extra)
+    starts = np.array([0.0, 0.0, 0.0, 2.0, 2.0, 4.0], np.float32)  # new states 1, 1, 1, 3, 3, 5
+    depths = np.array([0, 1, 2, 1, 2, 2], np.int32)
+    b = pf.batch_beliefs([pf.init(np.full((3, 1), s, np.float32)) for s in starts])
+    step = jax.jit(bm.step)
+    tr = step(None, jax.random.key(7), b, jnp.ones((6, 1)), jnp.asarray(depths))
+    n = [depth_limit if extra is None else min(d + extra, depth_limit) for d in depths]
+    expected = [_line_return(float(s) + 1.0, k) for s, k in zip(starts, n)]
+    # By hand: from 1 the rewards are 2, 3, 4 (discounts 1, .5, .25); from 3 they are 4, then 5 at a
+    # terminal state, and nothing after; from the terminal 5 the rollout is worth 0.
+    assert {None: [4.5, 4.5, 4.5, 6.5, 6.5, 0.0], 0: [0.0, 2.0, 3.5, 4.0, 6.5, 0.0],
+            1: [2.0, 3.5, 4.5, 6.5, 6.5, 0.0]}[extra] == expected
+    np.testing.assert_allclose(tr.value, expected, rtol=1e-6)
+    np.testing.assert_allclose(tr.reward, starts + 1.0, rtol=1e-6)
+    assert tr.terminal.tolist() == [False] * 5 + [True]
+    # No depth given counts as depth 0.
+    none = step(None, jax.random.key(7), b, jnp.ones((6, 1)))
+    n0 = depth_limit if extra is None else min(extra, depth_limit)
+    np.testing.assert_allclose(none.value, [_line_return(float(s) + 1.0, n0) for s in starts], rtol=1e-6)
+
+
+def test_rollout_steps_helper():
+    assert pf.rollout_steps(3, None, jnp.array([0, 2]), 2).tolist() == [3, 3]
+    assert pf.rollout_steps(3, 0, jnp.array([0, 1, 2, 5]), 4).tolist() == [0, 1, 2, 3]
+    assert pf.rollout_steps(3, 2, jnp.array([0, 1, 2]), 3).tolist() == [2, 3, 3]
+    assert pf.rollout_steps(3, 1, None, 2).tolist() == [1, 1]
+    assert pf.rollout_steps(3, 5, None, 1).tolist() == [3]

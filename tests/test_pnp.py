@@ -170,3 +170,48 @@ def test_config_validation():
         pnp.PNPConfig(hidden=10, heads=4)
     with pytest.raises(ValueError, match="n_properties"):
         pnp.PNPConfig(n_properties=2)
+
+
+def _closed_form_kl(m1, s1, m2, s2):
+    """KL(N(m1, s1^2) || N(m2, s2^2)) for diagonal Gaussians, summed over the last axis (float64)."""
+    m1, s1, m2, s2 = (np.asarray(v, np.float64) for v in (m1, s1, m2, s2))
+    return np.sum(np.log(s2 / s1) + (s1**2 + (m1 - m2) ** 2) / (2 * s2**2) - 0.5, axis=-1)
+
+
+def test_kl_divergence_matches_the_closed_form():
+    rng = np.random.default_rng(5)
+    m1, m2 = rng.normal(0.0, 1.5, (2, 6, 4)).astype(np.float32)
+    s1, s2 = np.exp(rng.normal(0.0, 0.8, (2, 6, 4))).astype(np.float32)
+    q, p = pnp.Gaussian(jnp.asarray(m1), jnp.asarray(s1)), pnp.Gaussian(jnp.asarray(m2), jnp.asarray(s2))
+    kl = np.asarray(pnp.kl_divergence(q, p))
+    assert kl.shape == (6,)
+    np.testing.assert_allclose(kl, _closed_form_kl(m1, s1, m2, s2), rtol=1e-5)
+    # One dimension by hand: KL(N(0, 1) || N(1, 2^2)) = log 2 + (1 + 1) / 8 - 1/2.
+    one = pnp.kl_divergence(pnp.Gaussian(jnp.zeros(1), jnp.ones(1)), pnp.Gaussian(jnp.ones(1), jnp.full(1, 2.0)))
+    assert float(one) == pytest.approx(np.log(2.0) - 0.25, rel=1e-6)
+    # Zero for equal distributions; asymmetric (KL(p || q) is the closed form with the roles swapped).
+    np.testing.assert_allclose(pnp.kl_divergence(q, q), 0.0, atol=1e-6)
+    back = np.asarray(pnp.kl_divergence(p, q))
+    np.testing.assert_allclose(back, _closed_form_kl(m2, s2, m1, s1), rtol=1e-5)
+    assert np.all(np.abs(back - kl) > 1e-3) and np.all(kl > 0) and np.all(back > 0)
+    # Same means, different stds: only the variance terms.
+    np.testing.assert_allclose(pnp.kl_divergence(pnp.Gaussian(q.mean, q.std), pnp.Gaussian(q.mean, p.std)),
+                               _closed_form_kl(m1, s1, m1, s2), rtol=1e-5)
+
+
+def test_elbo_kl_is_q_full_against_q_context(model):
+    """The loss's KL term is KL(q(z | x, D_T) || q(z | x, D_t)) (in that order) of the encoder's
+    beliefs, by the closed form, with D_t a strict subset of D_T."""
+    module = model.model()
+    ds = tiny_dataset().subset(slice(0, 4))
+    batch = training.to_batch(ds)
+    valid = np.asarray(batch.valid, bool)
+    context = valid & (np.arange(valid.shape[1])[None] < np.array([0, 2, 5, 9])[:, None])
+    _, kl = jax.jit(pnp.elbo_terms)(module, batch, jnp.asarray(context), jax.random.key(0))
+    history = pnp.make_history(batch.angles, batch.outcomes)
+    full = model.encode(history, valid, batch.properties)
+    ctx = model.encode(history, context, batch.properties)
+    expected = _closed_form_kl(full.mean, full.std, ctx.mean, ctx.std)
+    np.testing.assert_allclose(kl, expected, rtol=1e-4, atol=1e-6)
+    reverse = _closed_form_kl(ctx.mean, ctx.std, full.mean, full.std)
+    assert np.all(np.abs(reverse - expected)[:3] > 1e-3)  # the order shows, far beyond the tolerance

@@ -181,3 +181,194 @@ def test_throughput_cli_prints_table_and_json(capsys):
     assert throughput.main(["--budgets", "0"]) == 2
     assert throughput.main(["--planners", "random"]) == 2
     assert "error" in capsys.readouterr().out
+
+
+# ----------------------------------------------------------------------------------------------
+# The relative push angle: a yaw and an angle that are not symmetric (a sign error, or the world
+# angle used as the relative one, gives a different number), through the tree and real pushes.
+
+YAWS = np.array([0.7, -2.5], np.float32)
+WORLD = np.array([2.0, 2.0], np.float32)
+REL = np.array([1.3, 4.5 - 2 * math.pi])  # angle_wrap(action - yaw): 1.3 and -1.783 (not -1.3, 2.7 / 1.783)
+
+
+def test_npt_step_writes_and_decodes_the_relative_angle(npt, models):
+    """A tree step writes angle_wrap(action - yaw) into the new history row, composes the new pose
+    from the stored outcome, and samples that outcome from the decoder at the relative angle."""
+    from sim.config import angle_wrap
+
+    np.testing.assert_allclose(angle_wrap(WORLD.astype(np.float64) - YAWS), REL, atol=1e-6)
+    model, pnp = npt.planner.model, models.pnp
+    poses = np.stack([np.array([0.1, -0.2, YAWS[0]]), np.array([0.3, 0.1, YAWS[1]])]).astype(np.float32)
+    history = np.zeros((2, npt.capacity, 4), np.float32)
+    history[:, 0] = [0.4, 0.09, 0.01, 0.05]  # one earlier push: the new row goes to slot 1
+    mask = np.zeros((2, npt.capacity), bool)
+    mask[:, 0] = True
+    belief = model.prepare(pnp, pushing.NPTBelief(jnp.asarray(poses), jnp.asarray(history), jnp.asarray(mask),
+                                                  jnp.zeros((2, pnp.config.latent_dim)),
+                                                  jnp.ones((2, pnp.config.latent_dim))))
+    belief = belief._replace(z_std=jnp.zeros_like(belief.z_std))  # z = z_mean exactly
+    tr = jax.jit(model.step)(pnp, jax.random.key(3), belief, jnp.asarray(WORLD[:, None]), jnp.zeros((2,), jnp.int32))
+    rows = np.asarray(tr.belief.history)
+    np.testing.assert_array_equal(np.asarray(tr.belief.mask).sum(axis=1), [2, 2])
+    np.testing.assert_array_equal(rows[:, 0], history[:, 0])  # earlier rows untouched
+    np.testing.assert_allclose(rows[:, 1, 0], REL, atol=1e-5)
+    out = rows[:, 1, 1:]
+    np.testing.assert_allclose(tr.observation, compose(poses.astype(np.float64), out.astype(np.float64)), atol=1e-5)
+    np.testing.assert_allclose(tr.belief.pose, tr.observation, atol=1e-6)
+    np.testing.assert_allclose(tr.reward, npt.problem.reward(np.asarray(tr.observation)), atol=1e-3)
+    # The outcome is a draw from p(o | rel, z): close to that decoder's prediction, and far more
+    # likely there than at the mirrored angle (yaw - action), the world angle, action + yaw or the
+    # opposite push.
+    z = belief.z_mean
+
+    def loglik(angle):
+        return np.asarray(pnp_lib.decode(pnp, z, jnp.asarray(angle, jnp.float32)[:, None]).log_prob(jnp.asarray(out)))
+
+    g = pnp_lib.decode(pnp, z, jnp.asarray(REL, jnp.float32)[:, None])
+    assert np.all(np.abs((out - np.asarray(g.mean)) / np.asarray(g.std)) < 5.0)
+    right = loglik(REL)
+    for wrong in (-REL, WORLD, WORLD + YAWS, REL + math.pi):
+        assert np.all(right > loglik(wrong) + 20.0), (wrong, right, loglik(wrong))
+
+
+def test_npt_observe_stores_the_relative_angle_and_block_frame_outcome(npt, models):
+    """Real pushes: row k is (angle_wrap(action - yaw before the push), the block-frame outcome)."""
+    pose = np.array([0.1, -0.2, YAWS[0]], np.float64)
+    pushes = [  # (world action, block-frame outcome, expected relative angle)
+        (2.0, np.array([0.08, 0.03, 0.2]), 1.3),  # yaw 0.7
+        (0.2, np.array([0.06, -0.04, 1.6]), -0.7),  # yaw 0.9
+        (0.3, np.array([0.05, 0.02, -0.1]), -2.2),  # yaw 2.5: -2.2, not 2.2 or 4.08
+    ]
+    belief = pushing.empty_belief(models.pnp, pose.astype(np.float32), npt.capacity)
+    for action, outcome, _ in pushes:
+        new_pose = np.asarray(compose(pose, outcome))
+        belief = npt.observe(None, belief, action, new_pose.astype(np.float32))
+        pose = new_pose
+    assert int(belief.mask.sum()) == 3
+    expected = np.array([[rel, *o] for _, o, rel in pushes])
+    np.testing.assert_allclose(np.asarray(belief.history)[:3], expected, atol=2e-5)
+    np.testing.assert_allclose(belief.pose, pose, atol=1e-6)
+    q = pnp_lib.encode(models.pnp, belief.history[None], belief.mask[None])
+    np.testing.assert_allclose(belief.z_mean, q.mean[0], atol=1e-6)
+
+
+def test_pft_model_uses_the_relative_angle_and_block_frame_outcome(models, table):
+    from npdpw import supervised as sup_lib
+    from sim.push import block_frame_outcome
+
+    m = pushing.pft_model(pushing.PushProblem(table))
+    s = jnp.array([0.1, -0.2, YAWS[0], 0.02, -0.01], jnp.float32)
+    a = jnp.array([WORLD[0]], jnp.float32)
+    outcome = np.array([0.08, 0.03, 0.2], np.float32)
+    obs = jnp.asarray(compose(np.asarray(s[:3], np.float64), outcome.astype(np.float64)), jnp.float32)
+
+    def ref(angle, o):
+        return float(sup_lib.predict(models.sup, s[None, 3:], jnp.array([[angle]], jnp.float32)).log_prob(o[None])[0])
+
+    ll = float(m.log_likelihood(models.sup, s, a, m.propagate(models.sup, None, s, a, obs), obs))
+    assert ll == pytest.approx(ref(REL[0], jnp.asarray(outcome)), abs=1e-2)
+    s2, pose = m.generate(models.sup, jax.random.key(0), s, a)
+    np.testing.assert_allclose(s2[3:], s[3:])
+    out = block_frame_outcome(s[:3], pose)
+    assert ref(REL[0], out) > max(ref(-REL[0], out), ref(WORLD[0], out)) + 20.0
+
+
+# ----------------------------------------------------------------------------------------------
+# Rollouts: discounting, the step limit and stopping at a terminal pose, with a scripted model.
+
+STRIP = get_table("strip")  # start (-0.75, 0), goal (0.75, 0); a 0.3 m strip for x in [-0.5, 1]
+
+
+def _forward(pose, angles):
+    """A deterministic model: every push moves the block 0.1 m forward in its own frame."""
+    mean = jnp.broadcast_to(jnp.array([0.1, 0.0, 0.0], jnp.float32), (angles.shape[0], 3))
+    return pnp_lib.Gaussian(mean, jnp.zeros_like(mean))
+
+
+def _eq1(x, y):
+    d = math.hypot(x - 0.75, y)
+    on = (-0.5 <= x <= 1.0 and abs(y) <= 0.15) or (-1.05 <= x <= -0.45 and abs(y) <= 0.3)
+    return -10.0 * d - 100.0 * (not on) + 10000.0 * (on and d <= 0.2)
+
+
+@pytest.mark.parametrize("policy", ["greedy", "random"])
+def test_rollout_discounts_limits_steps_and_stops_at_terminal(policy):
+    problem = pushing.PushProblem(STRIP, rollout_depth=3, rollout_policy=policy, discount=0.8)
+    key = jax.random.key(0)
+    run = jax.jit(lambda pose, steps: problem.rollout(key, pose, _forward, steps))
+    start = jnp.array([-0.75, 0.0, 0.0], jnp.float32)
+    # x: -0.65, -0.55, -0.45 -> rewards -14, -13, -12
+    assert _eq1(-0.65, 0) == pytest.approx(-14.0) and _eq1(-0.45, 0) == pytest.approx(-12.0)
+    full = -14.0 + 0.8 * -13.0 + 0.64 * -12.0
+    for steps, expected in [(0, 0.0), (1, -14.0), (2, -14.0 - 10.4), (3, full)]:
+        assert float(run(start, steps)) == pytest.approx(expected, abs=1e-3), steps
+    assert float(jax.jit(lambda pose: problem.rollout(key, pose, _forward))(start)) == pytest.approx(full, abs=1e-3)
+    # Facing +y from y = 0.02: y = 0.12 (on the strip), then 0.22 (fell); the fall counts once.
+    side = jnp.array([0.0, 0.02, math.pi / 2], jnp.float32)
+    fell = _eq1(0.0, 0.12) + 0.8 * _eq1(0.0, 0.22)
+    assert _eq1(0.0, 0.22) < -100.0
+    assert float(run(side, 3)) == pytest.approx(fell, abs=1e-3)
+    assert float(run(side, 1)) == pytest.approx(_eq1(0.0, 0.12), abs=1e-3)
+    # Into the goal at x = 0.6 (d = 0.15): +10000 once, then nothing more.
+    near = jnp.array([0.5, 0.0, 0.0], jnp.float32)
+    assert float(run(near, 3)) == pytest.approx(10000.0 - 1.5, abs=1e-2)
+    # A rollout from a terminal pose (in the goal, or off the table) is worth 0.
+    assert float(run(jnp.array([0.75, 0.0, 0.0], jnp.float32), 3)) == 0.0
+    assert float(run(jnp.array([0.0, 0.5, 0.0], jnp.float32), 3)) == 0.0
+    assert float(pushing.PushProblem(STRIP, rollout_depth=0).rollout(key, start, _forward)) == 0.0
+
+
+# ----------------------------------------------------------------------------------------------
+# The shipped search settings (`DEFAULT_DPW`), not the small test config above.
+
+
+def test_planners_use_the_shipped_search_settings(models, table, monkeypatch):
+    from npdpw import experiment
+
+    sims = pushing.DEFAULT_DPW.replace(num_simulations=96, time_budget=None)
+    assert sims.num_simulations == 96 and sims.time_budget is None
+    for name in ("npt", "pft10"):
+        agent = pushing.make_agent(name, table, models, dpw=sims)
+        assert agent.config == sims and agent.planner.config == sims
+        assert pushing.make_agent(name, table, models).config == pushing.DEFAULT_DPW
+        timed = pushing.make_agent(name, table, models, budget=0.5)
+        assert timed.config == pushing.DEFAULT_DPW.replace(time_budget=0.5, num_simulations=None)
+        p = agent.problem
+        assert p.discount == pushing.DEFAULT_DPW.discount
+        assert {k: getattr(p, k) for k in pushing.DEFAULT_ROLLOUT} == pushing.DEFAULT_ROLLOUT
+    # The experiment's simulation budget: only num_simulations / time_budget of DEFAULT_DPW change.
+    monkeypatch.setattr(pushing, "use_sync_dispatch", lambda: None)  # no process-wide JAX setting
+    cfg = experiment.ExperimentConfig(tables=("open",), planners=("npt", "pft10"), budgets=(96,), trials=1,
+                                      budget_unit="simulations", engine="mujoco", checkpoint=RUN)
+    ctx = experiment.TrialContext(cfg)
+    for name in ("npt", "pft10"):
+        assert ctx.agent(experiment.TrialSpec("open", name, 96.0, 0)).config == sims
+    ctx = experiment.TrialContext(cfg.replace(budget_unit="seconds", budgets=(0.5,)))
+    assert ctx.agent(experiment.TrialSpec("open", "npt", 0.5, 0)).config == pushing.DEFAULT_DPW.replace(
+        time_budget=0.5, num_simulations=None)
+
+
+def test_a_plan_with_the_shipped_settings(models, table):
+    """DEFAULT_DPW (batch 64, padded) at a budget of 96 simulations: 96 run, a valid world angle."""
+    sims = pushing.DEFAULT_DPW.replace(num_simulations=96, time_budget=None)
+    agent = pushing.make_agent("npt", table, models, dpw=sims)
+    belief = agent.reset(None, np.array(table.start, np.float32))
+    d = agent.act(jax.random.key(0), belief)
+    assert 0.0 <= d.action < 2 * math.pi and math.isfinite(d.action)
+    assert d.num_simulations == 96 == d.plan.num_simulations == int(np.sum(d.plan.root_n))
+    assert d.plan.tree.b_depth[0] == pushing.DEFAULT_DPW.max_depth
+
+
+def test_search_settings_replace_only_the_given_fields():
+    dpw, rollout = pushing.search_settings({"k_action": 1.0, "exploration": 3.0, "rollout_extra": 0})
+    assert dpw == pushing.DEFAULT_DPW.replace(k_action=1.0, exploration=3.0)
+    assert rollout == {**pushing.DEFAULT_ROLLOUT, "rollout_extra": 0}
+    assert pushing.search_settings({}) == (pushing.DEFAULT_DPW, pushing.DEFAULT_ROLLOUT)
+    assert pushing.search_settings(None) == (pushing.DEFAULT_DPW, pushing.DEFAULT_ROLLOUT)
+    for bad in ("bogus_setting", "num_simulations", "time_budget"):
+        with pytest.raises(ValueError, match=bad):
+            pushing.search_settings({bad: 1, "k_action": 1.0})
+    with pytest.raises(ValueError, match="rollout_policy"):
+        pushing.search_settings({"rollout_policy": "smart"})
+    assert pushing.DEFAULT_ROLLOUT["rollout_extra"] is None  # the defaults were not modified in place
