@@ -54,6 +54,13 @@ CANDIDATES: dict[str, dict] = {
                "rollout_depth": 5, "rollout_extra": 3},
     "norollout": {**OLD, "k_action": 1.0, "k_observation": 10.0, "alpha_observation": 0.5,
                   "final_action": "visits", "rollout_depth": 0},
+    # around alg1 (the best of the above on seed 1): the UCB constant, a longer rollout
+    "alg1_c3": {**OLD, "k_action": 1.0, "k_observation": 10.0, "alpha_observation": 0.5, "final_action": "visits",
+                "rollout_extra": 0, "exploration": 3.0},
+    "alg1_c30": {**OLD, "k_action": 1.0, "k_observation": 10.0, "alpha_observation": 0.5, "final_action": "visits",
+                 "rollout_extra": 0, "exploration": 30.0},
+    "alg1_extra2": {**OLD, "k_action": 1.0, "k_observation": 10.0, "alpha_observation": 0.5,
+                    "final_action": "visits", "rollout_depth": 4, "rollout_extra": 2},
     "random_rollout": {**OLD, "k_action": 1.0, "k_observation": 10.0, "alpha_observation": 0.5,
                        "final_action": "visits", "rollout_policy": "random"},
 }

@@ -374,14 +374,17 @@ def _planner_config(dpw: DPWConfig | None, budget: float | None) -> DPWConfig:
     return dpw
 
 
-# Search settings of the pushing planners: the paper's depth 3 and gamma 0.8; UCB c scaled to
-# Eq. 1 (a step's reward is about -10 x distance, the goal +10000); one compiled batch shape.
+# Search settings of the pushing planners: the paper's depth 3 and gamma 0.8; the rest tuned in
+# closed loop on seed 1 (`benchmarks/bench_tuning.py`, README "Search settings, tuned"): few
+# root actions with many outcomes each (k_action 1, k_observation 10, alpha_observation 0.5)
+# and the final action by visit count, against the winner's curse of an argmax over hundreds of
+# 8-sample means; UCB c 10 on raw Eq. 1 values (a step's reward is about -10 x distance).
 # Batch 64: on the 2-core CPU a 1 s NPT-DPW plan runs about 8,000-10,000 simulations at 64 and
 # 3,700-4,800 at 16 (`evaluate.py throughput`); a call's cost grows slowly with its batch.
 DEFAULT_DPW = DPWConfig(
     num_simulations=None, time_budget=1.0, max_depth=3, discount=0.8, exploration=10.0,
-    k_action=4.0, alpha_action=0.5, k_observation=2.0, alpha_observation=0.25,
-    batch_size=64, pad_to_batch_size=True,
+    k_action=1.0, alpha_action=0.5, k_observation=10.0, alpha_observation=0.5,
+    final_action="visits", batch_size=64, pad_to_batch_size=True,
 )
 
 
@@ -578,8 +581,10 @@ def is_planner(name: str) -> bool:
     return name in PLANNERS or parse_pft(name) is not None
 
 
-# Rollout settings of the pushing planners (`PushProblem` fields; `make_agent` keywords).
-DEFAULT_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=None)
+# Rollout settings of the pushing planners (`PushProblem` fields; `make_agent` keywords): greedy
+# rollouts to the depth limit, as Algorithm 1 (rollout_extra 0: a node at remaining depth d rolls
+# out d pushes, so every return spans the tree's 3 pushes; tuned, see DEFAULT_DPW).
+DEFAULT_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0)
 
 
 def search_settings(settings: dict[str, Any] | None) -> tuple[DPWConfig, dict[str, Any]]:
