@@ -2,22 +2,26 @@
 
 The algorithm is PFT-DPW (Sunberg & Kochenderfer, ICAPS 2018), which the paper's Algorithm 1
 (NPT-DPW) reuses with a neural-process belief; MCTS.jl's DPWSolver is the reference for the
-details the pseudo-code leaves open. Where each line lives in `_search`:
+details the pseudo-code leaves open. `_search` is the outline (the round loop); each line is a
+method of `_Search`, the state of one plan:
 
   Simulate(b, d):                                          (Algorithm 1 / PFT-DPW SIMULATE)
-    if d = 0 (or b terminal): return 0                     -> `descend`, depth check
-    a <- ActionProgWiden(b)                                -> `descend`, action selection
-         if |C(b)| <= k_a N(b)^alpha_a: add NextAction(b)       (new action; tried first)
+    if d = 0 (or b terminal): return 0                     -> `_Search.simulate`, depth check
+    a <- ActionProgWiden(b)                                -> `_Search.action_prog_widen`
+         if |C(b)| <= k_a N(b)^alpha_a: add NextAction(b)       (`_Search.next_action`; tried first)
          return argmax_a Q(ba) + c sqrt(log N(b) / N(ba))      (UCB; N(ba) = 0 counts as +inf)
-    if |C(ba)| <= k_o N(ba)^alpha_o:                       -> observation widening test
-      o, r, b' <- G(b, a); C(ba) <- C(ba) + {b'}           -> one batched model call per round
+    if |C(ba)| <= k_o N(ba)^alpha_o:                       -> `_Search.simulate`, widening test
+      o, r, b' <- G(b, a); C(ba) <- C(ba) + {b'}           -> `_Search.generate` (one batched
+                                                              model call per round), `add_children`
       total <- r + gamma Rollout(b')                       -> `Transition.value`
     else:
-      b', r <- sample uniformly from C(ba)                 -> uniform over generated children
-      total <- r + gamma Simulate(b', d - 1)
-    N(b) += 1; N(ba) += 1; Q(ba) += (total - Q(ba)) / N(ba)  -> `backup`
+      b', r <- sample uniformly from C(ba)                 -> `_Search.simulate`, uniform over
+      total <- r + gamma Simulate(b', d - 1)                  generated children (its loop)
+    N(b) += 1; N(ba) += 1; Q(ba) += (total - Q(ba)) / N(ba)  -> `_Search.backup`
     return total
   Plan: repeat Simulate(b0, d_max) within the budget; return argmax_a Q(b0 a).
+                                                           -> `_search`: `budget_left`,
+                                                              `simulate_round`, `result`
 
 Widening counts *distinct* children; identical observations from one action node are merged
 (``merge_repeated_observations``), and existing children are sampled uniformly from the list of
@@ -54,6 +58,7 @@ import gc
 import math
 import random
 import time
+from math import log, sqrt
 from typing import Any
 
 import jax
@@ -64,6 +69,7 @@ from npdpw.search.base import BeliefModel, DPWConfig, Params, PlanResult, PRNGKe
 from npdpw.search.store import BeliefStore, RowStore
 
 _INF = math.inf
+_perf = time.perf_counter
 _SMALL_UCB = 8  # nodes with at most this many children use a Python loop for UCB
 
 
@@ -339,175 +345,136 @@ _propose_jit = jax.jit(_propose_impl, static_argnames=("model", "num", "treedef"
 
 
 def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> PlanResult:
-    t0 = time.perf_counter()
-    cfg = planner.config
-    deadline = t0 + cfg.time_budget if cfg.time_budget is not None else _INF
-    max_sims = cfg.num_simulations if cfg.num_simulations is not None else (1 << 62)
-    batch = cfg.batch_size
-    gamma = float(cfg.discount)
-    c = float(cfg.exploration)
-    widen_actions = cfg.action_widening
-    merge = cfg.merge_repeated_observations
-    depth_value = cfg.value_at_depth_limit
-    normalize = cfg.normalize_q
-    expand_fn, propose_fn, prepare_fn = planner._expand, planner._propose, planner._prepare
+    """Plan: repeat Simulate(b0, d_max) within the budget; return argmax_a Q(b0 a).
 
-    root_leaves, treedef = _root_leaves(belief)
-    prepare_time = 0.0
-    if prepare_fn is not None:  # the root is prepared before the search (and counted in time)
-        root_leaves = [np.asarray(x) for x in prepare_fn(params, root_leaves, treedef=treedef)]
-        prepare_time = time.perf_counter() - t0
-    cap = 1024 if cfg.num_simulations is None else min(max(cfg.num_simulations + 1, 16), 1 << 16)
-    tree = Tree(root_leaves, treedef, cfg.max_depth, capacity=cap)
-    rng = random.Random(_key_seed(key))
-    rand = rng.random
-    counter = [0]  # jitted calls so far (folded into the key)
-    lim_len = min(max_sims, 4095) + 1  # extended on demand (IndexError below)
-    a_lim = _widening_limits(cfg.k_action, cfg.alpha_action, lim_len)
-    o_lim = _widening_limits(cfg.k_observation, cfg.alpha_observation, lim_len)
+    A round runs up to ``batch_size`` simulations down the tree until each needs a new
+    observation (or ends), then generates all those observations with one batched model call
+    and backs the simulations up; see the module docstring for the algorithm line by line."""
+    search = _Search(planner, params, key, belief)  # root prepared, its actions proposed
+    while search.budget_left():  # time budget / num_simulations; abandons unfinished ones
+        search.simulate_round()  # Simulate(b0, d_max) x batch, down to a widened observation
+        if search.expansions:
+            out = search.generate()  # o, r, b' <- G(b, a) for the round's expansions at once
+            search.add_children(out)  # C(ba) <- C(ba) + {b'}; total <- r + gamma Rollout(b')
+    return search.result()  # argmax_a Q(b0 a)
 
-    # Local aliases: the hot loop below does list indexing only.
-    b_visits, b_info, b_node = tree.b_visits, tree.b_info, tree.b_node
-    a_visits, a_done, a_q, a_parent = tree.a_visits, tree.a_done, tree.a_q, tree.a_parent
-    a_slot, a_children, a_samples = tree.a_slot, tree.a_children, tree.a_samples
-    a_pending, a_lookup = tree.a_pending, tree.a_lookup
-    beliefs = tree.beliefs
-    sqrt, log = math.sqrt, math.log
 
-    model_time = prepare_time  # seconds inside model calls (dispatch + compute + transfer)
-    prepared = [True]  # per belief node: BeliefModel.prepare has run on its stored belief
-    propose_time = [0.0]
+class _Search:
+    """The state of one `DPWPlanner.plan` call: the tree, the host RNG, the simulations in flight
+    and the counters; its methods are the algorithm's steps (module docstring). The hot ones
+    (`simulate`, `action_prog_widen`, `backup`) unpack the tree's lists into locals on entry."""
 
-    def propose(h):
-        t_call = time.perf_counter()
-        pool = propose_fn(params, key, counter[0], beliefs.gather([h]), treedef=treedef)
-        counter[0] += 1
-        pool = np.asarray(pool)[0]
-        propose_time[0] += time.perf_counter() - t_call
-        return pool
+    def __init__(self, planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any):
+        self.t0 = t0 = time.perf_counter()
+        self.cfg = cfg = planner.config
+        self.params, self.key = params, key
+        self.deadline = t0 + cfg.time_budget if cfg.time_budget is not None else _INF
+        self.max_sims = cfg.num_simulations if cfg.num_simulations is not None else (1 << 62)
+        self.batch = batch = cfg.batch_size
+        self.max_depth = cfg.max_depth
+        self.gamma = float(cfg.discount)
+        self.c = float(cfg.exploration)
+        self.widen_actions = cfg.action_widening
+        self.merge = cfg.merge_repeated_observations
+        self.depth_value = cfg.value_at_depth_limit
+        self.normalize = cfg.normalize_q
+        self.expand_fn, self.propose_fn = planner._expand, planner._propose
+        self.prepare_fn = prepare_fn = planner._prepare
 
-    root_pool = propose(0)
-    b_info[0] = (-1, cfg.max_depth, False, 0.0, 0.0, root_pool[None], 0)
-    tree.actions = RowStore(root_pool.shape[1:], root_pool.dtype, cap)
-    act_store = tree.actions
+        root_leaves, treedef = _root_leaves(belief)
+        self.treedef = treedef
+        prepare_time = 0.0
+        if prepare_fn is not None:  # the root is prepared before the search (and counted in time)
+            root_leaves = [np.asarray(x) for x in prepare_fn(params, root_leaves, treedef=treedef)]
+            prepare_time = time.perf_counter() - t0
+        self.cap = cap = (1024 if cfg.num_simulations is None
+                          else min(max(cfg.num_simulations + 1, 16), 1 << 16))
+        self.tree = tree = Tree(root_leaves, treedef, cfg.max_depth, capacity=cap)
+        self.rand = random.Random(_key_seed(key)).random
+        self.counter = 0  # jitted calls so far (folded into the key)
+        lim_len = min(self.max_sims, 4095) + 1  # extended on demand (IndexError below)
+        self.a_lim = _widening_limits(cfg.k_action, cfg.alpha_action, lim_len)
+        self.o_lim = _widening_limits(cfg.k_observation, cfg.alpha_observation, lim_len)
+        self.beliefs = tree.beliefs
+        self.model_time = prepare_time  # seconds inside model calls (dispatch + compute + transfer)
+        self.prepared = [True]  # per belief node: BeliefModel.prepare has run on its stored belief
+        self.propose_time = 0.0
 
-    def add_action(h, node):
-        """NextAction(h): take the next proposed action of node h, refilling its pool."""
-        pool = node[4]
-        j = node[5]
-        if pool is None or j >= pool.shape[0]:
-            pool = node[4] = propose(h)
-            j = 0
-        node[5] = j + 1
-        a = len(a_visits)
-        if a >= act_store.data.shape[0]:
-            act_store.reserve(a + 1 - act_store.size)
-        act_store.data[a] = pool[j]
-        act_store.size = a + 1
-        acts = node[0]
-        m = len(acts)
-        acts.append(a)
-        q = node[2]
-        if q is None:
-            node[2] = np.full(8, -_INF)
-            node[3] = np.zeros(8)
-        elif m >= q.shape[0]:
-            node[2] = np.concatenate([q, np.full(m, -_INF)])
-            node[3] = np.concatenate([node[3], np.zeros(m)])
-        a_visits.append(0)
-        a_done.append(0)
-        a_q.append(-_INF)
-        a_parent.append(h)
-        a_slot.append(m)
-        ch = []
-        a_children.append(ch)
-        a_samples.append(ch)
-        a_pending.append(0)
-        a_lookup.append(None)
-        return a
+        self.root_pool = root_pool = self.propose(0)
+        tree.b_info[0] = (-1, cfg.max_depth, False, 0.0, 0.0, root_pool[None], 0)
+        self.act_store = tree.actions = RowStore(root_pool.shape[1:], root_pool.dtype, cap)
+        self.obs_store = None
+        self.expansions: list = []  # queued expansions: (path, rewards, action id, child depth)
+        self.resumed: list = []  # simulations to go on next round: (path, rewards, h, d, a or -1)
+        self.started = 0
+        self.num_expansions = 0
+        self.buckets = [batch if cfg.pad_to_batch_size else _bucket(n, batch)
+                        for n in range(batch + 1)]
+        # What the hot methods unpack into locals (one attribute load, then list indexing only).
+        self._simulate_locals = (
+            tree.b_visits, tree.b_info, tree.b_node, tree.a_visits, tree.a_done, tree.a_q,
+            tree.a_children, tree.a_samples, tree.a_pending, self.o_lim, self.expansions,
+            self.resumed, self.rand)
+        self._backup_locals = (self.gamma, tree.a_done, tree.a_q, tree.a_parent, tree.a_slot,
+                               tree.b_node)
+        self._generate_locals = (self.expansions, tree.a_parent, self.beliefs, params, treedef,
+                                 batch, self.buckets, prepare_fn, self.prepared, key)
+        self._add_locals = (tree, self.expansions, self.resumed, tree.b_visits, tree.b_info,
+                            tree.b_node, tree.a_children, tree.a_samples, tree.a_pending,
+                            tree.a_lookup, self.prepared, self.merge, prepare_fn is None)
 
-    def new_node(h):
-        """State of belief node h at its first visit: [C(h), tried, Q, 1/sqrt(N), pool, next]."""
-        info = b_info[h]
-        pool = info[5]
-        return [[], 0, None, None, None if pool is None else pool[info[6]], 0]
+    # ---- the round loop ------------------------------------------------------------------
 
-    def backup(path, rewards, total):
-        """Algorithm 1 / PFT-DPW: total <- r + gamma total; N(ha) += 1; Q += (total - Q) / N."""
-        for i in range(len(path) - 1, -1, -1):
-            a = path[i]
-            total = rewards[i] + gamma * total
-            n = a_done[a] + 1
-            a_done[a] = n
-            q = total if n == 1 else a_q[a] + (total - a_q[a]) / n
-            a_q[a] = q
-            b_node[a_parent[a]][2][a_slot[a]] = q
+    def budget_left(self) -> bool:
+        """Plan's "within the budget": False once the deadline has passed (simulations still
+        waiting are abandoned, `rollback`) or ``num_simulations`` have started and finished."""
+        if _perf() >= self.deadline:
+            for path, _, _, _, _ in self.resumed:  # abandoned: not counted as simulations
+                self.rollback(path)
+                self.started -= 1
+            self.resumed.clear()
+            return False
+        return self.started < self.max_sims or bool(self.resumed)
 
-    def rollback(path):
-        """Undo the virtual visits of a simulation abandoned at the deadline."""
-        for a in path:
-            n = a_visits[a] - 1
-            a_visits[a] = n
-            h = a_parent[a]
-            b_visits[h] -= 1
-            b_node[h][3][a_slot[a]] = 1.0 / sqrt(n) if n > 0 else 0.0
+    def simulate_round(self) -> None:
+        """Plan's "repeat Simulate(b0, d_max)", one round: resume the simulations that waited
+        (or met a repeated observation) last round, then start new ones up to ``batch_size``."""
+        resumed = self.resumed
+        todo = ()
+        if resumed:
+            todo = resumed[:]
+            resumed.clear()
+        simulate = self.simulate
+        for path, rewards, h, d, a in todo:
+            simulate(path, rewards, h, d, a)
+        n_new = min(self.batch - len(todo), self.max_sims - self.started)
+        max_depth = self.max_depth
+        for _ in range(n_new):
+            simulate([], [], 0, max_depth)
+        self.started += n_new
 
-    expansions: list = []  # queued expansions: (path, rewards, action id, child depth)
-    resumed: list = []  # simulations to go on next round: (path, rewards, h, d, action or -1)
+    # ---- Simulate(b, d) --------------------------------------------------------------------
 
-    def descend(path, rewards, h, d, a=-1):
-        """One simulation from belief node h at depth d (or from the observation step of action
-        a, already selected); queues its expansion, or backs it up when it ends without one."""
+    def simulate(self, path: list, rewards: list, h: int, d: int, a: int = -1) -> None:
+        """Simulate(h, d) down the tree, from belief node h at depth d (or from the observation
+        step of action a, already selected): ActionProgWiden, then the observation widening
+        test; "else: b', r <- sample uniformly from C(ba); Simulate(b', d - 1)" is the loop.
+        Queues the simulation's expansion (G(b, a), next `generate`), or backs it up when it
+        ends without one (d = 0 or b' terminal). ``path``/``rewards``: action ids and rewards
+        so far. N(b), N(ba) count the visit at once (virtual visits, module docstring)."""
+        (b_visits, b_info, b_node, a_visits, a_done, a_q, a_children, a_samples, a_pending,
+         o_lim, expansions, resumed, rand) = self._simulate_locals
         while True:
             if a < 0:
                 if d == 0:  # Simulate(h, 0) = 0
-                    backup(path, rewards, b_info[h][4] if depth_value else 0.0)
+                    self.backup(path, rewards, b_info[h][4] if self.depth_value else 0.0)
                     return
                 node = b_node[h]
                 if node is None:
-                    node = b_node[h] = new_node(h)
-                # ActionProgWiden(h): a new action while |C(h)| <= k_a N(h)^alpha_a.
+                    node = b_node[h] = self.new_node(h)
                 n_h = b_visits[h]
-                acts = node[0]
-                m = len(acts)
-                if widen_actions:
-                    try:
-                        new = m <= a_lim[n_h]
-                    except IndexError:
-                        a_lim[:] = _widening_limits(cfg.k_action, cfg.alpha_action, 2 * n_h + 2)
-                        new = m <= a_lim[n_h]
-                else:
-                    if m == 0:  # all actions at once (a finite action set)
-                        for _ in range(cfg.num_proposed_actions):
-                            add_action(h, node)
-                        m = len(acts)
-                    new = False
-                if new:  # a new action is tried at once (N(ha) = 0 scores +inf)
-                    a = add_action(h, node)
-                    slot = m
-                    node[1] = m + 1
-                elif node[1] < m:  # untried actions first (N(ha) = 0 scores +inf)
-                    slot = node[1]
-                    node[1] = slot + 1
-                    a = acts[slot]
-                elif normalize:  # UCB on Q min-max normalised over the node's evaluated children
-                    k = c * sqrt(log(n_h)) if n_h > 1 else 0.0
-                    slot = _normalized_ucb(node[2][:m], node[3][:m], k)
-                    a = acts[slot]
-                else:  # UCB: argmax Q(ha) + c sqrt(log N(h)) / sqrt(N(ha))
-                    k = c * sqrt(log(n_h)) if n_h > 1 else 0.0
-                    if m <= _SMALL_UCB:
-                        best, slot = -_INF, 0
-                        for j in range(m):
-                            aj = acts[j]
-                            v = a_q[aj] + k * (1.0 / sqrt(a_visits[aj]))
-                            if v > best:
-                                best, slot = v, j
-                    elif k == 0.0:
-                        slot = int(node[2].argmax())
-                    else:
-                        slot = int((node[2] + k * node[3]).argmax())
-                    a = acts[slot]
+                slot = self.action_prog_widen(h, node, n_h)  # a <- ActionProgWiden(h)
+                a = node[0][slot]
                 n_a = a_visits[a]
                 a_visits[a] = n_a + 1
                 b_visits[h] = n_h + 1
@@ -522,6 +489,7 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
             try:
                 lim = o_lim[n_a]
             except IndexError:
+                cfg = self.cfg
                 o_lim[:] = _widening_limits(cfg.k_observation, cfg.alpha_observation,
                                             2 * n_a + 2)
                 lim = o_lim[n_a]
@@ -537,45 +505,125 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
             info = b_info[h]
             rewards.append(info[3])
             if info[2]:  # terminal: Simulate returns 0
-                backup(path, rewards, 0.0)
+                self.backup(path, rewards, 0.0)
                 return
             d -= 1
             a = -1
 
-    started = 0
-    num_expansions = 0
-    obs_store = None
-    buckets = [batch if cfg.pad_to_batch_size else _bucket(n, batch) for n in range(batch + 1)]
-    perf = time.perf_counter
-    max_depth = cfg.max_depth
+    def new_node(self, h: int) -> list:
+        """State of belief node h at its first visit: [C(h), tried, Q, 1/sqrt(N), pool, next]."""
+        info = self.tree.b_info[h]
+        pool = info[5]
+        return [[], 0, None, None, None if pool is None else pool[info[6]], 0]
 
-    while True:
-        if perf() >= deadline:
-            for path, _, _, _, _ in resumed:  # abandoned: not counted as simulations
-                rollback(path)
-                started -= 1
-            resumed.clear()
-            break
-        if started >= max_sims and not resumed:
-            break
-        todo = resumed
-        resumed = []
-        for path, rewards, h, d, a in todo:
-            descend(path, rewards, h, d, a)
-        n_new = min(batch - len(todo), max_sims - started)
-        for _ in range(n_new):
-            descend([], [], 0, max_depth)
-        started += n_new
+    def action_prog_widen(self, h: int, node: list, n_h: int) -> int:
+        """ActionProgWiden(h) at belief node h with N(h) = n_h: add NextAction(h) while
+        |C(h)| <= k_a N(h)^alpha_a (tried at once), else an untried action, else the UCB argmax
+        Q(ha) + c sqrt(log N(h) / N(ha)). Returns the action's slot in C(h) = node[0]."""
+        acts = node[0]
+        m = len(acts)
+        if self.widen_actions:
+            a_lim = self.a_lim
+            try:
+                new = m <= a_lim[n_h]
+            except IndexError:
+                cfg = self.cfg
+                a_lim[:] = _widening_limits(cfg.k_action, cfg.alpha_action, 2 * n_h + 2)
+                new = m <= a_lim[n_h]
+        else:
+            if m == 0:  # all actions at once (a finite action set)
+                for _ in range(self.cfg.num_proposed_actions):
+                    self.next_action(h, node)
+                m = len(acts)
+            new = False
+        if new:  # a new action is tried at once (N(ha) = 0 scores +inf)
+            self.next_action(h, node)
+            node[1] = m + 1
+            return m
+        slot = node[1]
+        if slot < m:  # untried actions first (N(ha) = 0 scores +inf)
+            node[1] = slot + 1
+            return slot
+        k = self.c * sqrt(log(n_h)) if n_h > 1 else 0.0
+        if self.normalize:  # UCB on Q min-max normalised over the node's evaluated children
+            return _normalized_ucb(node[2][:m], node[3][:m], k)
+        # UCB: argmax Q(ha) + c sqrt(log N(h)) / sqrt(N(ha))
+        if m <= _SMALL_UCB:
+            a_q, a_visits = self.tree.a_q, self.tree.a_visits
+            best, slot = -_INF, 0
+            for j in range(m):
+                aj = acts[j]
+                v = a_q[aj] + k * (1.0 / sqrt(a_visits[aj]))
+                if v > best:
+                    best, slot = v, j
+            return slot
+        if k == 0.0:
+            return int(node[2].argmax())
+        return int((node[2] + k * node[3]).argmax())
+
+    def next_action(self, h: int, node: list) -> int:
+        """NextAction(h): add the next proposed action of node h to C(h) (refilling its pool,
+        `propose`) as a new action node; returns its id."""
+        pool = node[4]
+        j = node[5]
+        if pool is None or j >= pool.shape[0]:
+            pool = node[4] = self.propose(h)
+            j = 0
+        node[5] = j + 1
+        tree, act_store = self.tree, self.act_store
+        a = len(tree.a_visits)
+        if a >= act_store.data.shape[0]:
+            act_store.reserve(a + 1 - act_store.size)
+        act_store.data[a] = pool[j]
+        act_store.size = a + 1
+        acts = node[0]
+        m = len(acts)
+        acts.append(a)
+        q = node[2]
+        if q is None:
+            node[2] = np.full(8, -_INF)
+            node[3] = np.zeros(8)
+        elif m >= q.shape[0]:
+            node[2] = np.concatenate([q, np.full(m, -_INF)])
+            node[3] = np.concatenate([node[3], np.zeros(m)])
+        tree.a_visits.append(0)
+        tree.a_done.append(0)
+        tree.a_q.append(-_INF)
+        tree.a_parent.append(h)
+        tree.a_slot.append(m)
+        ch = []
+        tree.a_children.append(ch)
+        tree.a_samples.append(ch)
+        tree.a_pending.append(0)
+        tree.a_lookup.append(None)
+        return a
+
+    def propose(self, h: int) -> np.ndarray:
+        """The actions NextAction draws from at belief node h: one `BeliefModel.sample_actions`
+        call, [K, A] (the root's, and a node's refill once its pool is used up)."""
+        t_call = time.perf_counter()
+        pool = self.propose_fn(self.params, self.key, self.counter, self.beliefs.gather([h]),
+                               treedef=self.treedef)
+        self.counter += 1
+        pool = np.asarray(pool)[0]
+        self.propose_time += time.perf_counter() - t_call
+        return pool
+
+    # ---- o, r, b' <- G(b, a); C(ba) <- C(ba) + {b'} -----------------------------------------
+
+    def generate(self) -> list[np.ndarray]:
+        """o, r, b' <- G(b, a) for every expansion queued this round, in one batched model call
+        padded to a bucket size (parents expanded for the first time are prepared first).
+        Returns [observation [B, O], [3, B] reward / terminal / value, pool, *new leaves]."""
+        (expansions, a_parent, beliefs, params, treedef, batch, buckets, prepare_fn, prepared,
+         key) = self._generate_locals
         n = len(expansions)
-        if not n:
-            continue
-        # One batched model call for every expansion of the round, padded to a bucket size.
         aids = [e[2] for e in expansions]
         size = buckets[n]
         if size > n:
             aids += [aids[-1]] * (size - n)
         parents = [a_parent[a] for a in aids]
-        t_call = perf()
+        t_call = _perf()
         if prepare_fn is not None:  # nodes expanded for the first time: prepare them, once
             todo_ids = sorted({p for p in parents if not prepared[p]})
             if todo_ids:
@@ -585,23 +633,37 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
                 beliefs.set_rows(todo_ids, [np.asarray(x)[:m] for x in prep])
                 for p in todo_ids:
                     prepared[p] = True
-                counter[0] += 1
-        depths = np.asarray([e[3] for e in expansions] + [expansions[-1][3]] * (size - n), np.int32)
-        out = expand_fn(params, key, counter[0], beliefs.gather(parents), act_store.data[aids], depths,
-                        treedef=treedef)
-        counter[0] += 1
+                self.counter += 1
+        depths = np.asarray([e[3] for e in expansions] + [expansions[-1][3]] * (size - n),
+                            np.int32)
+        out = self.expand_fn(params, key, self.counter, beliefs.gather(parents),
+                             self.act_store.data[aids], depths, treedef=treedef)
+        self.counter += 1
         out = [np.asarray(x) for x in out]
-        model_time += perf() - t_call
+        self.model_time += _perf() - t_call
+        return out
+
+    def add_children(self, out: list[np.ndarray]) -> None:
+        """C(ba) <- C(ba) + {b'} for each expansion of the round (``out`` from `generate`) and
+        "total <- r + gamma Rollout(b')" backed up; an observation equal to an existing child's
+        (``merge_repeated_observations``) adds a sample of that child instead and the
+        simulation goes on from it next round."""
+        (tree, expansions, resumed, b_visits, b_info, b_node, a_children, a_samples, a_pending,
+         a_lookup, prepared, merge, unprepared) = self._add_locals
+        backup = self.backup
         obs, scalars, pool = out[:3]
         new_leaves = out[3:]
         rew_l, term_l, val_l = scalars.tolist()
+        obs_store = self.obs_store
         if obs_store is None:
-            obs_store = tree.observations = RowStore(obs.shape[1:], obs.dtype, cap)
+            obs_store = self.obs_store = tree.observations = RowStore(obs.shape[1:], obs.dtype,
+                                                                      self.cap)
             obs_store.append(np.zeros((1, *obs.shape[1:]), obs.dtype))
         if merge:
             obs_bytes = obs.tobytes()
             width = obs.itemsize * obs.shape[1]
-        num_expansions += n
+        n = len(expansions)
+        self.num_expansions += n
         new_rows = None  # row indices of new nodes, once a row merged
         for j in range(n):
             path, rewards, a, dc = expansions[j]
@@ -631,7 +693,7 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
                 lookup[okey] = len(b_visits)
             h = len(b_visits)
             b_visits.append(0)
-            prepared.append(prepare_fn is None)
+            prepared.append(unprepared)
             b_info.append((a, dc, t, r, v, pool, j))
             b_node.append(None)
             ch = a_children[a]
@@ -643,36 +705,68 @@ def _search(planner: DPWPlanner, params: Params, key: PRNGKey, belief: Any) -> P
                 new_rows.append(j)
             backup(path, rewards, v)  # total <- r + gamma Rollout(b') (value is 0 if terminal)
         if new_rows is None:
-            beliefs.append(new_leaves, n)
+            self.beliefs.append(new_leaves, n)
             obs_store.append(obs[:n])
         elif new_rows:
             rows = np.asarray(new_rows)
-            beliefs.append_rows(new_leaves, rows)
+            self.beliefs.append_rows(new_leaves, rows)
             obs_store.append(obs[rows])
         expansions.clear()
 
-    elapsed = time.perf_counter() - t0
-    root = [] if b_node[0] is None else b_node[0][0]
-    root_n = np.asarray([a_done[a] for a in root], np.int64)
-    root_q = np.asarray([a_q[a] if a_done[a] > 0 else math.nan for a in root], np.float64)
-    best = _final_action(root_q, root_n, cfg.final_action)
-    root_actions = act_store.data[np.asarray(root, np.int64)] if root else act_store.data[:0]
-    if tree.observations is None:
-        tree.observations = RowStore((0,), np.float32, 1)
-        tree.observations.append(np.zeros((1, 0), np.float32))
-    return PlanResult(
-        action=np.array(root_actions[best]) if root else np.array(root_pool[0]),
-        action_index=best,
-        root_actions=np.array(root_actions),
-        root_q=root_q,
-        root_n=root_n,
-        num_simulations=started,
-        elapsed=elapsed,
-        num_belief_nodes=len(b_visits),
-        num_action_nodes=len(a_visits),
-        num_expansions=num_expansions,
-        num_model_calls=counter[0],
-        num_prepared=sum(prepared) if prepare_fn is not None else 0,
-        model_time=model_time + propose_time[0],
-        tree=tree,
-    )
+    # ---- N(b) += 1; N(ba) += 1; Q(ba) += (total - Q(ba)) / N(ba) ----------------------------
+
+    def backup(self, path: list, rewards: list, total: float) -> None:
+        """Algorithm 1 / PFT-DPW: total <- r + gamma total; N(ha) += 1; Q += (total - Q) / N,
+        up ``path`` from the leaf (N(h), N(ha) were counted on the way down)."""
+        gamma, a_done, a_q, a_parent, a_slot, b_node = self._backup_locals
+        for i in range(len(path) - 1, -1, -1):
+            a = path[i]
+            total = rewards[i] + gamma * total
+            n = a_done[a] + 1
+            a_done[a] = n
+            q = total if n == 1 else a_q[a] + (total - a_q[a]) / n
+            a_q[a] = q
+            b_node[a_parent[a]][2][a_slot[a]] = q
+
+    def rollback(self, path: list) -> None:
+        """Undo the virtual visits of a simulation abandoned at the deadline."""
+        tree = self.tree
+        a_visits, a_parent, a_slot, b_visits, b_node = (tree.a_visits, tree.a_parent,
+                                                        tree.a_slot, tree.b_visits, tree.b_node)
+        for a in path:
+            n = a_visits[a] - 1
+            a_visits[a] = n
+            h = a_parent[a]
+            b_visits[h] -= 1
+            b_node[h][3][a_slot[a]] = 1.0 / sqrt(n) if n > 0 else 0.0
+
+    # ---- Plan: return argmax_a Q(b0 a) -------------------------------------------------------
+
+    def result(self) -> PlanResult:
+        """The `PlanResult`: the root action chosen by ``final_action`` and the search's counts."""
+        elapsed = time.perf_counter() - self.t0
+        tree, act_store, a_done, a_q = self.tree, self.act_store, self.tree.a_done, self.tree.a_q
+        root = [] if tree.b_node[0] is None else tree.b_node[0][0]
+        root_n = np.asarray([a_done[a] for a in root], np.int64)
+        root_q = np.asarray([a_q[a] if a_done[a] > 0 else math.nan for a in root], np.float64)
+        best = _final_action(root_q, root_n, self.cfg.final_action)
+        root_actions = act_store.data[np.asarray(root, np.int64)] if root else act_store.data[:0]
+        if tree.observations is None:
+            tree.observations = RowStore((0,), np.float32, 1)
+            tree.observations.append(np.zeros((1, 0), np.float32))
+        return PlanResult(
+            action=np.array(root_actions[best]) if root else np.array(self.root_pool[0]),
+            action_index=best,
+            root_actions=np.array(root_actions),
+            root_q=root_q,
+            root_n=root_n,
+            num_simulations=self.started,
+            elapsed=elapsed,
+            num_belief_nodes=len(tree.b_visits),
+            num_action_nodes=len(tree.a_visits),
+            num_expansions=self.num_expansions,
+            num_model_calls=self.counter,
+            num_prepared=sum(self.prepared) if self.prepare_fn is not None else 0,
+            model_time=self.model_time + self.propose_time,
+            tree=tree,
+        )
