@@ -120,7 +120,7 @@ def _numpy_model(planner: DPWPlanner, seed: int = 0) -> None:
     rng = np.random.default_rng(seed)
     num = planner.config.num_proposed_actions
 
-    def expand(params, key, counter, leaves, actions, treedef):
+    def expand(params, key, counter, leaves, actions, depths, treedef):
         x = leaves[0]
         o = (x + actions + 0.1 * rng.uniform(-1, 1, x.shape)).astype(np.float32)
         r = -np.abs(o[:, 0])
