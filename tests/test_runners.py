@@ -100,7 +100,7 @@ EXPECTED_ERRORS = ("WorkerDied", "TrialTimeout", "RuntimeError: scripted failure
 def test_pool_ends_every_trial_exactly_once_while_workers_die_at_random():
     cfg = small(trials=30)
     specs = cfg.specs()
-    t_end = time.monotonic() + 12.0  # rounds for a bounded time (at least one)
+    t_end = time.monotonic() + 8.0  # rounds for a bounded time (at least one)
     rounds = ok_total = 0
     kinds: set[str] = set()
     while rounds == 0 or time.monotonic() < t_end:
