@@ -361,9 +361,10 @@ def test_a_plan_with_the_shipped_settings(models, table):
 
 
 def test_search_settings_replace_only_the_given_fields():
-    dpw, rollout = pushing.search_settings({"k_action": 1.0, "exploration": 3.0, "rollout_extra": 0})
-    assert dpw == pushing.DEFAULT_DPW.replace(k_action=1.0, exploration=3.0)
-    assert rollout == {**pushing.DEFAULT_ROLLOUT, "rollout_extra": 0}
+    before = dict(pushing.DEFAULT_ROLLOUT)
+    dpw, rollout = pushing.search_settings({"k_action": 2.5, "exploration": 3.0, "rollout_extra": 2})
+    assert dpw == pushing.DEFAULT_DPW.replace(k_action=2.5, exploration=3.0) != pushing.DEFAULT_DPW
+    assert rollout == {**before, "rollout_extra": 2} != before
     assert pushing.search_settings({}) == (pushing.DEFAULT_DPW, pushing.DEFAULT_ROLLOUT)
     assert pushing.search_settings(None) == (pushing.DEFAULT_DPW, pushing.DEFAULT_ROLLOUT)
     for bad in ("bogus_setting", "num_simulations", "time_budget"):
@@ -371,4 +372,4 @@ def test_search_settings_replace_only_the_given_fields():
             pushing.search_settings({bad: 1, "k_action": 1.0})
     with pytest.raises(ValueError, match="rollout_policy"):
         pushing.search_settings({"rollout_policy": "smart"})
-    assert pushing.DEFAULT_ROLLOUT["rollout_extra"] is None  # the defaults were not modified in place
+    assert pushing.DEFAULT_ROLLOUT == before  # the defaults were not modified in place
