@@ -192,8 +192,6 @@ def run_run(args: argparse.Namespace) -> int:
 
     if args.workers and args.ray:
         raise UsageError("--workers and --ray exclude each other")
-    if args.trial_timeout is not None and (args.ray or args.workers == 0):
-        raise UsageError("--trial-timeout needs worker processes (--workers N with N >= 1)")
     cfg = experiment.preset(args.preset, tables=args.maps, planners=args.planners, budgets=args.budgets,
                             budget_unit=args.budget_unit, trials=args.trials, seed=args.seed,
                             max_steps=args.max_steps, engine=args.engine, checkpoint=args.checkpoint,

@@ -160,6 +160,11 @@ class ExperimentConfig:
         """The `sim.tables.Table` named ``name`` (KeyError if the sweep has none)."""
         return self._tables[name]
 
+    @property
+    def tables_by_name(self) -> dict[str, Any]:
+        """{`Table.name`: `sim.tables.Table`} of the sweep's tables, in ``tables`` order (a copy)."""
+        return dict(self._tables)
+
     def replace(self, **changes) -> "ExperimentConfig":
         return dataclasses.replace(self, **changes)
 
@@ -359,7 +364,7 @@ class TrialContext:
         pushing.use_sync_dispatch()  # the search blocks on every call: async dispatch only costs
         self.config = config
         self.models = pushing.load_models(config.checkpoint)
-        self.tables = {name: config.table(name) for name in config.table_names}
+        self.tables = config.tables_by_name
         self.world = World(self.models.sim, config.engine)
         self._agents: dict[tuple, Any] = {}
 
@@ -517,13 +522,14 @@ def config_document(config: ExperimentConfig) -> dict[str, Any]:
     from npdpw import pushing
 
     models_sim = pushing.load_models(config.checkpoint).sim
+    dpw, rollout = pushing.search_settings(config.search)
     return {
         "version": VERSION,
         "experiment": config.to_dict(),
         "checkpoint_fingerprint": checkpoint_fingerprint(config.checkpoint),
         "sim": models_sim.to_dict(),
-        "dpw": pushing.search_settings(config.search)[0].to_dict(),
-        "rollout": pushing.search_settings(config.search)[1],
+        "dpw": dpw.to_dict(),
+        "rollout": rollout,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 

@@ -87,17 +87,22 @@ class PushProblem:
     def __post_init__(self):
         if not isinstance(self.table, Table):
             raise TypeError(f"PushProblem.table must be a sim.tables.Table, got {type(self.table).__name__}")
-        if not (isinstance(self.rollout_depth, int) and self.rollout_depth >= 0):
-            raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {self.rollout_depth!r}")
-        if self.rollout_policy not in ROLLOUT_POLICIES:
-            raise ValueError(f"PushProblem.rollout_policy must be one of {ROLLOUT_POLICIES}, got {self.rollout_policy!r}")
-        if not (isinstance(self.rollout_candidates, int) and self.rollout_candidates >= 1):
-            raise ValueError(f"PushProblem.rollout_candidates must be an int >= 1, got {self.rollout_candidates!r}")
+        self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra)
         if not (0.0 < self.discount <= 1.0):
             raise ValueError(f"PushProblem.discount must be in (0, 1], got {self.discount!r}")
-        if self.rollout_extra is not None and not (isinstance(self.rollout_extra, int) and self.rollout_extra >= 0):
-            raise ValueError(f"PushProblem.rollout_extra must be None or an int >= 0, got {self.rollout_extra!r}")
         object.__setattr__(self, "com_range", tuple(float(v) for v in self.com_range))
+
+    @staticmethod
+    def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra) -> None:
+        """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
+        if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
+            raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
+        if rollout_policy not in ROLLOUT_POLICIES:
+            raise ValueError(f"PushProblem.rollout_policy must be one of {ROLLOUT_POLICIES}, got {rollout_policy!r}")
+        if not (isinstance(rollout_candidates, int) and rollout_candidates >= 1):
+            raise ValueError(f"PushProblem.rollout_candidates must be an int >= 1, got {rollout_candidates!r}")
+        if rollout_extra is not None and not (isinstance(rollout_extra, int) and rollout_extra >= 0):
+            raise ValueError(f"PushProblem.rollout_extra must be None or an int >= 0, got {rollout_extra!r}")
 
     def reward(self, pose: jax.Array) -> jax.Array:
         """Eq. 1 at poses [..., 3] -> [...]."""
@@ -601,8 +606,7 @@ def search_settings(settings: dict[str, Any] | None) -> tuple[DPWConfig, dict[st
                          f"{sorted(dpw_fields | set(DEFAULT_ROLLOUT))}")
     dpw = DEFAULT_DPW.replace(**{k: v for k, v in settings.items() if k in dpw_fields})
     rollout = {**DEFAULT_ROLLOUT, **{k: v for k, v in settings.items() if k in DEFAULT_ROLLOUT}}
-    PushProblem(Table("check", (((0, 0), (1, 0), (1, 1)),), (), (0.6, 0.3, 0.0), (0.7, 0.2)),
-                **rollout)  # raises ValueError naming a bad rollout value
+    PushProblem.check_rollout(**rollout)
     return dpw, rollout
 
 

@@ -141,7 +141,7 @@ def folder_tables(path: str) -> dict[str, Any]:
         cfg = ex.ExperimentConfig.from_dict(ex.read_config(path)["experiment"])
     except (TypeError, ValueError):  # FolderError and TableError are ValueErrors
         return {}
-    return {name: cfg.table(name) for name in cfg.table_names}
+    return cfg.tables_by_name
 
 
 def plot_example(record: dict[str, Any], path: str, table=None) -> None:
@@ -268,8 +268,7 @@ def write_report(path: str, figures: bool = True) -> str:
     rows = ex.summarize(records, cfg)
     paired = ex.paired_differences(records, cfg)
     ex.write_summary(path, rows, paired)
-    tables = {name: cfg.table(name) for name in cfg.table_names}
-    made = write_figures(path, rows, records, tables) if figures else []
+    made = write_figures(path, rows, records, cfg.tables_by_name) if figures else []
     e = doc["experiment"]
     n_failed = sum(1 for r in records if r.get("failed"))
     names = [n if n == t else f"{n} ({t})" for n, t in zip(cfg.table_names, cfg.tables)]

@@ -126,6 +126,18 @@ class _Worker:
         self.task: list | None = None  # [task id, spec, deadline of the trial timeout]
         self.seen: set = set()  # (table, planner) pairs it has compiled
 
+    def stop(self, grace_s: float) -> None:
+        """Give the process ``grace_s`` seconds to exit, then kill it; close the pipe."""
+        if grace_s > 0:
+            self.proc.join(timeout=grace_s)
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.proc.join(timeout=5)
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
 
 class PoolRunner:
     """``workers`` spawned processes, each pinned to its share of the cores (`core_shares`).
@@ -183,14 +195,7 @@ class PoolRunner:
 
     def _replace(self, i: int) -> None:
         """Kill worker i (if still running), drop its pipe and start a fresh one."""
-        w = self.workers[i]
-        if w.proc.is_alive():
-            w.proc.kill()
-        w.proc.join(timeout=5)
-        try:
-            w.conn.close()
-        except OSError:
-            pass
+        self.workers[i].stop(0.0)
         self.restarts += 1
         self._start(i)
 
@@ -276,16 +281,8 @@ class PoolRunner:
             except Exception:  # noqa: BLE001
                 pass
         for w in self.workers:
-            if w is None:
-                continue
-            w.proc.join(timeout=10)
-            if w.proc.is_alive():
-                w.proc.kill()
-                w.proc.join(timeout=5)
-            try:
-                w.conn.close()
-            except OSError:
-                pass
+            if w is not None:
+                w.stop(10.0)
 
 
 def _ray_execute(execute_fn, spec, config):
