@@ -3,14 +3,14 @@
     python evaluate.py                       the quick closed-loop experiment (= run --preset quick)
     python evaluate.py run [--preset quick|paper] [--maps ...] [--planners ...] [--budgets ...]
                            [--trials N] [--seed S] [--out DIR] [--workers N | --ray ADDRESS] ...
-                                             planners push blocks to the goal in the MJX world
+                                             planners push blocks to the goal in the simulated world
     python evaluate.py report DIR            one markdown page (report.md) of a results folder
     python evaluate.py context [--run checkpoints/default] [--json]   prediction error vs context pushes
     python evaluate.py throughput ...        planner throughput (npdpw/throughput.py)
 
 `run` writes one JSON line per finished trial to DIR/results.jsonl, DIR/config.json, the summary
 (DIR/summary.md, .csv) and the figures (results.png, example_plan.png, episode.gif); re-running
-the same command on the same folder resumes (see `npdpw/experiment.py`). `context` reproduces the
+the same command on the same folder resumes (see `npdpw/experiment/`). `context` reproduces the
 paper's figure "error vs context pushes" on the run's held-out objects (see
 `npdpw/context_eval.py`), writes a PNG and, with --json, prints the results as the last line.
 Bad input (unknown names, budgets <= 0, missing or mismatched checkpoint, dataset or results
@@ -88,7 +88,7 @@ def run_context(args: argparse.Namespace) -> int:
         max_context=args.max_context, latent_samples=args.samples, particles=args.particles,
         max_objects=args.objects, seed=args.seed, goal_context=min(10, args.max_context),
     )
-    data_cfg, _, val_objects = training.load_run_split(args.run)
+    data_cfg, _, val_objects = checkpoint.load_run_split(args.run)
     data_path = args.data or data_cfg.get("path")
     if not data_path:
         raise UsageError(f"{args.run}/data_config.json names no dataset; pass --data")
@@ -152,7 +152,7 @@ def _setting(s: str) -> tuple[str, object]:
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
-    from npdpw.experiment import ENGINES, PRESETS, TABLE_NAMES
+    from npdpw.experiment import BUDGET_UNITS, ENGINES, PRESETS, TABLE_NAMES
 
     p.add_argument("--preset", default="quick",
                    help=f"experiment preset: {', '.join(PRESETS)} (default: quick, about 10 min on a 2-core CPU; "
@@ -161,12 +161,18 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--planners", nargs="+", metavar="NAME",
                    help="planners: npt, pft<N> (e.g. pft10 pft30 pft100; pft<N>rs resamples), oracle, greedy, random")
     p.add_argument("--budgets", nargs="+", type=_positive_float, metavar="B",
-                   help="planning budgets per push (seconds, or simulations with --budget-unit simulations)")
-    p.add_argument("--budget-unit", choices=("seconds", "simulations"), help="unit of --budgets (default: seconds)")
+                   help="planning budgets per push (seconds; simulations with --budget-unit simulations; "
+                        "the paper's seconds with --budget-unit paper)")
+    p.add_argument("--budget-unit", choices=BUDGET_UNITS,
+                   help="unit of --budgets: seconds of planning on this machine, simulations per push, or paper: "
+                        "the simulations the paper's planner ran in that many seconds (Table I, interpolated; "
+                        "default: the preset's, seconds unless it says otherwise)")
     p.add_argument("--trials", type=_int_at_least(1), help="trials per table x planner x budget")
     p.add_argument("--seed", type=int, help="seed of the blocks (COM), world noise and planners (default: 0)")
     p.add_argument("--max-steps", type=_int_at_least(1), help="pushes per trial at most (default: 30)")
-    p.add_argument("--engine", choices=ENGINES, help="the world: mjx (default) or mujoco (MuJoCo C, faster on a CPU)")
+    p.add_argument("--engine", choices=("auto",) + ENGINES,
+                   help="the world: auto (default: MJX on an accelerator, MuJoCo C on a CPU), mjx, or mujoco "
+                        "(MuJoCo C; the same physics, about 10x faster on a CPU)")
     p.add_argument("--search", nargs="+", type=_setting, metavar="KEY=VALUE",
                    help="search settings replacing the planners' defaults, e.g. k_action=1 final_action=visits "
                         "rollout_extra=0 (DPWConfig fields and rollout_depth / rollout_policy / rollout_candidates "
@@ -212,12 +218,15 @@ def run_run(args: argparse.Namespace) -> int:
     print(experiment.summary_markdown(outcome.rows), file=stream, end="")
     if outcome.paired:
         print("\n" + experiment.paired_markdown(outcome.paired), file=stream, end="")
+    if outcome.claim:
+        print("\n" + experiment.claim_markdown(outcome.claim), file=stream, end="")
     print(f"ran {outcome.ran} trials, skipped {outcome.skipped} finished, {outcome.failed} failed; wrote "
           f"{', '.join([experiment.RESULTS, experiment.SUMMARY_MD, experiment.SUMMARY_CSV] + figures)} in {out}",
           file=stream)
     if args.json:
         print(json.dumps({"command": "run", "out": out, "ran": outcome.ran, "skipped": outcome.skipped,
-                          "failed": outcome.failed, "rows": outcome.rows, "paired": outcome.paired}))
+                          "failed": outcome.failed, "rows": outcome.rows, "paired": outcome.paired,
+                          "claim": outcome.claim}))
     if outcome.failed:
         print(f"evaluate.py run: {outcome.failed} trials crashed twice and are recorded as failed in "
               f"{os.path.join(out, experiment.RESULTS)}", file=sys.stderr)

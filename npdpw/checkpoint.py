@@ -244,3 +244,32 @@ def resolve(path: str | os.PathLike, kind: str, name: str = "best.npz") -> str:
         if os.path.isfile(candidate):
             return candidate
     raise CheckpointError(f"no {kind} checkpoint in {path} (looked for {kind}/{name} and {name})")
+
+
+# --------------------------------------------------------------------------------------------
+# Training run folders: what `npdpw.training` writes and the planners and evaluations read.
+#
+#   <run>/data_config.json   the dataset's fingerprint, the simulator config it was made with,
+#                            the train / validation object split
+#   <run>/<kind>/best.npz    the best checkpoint of model <kind> (pnp, supervised), last.npz beside it
+
+DATA_CONFIG = "data_config.json"
+
+
+def load_run_split(run: str | os.PathLike) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
+    """(data_config, train objects, validation objects) of training run folder ``run``.
+
+    Raises `CheckpointError` when the folder has no readable data_config.json or lacks the split.
+    """
+    path = os.path.join(os.fspath(run), DATA_CONFIG)
+    if not os.path.exists(path):
+        raise CheckpointError(f"{os.fspath(run)} is not a training run (no {DATA_CONFIG})")
+    try:
+        with open(path) as f:
+            cfg = json.load(f)
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"cannot read {path}: {e}") from None
+    try:
+        return cfg, np.asarray(cfg["train_objects"], np.int64), np.asarray(cfg["val_objects"], np.int64)
+    except (KeyError, TypeError) as e:
+        raise CheckpointError(f"{path} has no field {e}") from None

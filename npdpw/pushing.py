@@ -328,8 +328,7 @@ def load_models(run: str | os.PathLike) -> Models:
 
     Raises `npdpw.checkpoint.CheckpointError` (missing or mismatched files).
     """
-    from npdpw.checkpoint import CheckpointError
-    from npdpw.training import load_run_split
+    from npdpw.checkpoint import CheckpointError, load_run_split
 
     data_cfg, _, _ = load_run_split(str(run))
     try:

@@ -1,7 +1,9 @@
 """Figures and the markdown report of a results folder (`npdpw.experiment`).
 
-  results.png       the paper's "results" figure: mean progress vs planning time per step, one
-                    panel per table, one line per planner, standard-error bars
+  results.png       the paper's "results" figure: mean progress vs budget per push, one panel
+                    per table, one line per planner, 95% bootstrap intervals
+  paired.png        NPT-DPW minus each PFT-DPW per table vs budget: the paired difference of
+                    progress over the same blocks, with its 95% bootstrap interval
   example_plan.png  the paper's "example plan": one NPT-DPW trial on the ring table, the block's
                     trajectory and each push drawn at the pose it was made from
   episode.gif       the same episode, one frame per push
@@ -45,17 +47,44 @@ def _plt():
 
 
 def _x(r: dict[str, Any]) -> float:
-    """Where a summary row sits on the time axis: its time budget per push, or for simulation
-    budgets the measured mean planning time per push."""
-    if r.get("budget_unit", "seconds") == "seconds":
+    """Where a summary row sits on the budget axis: its time budget per push (seconds, or the
+    paper's seconds), or for simulation budgets the measured mean planning time per push."""
+    if r.get("budget_unit", "seconds") in ("seconds", "paper"):
         return float(r["budget"])
     return float(r["plan_time_per_step"] or r["budget"])
 
 
-def plot_results(rows: list[dict[str, Any]], path: str) -> None:
-    """Mean progress [%] vs planning time per push [s], per table (panels) and planner (lines)."""
+def _xlabel(unit: str | None, measured: bool = True) -> str:
+    """The budget axis' label; simulation budgets sit at their measured planning time when
+    ``measured`` (`_x`), else at the count."""
+    if unit == "paper":
+        return "paper-equivalent budget per push [s] (Table I simulations)"
+    if unit == "simulations" and not measured:
+        return "budget per push [simulations]"
+    return "planning time per push [s]"
+
+
+def _budget_axis(ax, xs_all) -> None:
     from matplotlib.ticker import FixedLocator, NullLocator
 
+    if xs_all and min(xs_all) > 0 and max(xs_all) / min(xs_all) > 4:
+        ax.set_xscale("log")
+    ticks = sorted(set(round(v, 3) for v in xs_all))
+    if 0 < len(ticks) <= 8:  # the budgets themselves
+        ax.xaxis.set_major_locator(FixedLocator(ticks))
+        ax.xaxis.set_minor_locator(NullLocator())
+        ax.set_xticklabels([f"{v:g}" for v in ticks])
+
+
+def _yerr(mean, lo, hi):
+    """Asymmetric error bars [2, n] from interval bounds (0 where a bound is missing)."""
+    return [[m - l if l is not None else 0.0 for m, l in zip(mean, lo)],
+            [h - m if h is not None else 0.0 for m, h in zip(mean, hi)]]
+
+
+def plot_results(rows: list[dict[str, Any]], path: str) -> None:
+    """Mean progress [%] vs budget per push, per table (panels) and planner (lines), with the 95%
+    bootstrap interval of each mean (the paper's Fig. results)."""
     plt = _plt()
     tables = list(dict.fromkeys(r["table"] for r in rows))
     planners = list(dict.fromkeys(r["planner"] for r in rows))
@@ -69,24 +98,62 @@ def plot_results(rows: list[dict[str, Any]], path: str) -> None:
                 continue
             x = [_x(r) for r in rs]
             xs_all += x
-            ax.errorbar(x, [r["progress_mean"] for r in rs], yerr=[r["progress_se"] or 0.0 for r in rs],
+            m = [r["progress_mean"] for r in rs]
+            ax.errorbar(x, m, yerr=_yerr(m, [r.get("progress_lo") for r in rs], [r.get("progress_hi") for r in rs]),
                         marker="o", ms=4, capsize=3, label=planner_label(p))
         ax.set_title(t)
-        ax.set_xlabel("planning time per push [s]")
+        ax.set_xlabel(_xlabel(rows[0].get("budget_unit")), fontsize=8)
         ax.axhline(100, color="0.7", lw=0.8, ls="--")
         ax.grid(alpha=0.3)
-        if xs_all and min(xs_all) > 0 and max(xs_all) / min(xs_all) > 4:
-            ax.set_xscale("log")
-        ticks = sorted(set(round(v, 3) for v in xs_all))
-        if 0 < len(ticks) <= 8:  # the budgets themselves
-            ax.xaxis.set_major_locator(FixedLocator(ticks))
-            ax.xaxis.set_minor_locator(NullLocator())
-            ax.set_xticklabels([f"{v:g}" for v in ticks])
-    axes[0][0].set_ylabel("progress to goal [%] (mean ± s.e.)")
+        _budget_axis(ax, xs_all)
+    axes[0][0].set_ylabel("progress to goal [%] (mean, 95% CI)")
     axes[0][-1].legend(fontsize=8, loc="best")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_paired(paired: list[dict[str, Any]], path: str, treatment: str = "npt") -> bool:
+    """``treatment`` minus each PFT-DPW per table (panels) vs budget, the mean paired difference of
+    progress with its 95% bootstrap interval; False (nothing drawn) without such pairs."""
+    rows = []
+    for r in paired:
+        if {r["planner_a"], r["planner_b"]} & {treatment} and (r["planner_a"] + r["planner_b"]).count("pft") == 1 \
+                and r["progress_diff"] is not None:
+            sign = 1.0 if r["planner_a"] == treatment else -1.0
+            base = r["planner_b"] if sign > 0 else r["planner_a"]
+            lo, hi = r["progress_lo"], r["progress_hi"]
+            if lo is not None:
+                lo, hi = sorted((sign * lo, sign * hi))
+            rows.append((r["table"], base, float(r["budget"]), sign * r["progress_diff"], lo, hi, r["budget_unit"]))
+    if not rows:
+        return False
+    plt = _plt()
+    tables = list(dict.fromkeys(r[0] for r in rows))
+    bases = list(dict.fromkeys(r[1] for r in rows))
+    fig, axes = plt.subplots(1, len(tables), figsize=(4.2 * len(tables), 3.6), squeeze=False, sharey=True)
+    for ax, t in zip(axes[0], tables):
+        xs_all = []
+        for k, base in enumerate(bases):
+            rs = sorted((r for r in rows if r[0] == t and r[1] == base), key=lambda r: r[2])
+            if not rs:
+                continue
+            x = [r[2] * (1 + 0.04 * (k - (len(bases) - 1) / 2)) for r in rs]  # dodge the lines apart
+            xs_all += [r[2] for r in rs]
+            m = [r[3] for r in rs]
+            ax.errorbar(x, m, yerr=_yerr(m, [r[4] for r in rs], [r[5] for r in rs]), marker="o", ms=4, capsize=3,
+                        label=f"minus {planner_label(base)}")
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_title(t)
+        ax.set_xlabel(_xlabel(rows[0][6], measured=False), fontsize=8)
+        ax.grid(alpha=0.3)
+        _budget_axis(ax, xs_all)
+    axes[0][0].set_ylabel(f"{planner_label(treatment)} minus baseline\nprogress [points] (paired, 95% CI)")
+    axes[0][-1].legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
 
 
 def pick_example(records: list[dict[str, Any]], table: str = "ring", planner: str = "npt") -> dict[str, Any] | None:
@@ -122,7 +189,7 @@ def _push_arrow(ax, pose, angle, **kw):
 
 def _title(r: dict[str, Any]) -> str:
     end = "reached the goal" if r["goal"] else "fell off" if r["fell"] else "tipped" if r["tipped"] else "out of pushes"
-    unit = "s" if r.get("budget_unit", "seconds") == "seconds" else " sims"
+    unit = {"seconds": "s", "paper": " paper-s"}.get(r.get("budget_unit", "seconds"), " sims")
     return (f"{planner_label(r['planner'])}, {r['budget']:g}{unit}/push, trial {r['trial']}: {r['steps']} pushes, "
             f"{end}, progress {100 * r['progress']:.0f}%")
 
@@ -209,6 +276,8 @@ def write_figures(path: str, rows: list[dict[str, Any]], records: list[dict[str,
     if any(r["progress_mean"] is not None for r in rows):
         plot_results(rows, os.path.join(path, "results.png"))
         written.append("results.png")
+    if plot_paired(ex.paired_differences(records), os.path.join(path, "paired.png")):
+        written.append("paired.png")
     example = pick_example(records)
     if example is not None:
         table = (folder_tables(path) if tables is None else tables).get(example["table"])
@@ -246,7 +315,7 @@ def paired_verdicts(paired: list[dict[str, Any]]) -> list[str]:
     progress on the same blocks, or "undecided" when the 95% interval contains 0."""
     out = []
     for r in paired:
-        unit = "s" if r["budget_unit"] == "seconds" else " sims"
+        unit = {"seconds": "s", "paper": " paper-s"}.get(r["budget_unit"], " sims")
         ci = "" if r["progress_lo"] is None else f" [{r['progress_lo']:+.1f}, {r['progress_hi']:+.1f}]"
         diff = "no pairs" if r["progress_diff"] is None else f"{r['progress_diff']:+.1f} pp{ci}, {r['pairs']} pairs"
         out.append(f"- {r['table']}, {r['budget']:g}{unit}: {r['planner_a']} vs {r['planner_b']}: "
@@ -267,7 +336,8 @@ def write_report(path: str, figures: bool = True) -> str:
         raise ex.FolderError(f"{path}/{ex.CONFIG} has an unreadable experiment ({e})") from None
     rows = ex.summarize(records, cfg)
     paired = ex.paired_differences(records, cfg)
-    ex.write_summary(path, rows, paired)
+    claim = ex.claim_verdicts(records, cfg)
+    ex.write_summary(path, rows, paired, claim)
     made = write_figures(path, rows, records, cfg.tables_by_name) if figures else []
     e = doc["experiment"]
     n_failed = sum(1 for r in records if r.get("failed"))
@@ -284,12 +354,16 @@ def write_report(path: str, figures: bool = True) -> str:
         "derive from seed, table and trial index). A push that tips the block ends the trial (tipped).", "",
         ex.summary_markdown(rows),
     ]
+    if claim:
+        lines += [ex.claim_markdown(claim)]
+    if "paired.png" in made:
+        lines += ["![paired differences](paired.png)", ""]
     if paired:
         lines += [ex.paired_markdown(paired),
                   "Verdicts on progress (A better: the interval lies above 0; B better: below 0):", "",
                   *paired_verdicts(paired), ""]
     if "results.png" in made:
-        lines += ["## Progress vs planning time", "", "![results](results.png)", ""]
+        lines += ["## Progress vs budget", "", "![results](results.png)", ""]
     if "example_plan.png" in made:
         lines += ["## Example plan", "", "![example plan](example_plan.png)", "", "![episode](episode.gif)", ""]
     if os.path.exists(os.path.join(path, "context.png")):

@@ -40,9 +40,8 @@ from flax import nnx
 from tqdm.auto import tqdm
 
 from npdpw import checkpoint, pnp, supervised
-from npdpw.checkpoint import CheckpointError
+from npdpw.checkpoint import DATA_CONFIG, CheckpointError
 
-DATA_CONFIG = "data_config.json"
 
 
 class TrainingDiverged(RuntimeError):
@@ -504,18 +503,6 @@ def data_info(ds, data_path: str | None, val_fraction: float, split_seed: int) -
         "val_fraction": val_fraction,
         "split_seed": split_seed,
     }
-
-
-def load_run_split(out_dir: str) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
-    """(data_config, train objects, validation objects) of a run folder."""
-    path = os.path.join(out_dir, DATA_CONFIG)
-    if not os.path.exists(path):
-        raise CheckpointError(f"{out_dir} is not a training run (no {DATA_CONFIG})")
-    cfg = _read_json(path)
-    try:
-        return cfg, np.asarray(cfg["train_objects"], np.int64), np.asarray(cfg["val_objects"], np.int64)
-    except KeyError as e:
-        raise CheckpointError(f"{path} has no field {e}") from None
 
 
 def model_configs(preset: Preset, stats: pnp.FeatureStats, n_properties: int, **pnp_overrides) -> dict[str, Any]:

@@ -1,7 +1,7 @@
 """The closed-loop experiment: trials, resumable results folder, summaries, runners, figures, CLI.
 
 Kept small: simulation-count budgets (machine-independent), 1-2 pushes, 1-2 trials, the MuJoCo C
-world where the engine does not matter (the default MJX world is exercised once, by the CLI run).
+world where the engine does not matter (the MJX world is exercised once, by the CLI run).
 """
 
 import json
@@ -46,10 +46,10 @@ def snapshot(path):
 
 @pytest.fixture(scope="module")
 def cli_run(tmp_path_factory):
-    """One tiny sweep through the CLI in the default MJX world: NPT, oracle, random on the ring."""
+    """One tiny sweep through the CLI in the MJX world (the default on an accelerator): NPT, oracle, random."""
     out = str(tmp_path_factory.mktemp("cli") / "run")
     argv = ["run", "--maps", "ring", "--planners", "npt", "oracle", "random", "--budgets", "8",
-            "--budget-unit", "simulations", "--trials", "1", "--max-steps", "2", "--out", out, "--run", CKPT, "--workers", "0",
+            "--budget-unit", "simulations", "--trials", "1", "--max-steps", "2", "--engine", "mjx", "--out", out, "--run", CKPT, "--workers", "0",
             "--no-progress"]
     rc = evaluate.main(argv)
     return out, argv, rc
@@ -383,6 +383,115 @@ def test_sweep_and_report_carry_the_paired_differences(tmp_path):
     assert "- open, 8 sims: random vs oracle: **oracle better** (progress -10.0 pp [-10.0, -10.0], 2 pairs)" in md
 
 
+def _claim_records(diffs_by_table, budgets=(0.5, 1.0, 5.0), trials=6, unit="paper"):
+    """npt and pft30 records on each table, npt ahead of pft30 by diffs_by_table[t](trial) points
+    at budgets >= 1 and 50 points behind at 0.5 (below the claim's budgets)."""
+    out = []
+    for t, diff in diffs_by_table.items():
+        for b in budgets:
+            for i in range(trials):
+                base = 0.2 + 0.05 * i
+                d = -0.5 if b < 1 else diff(i) / 100
+                for p, prog in (("pft30", base), ("npt", base + d)):
+                    out.append({**_rec(p, i, prog), "table": t, "budget": b, "budget_unit": unit})
+    return out
+
+
+def test_claim_verdicts_hold_fail_or_stay_undecided():
+    records = _claim_records({"open": lambda i: 10 + i, "strip": lambda i: -5 - i, "ring": lambda i: (-1) ** i * 20})
+    rows = ex.claim_verdicts(records)
+    by = {r["table"]: r for r in rows}
+    assert [r["table"] for r in rows] == ["open", "strip", "ring", "all"] and {r["baseline"] for r in rows} == {"pft30"}
+    assert by["open"]["budgets"] == [1.0, 5.0]  # 0.5 s is below the claim's 1 s, so npt's -50 there is left out
+    assert by["open"]["verdict"] == "holds" and by["open"]["progress_diff"] == pytest.approx(12.5)
+    assert by["open"]["progress_lo"] > 0 and (by["open"]["better_at"], by["open"]["worse_at"], by["open"]["cells"]) == (2, 0, 2)
+    assert by["strip"]["verdict"] == "fails" and by["strip"]["progress_hi"] < 0 and by["strip"]["worse_at"] == 2
+    assert by["ring"]["verdict"] == "undecided" and by["ring"]["progress_diff"] == pytest.approx(0)
+    assert by["all"]["pairs"] == 18 and by["all"]["cells"] == 6
+    assert by["all"]["progress_diff"] == pytest.approx((12.5 - 7.5 + 0) / 3)
+    md = ex.claim_markdown(rows)
+    assert "npt >= PFT-DPW(N) at >= 1 s per push" in md and "| open | pft30 | 6 | +12.5 [" in md and "**fails**" in md
+    # simulation budgets: every budget counts
+    sims = ex.claim_verdicts(_claim_records({"open": lambda i: 10}, unit="simulations"))
+    assert sims[0]["budgets"] == [0.5, 1.0, 5.0] and sims[0]["progress_diff"] == pytest.approx((10 + 10 - 50) / 3)
+    # a block a planner did not finish at every budget is left out; no npt, no verdicts
+    assert ex.claim_verdicts([r for r in records if not (r["trial"] == 0 and r["budget"] == 5.0 and r["planner"] == "npt")
+                              ])[0]["pairs"] == 5
+    assert ex.claim_verdicts([r for r in records if r["planner"] != "npt"]) == []
+
+
+def test_sweep_and_report_carry_the_claim_and_its_figure(tmp_path):
+    cfg = small(tables=("open", "strip"), planners=("npt", "pft30"), budget_unit="paper", budgets=(1, 5), trials=3)
+
+    def scripted(spec, config):  # npt 10 points ahead on open, 10 behind on strip, at both budgets
+        sign = 1 if spec["table"] == "open" else -1
+        prog = 0.3 + 0.1 * spec["trial"] + (sign * 0.1 if spec["planner"] == "npt" else 0)
+        r = _rec(spec["planner"], spec["trial"], prog)
+        return {**r, "table": spec["table"], "budget": spec["budget"], "budget_unit": "paper", "steps": 1,
+                "poses": [[-0.75, 0, 0], [-0.6, 0, 0]], "actions": [0.0], "com": [0.0, 0.0], "final_pose": [-0.6, 0, 0]}
+
+    out = str(tmp_path / "claim")
+    res = ex.run_sweep(cfg, out, progress=False, execute_fn=scripted)
+    assert [(r["table"], r["verdict"]) for r in res.claim] == [("open", "holds"), ("strip", "fails"), ("all", "undecided")]
+    assert "## The paper's claim: npt >= PFT-DPW(N) at >= 1 s per push" in open(os.path.join(out, "summary.md")).read()
+    report.write_report(out)
+    md = open(os.path.join(out, "report.md")).read()
+    assert "| open | pft30 | 3 | +10.0 [+10.0, +10.0]* | 2 / 0 of 2 | **holds** |" in md and "![paired differences](paired.png)" in md
+    assert os.path.getsize(os.path.join(out, "paired.png")) > 0 and os.path.getsize(os.path.join(out, "results.png")) > 0
+
+
+def test_paper_budgets_follow_table_i():
+    ps = ex.paper_simulations
+    for planner, counts in ex.PAPER_TABLE_I.items():  # Table I's own points, rounded
+        assert [ps(planner, t) for t in (1, 5, 10)] == [round(c) for c in counts]
+    assert [ps("npt", t) for t in (0.5, 2, 3)] == [163, 817, 1308]  # linear through (0, 0) and the points
+    assert ps("pft100", 0.5) == 15 and ps("pft100", 2) == 103 and ps("npt", 20) == 9839  # 5-10 s extended
+    assert ps("oracle", 3) == ps("npt", 3) and ps("pft30rs", 2) == ps("pft30", 2)
+    assert ps("greedy", 1) == ps("random", 10) == 0 and ps("pft100", 0.01) == 1
+    with pytest.raises(ValueError, match="'pft50'"):
+        ps("pft50", 1)
+    with pytest.raises(ValueError, match="paper budget unit has no simulation count for planner 'pft50'"):
+        small(planners=("npt", "pft50"), budget_unit="paper", budgets=(1,))
+    for n in (1, 15, 16, 63, 64, 255, 256, 1023, 1024, 4807, 100000):
+        b = ex.paper_batch_size(n)
+        assert b in (1, 4, 16, 64) and (b == 1 or n / b >= 16) and (b == 64 or n / (4 * b) < 16)
+
+
+def test_a_paper_budget_plans_the_paper_count_at_its_batch():
+    from npdpw.experiment.trial import planner_budget
+    from npdpw.pushing import DEFAULT_DPW
+
+    cfg = small(planners=("pft100", "npt", "greedy"), budget_unit="paper", budgets=(0.5, 10))
+    d = planner_budget(DEFAULT_DPW, "pft100", 0.5, cfg)
+    assert (d.num_simulations, d.time_budget, d.batch_size) == (15, None, 1)
+    d = planner_budget(DEFAULT_DPW, "npt", 10, cfg)
+    assert (d.num_simulations, d.batch_size) == (4807, 64)
+    assert planner_budget(DEFAULT_DPW, "npt", 10, cfg.replace(search={"batch_size": 8})).batch_size == 8
+    assert planner_budget(DEFAULT_DPW, "npt", 2, small(budget_unit="seconds", budgets=(2,))).time_budget == 2.0
+
+
+def test_a_paper_budget_sweep_records_the_paper_count(tmp_path):
+    cfg = small(planners=("oracle",), budget_unit="paper", budgets=(0.05,), trials=1, max_steps=1)
+    res = ex.run_sweep(cfg, str(tmp_path / "paper"), progress=False)
+    (r,) = res.records
+    assert r["budget_unit"] == "paper" and r["simulations"] == [16] * r["steps"]  # round(325.3 * 0.05)
+    assert "0.05 paper-s" in open(tmp_path / "paper" / "summary.md").read()
+    doc = json.load(open(tmp_path / "paper" / "config.json"))
+    assert doc["paper_budgets"] == {"oracle": {"0.05": {"num_simulations": 16, "batch_size": 1}}}
+    assert doc["rollout"]["rollout_depth"] == 3 and doc["dpw"]["max_depth"] == 3
+
+
+def test_engine_auto_is_the_c_world_on_a_cpu():
+    import jax
+
+    cfg = small(engine="auto")
+    assert cfg.engine == ("mujoco" if jax.default_backend() == "cpu" else "mjx")
+    assert ex.ExperimentConfig.from_dict(cfg.to_dict()).engine == cfg.engine  # recorded resolved
+    assert ex.ExperimentConfig(tables=("ring",), planners=("random",), budgets=(1,), trials=1).engine == cfg.engine
+    with pytest.raises(ValueError, match="engine must be one of"):
+        small(engine="bullet")
+
+
 def test_results_folder_rejects_corrupt_lines(tmp_path):
     out = tmp_path / "c"
     out.mkdir()
@@ -438,9 +547,10 @@ def test_no_arguments_is_the_quick_preset(monkeypatch):
     assert evaluate.main([]) == 0
     assert seen["a"].command == "run" and seen["a"].preset == "quick" and seen["a"].out is None
     q = ex.preset("quick")
-    assert set(q.tables) == {"open", "strip", "ring"} and q.planners == ("npt", "pft10", "pft30", "pft100", "oracle")
+    assert q.budget_unit == "paper" and {"npt", "oracle", "greedy"} <= set(q.planners) and q.trials >= 6
     p = ex.preset("paper")
-    assert p.budgets == (0.5, 1.0, 2.0, 3.0, 5.0, 10.0) and p.trials == 15
+    assert p.budgets == (0.5, 1.0, 2.0, 3.0, 5.0, 10.0) and p.trials == 15 and p.budget_unit == "paper"
+    assert set(p.tables) == {"open", "strip", "ring"} and p.planners[:5] == ("npt", "pft10", "pft30", "pft100", "oracle")
 
 
 def test_throughput_subcommand_without_its_module(monkeypatch, capsys):

@@ -17,7 +17,7 @@ import time
 import pytest
 
 from npdpw import experiment as ex
-from npdpw import runners
+from npdpw.experiment import runners
 
 CKPT = os.path.join(os.path.dirname(__file__), "..", "checkpoints", "default")
 

@@ -1,0 +1,53 @@
+"""The closed-loop experiment (paper Section V): planners push blocks of unknown COM to the goal.
+
+A *trial* (`run_trial`) is one episode: a COM drawn uniformly in the block's footprint, the block
+at the table's start pose, then up to ``max_steps`` pushes, each planned by an agent
+(`npdpw.pushing.make_agent`) within its budget, executed in the world (MJX by default, the true COM
+and the simulator's noise) and observed; the agent updates its belief from the observation. The
+trial ends when the block is off the table (fell), in the goal, tipped (a push with
+``valid == False``: the physics failed or the block tipped; the pose stays the start pose of that
+push) or after ``max_steps`` pushes. Its progress is `Table.progress` of the final block position,
+a fallen block scored where it fell, unclipped.
+
+Paired comparison: a trial's COM, the world noise of each push and the agents' keys derive only
+from (seed, table name, trial index), so every planner and budget faces the same blocks. A table is
+named by its `Table.name` (a built-in's name, or the "name" of a JSON file), never by how its path
+was written: trials, records and summaries use the name. `paired_differences` compares planners
+trial by trial.
+
+A *sweep* (`run_sweep`) runs every (table, planner, budget, trial) of an `ExperimentConfig` into an
+output folder (`ResultsFolder`):
+
+  config.json      the experiment, the checkpoint's fingerprint, the simulator and search configs
+  results.jsonl    one JSON line per finished trial, appended and flushed as each finishes
+  summary.md/.csv  mean progress +- standard error, fall / goal / tipped rates, simulations and
+                   planning time per step, per table x planner x budget (`summarize`); then, in
+                   summary.md and paired.csv, the paired differences of every two planners per
+                   table x budget with bootstrap intervals (`paired_differences`)
+
+Re-running the same sweep on the folder skips the finished trials (a killed sweep resumes; a
+partial last line from a kill is dropped); another experiment on it is refused (`FolderError`).
+Trials are independent tasks: in this process (``workers=0``), on a pool of spawned worker
+processes each pinned to its share of the cores (``workers=N``), or on a Ray cluster
+(``ray_address``). A trial that raises, whose worker dies, or that runs past ``trial_timeout``
+is retried once, then recorded as failed (``"failed": true`` with its error), never dropped
+(`npdpw.experiment.runners`).
+
+The package's modules are those parts: `config` (`ExperimentConfig`, presets, `TrialSpec`, the
+paper-equivalent budgets), `trial` (keys, COM, `World`, `run_trial`, `execute`), `folder`
+(`ResultsFolder`, config.json, results.jsonl), `summary` (`summarize`, `paired_differences`,
+the claim's verdicts), `sweep` (`run_sweep`) and `runners` (in-process, worker pool, Ray).
+Everything public is importable from ``npdpw.experiment``.
+"""
+
+from npdpw.experiment.config import (BUDGET_UNITS, DEFAULT_CHECKPOINT, ENGINES, PAPER_TABLE_I, PRESET_WORKERS,
+                                     PRESETS, TABLE_NAMES, ExperimentConfig, TrialSpec, checkpoint_fingerprint,
+                                     default_workers, paper_batch_size, paper_simulations, preset, record_key,
+                                     resolve_engine)
+from npdpw.experiment.folder import (CONFIG, RESULTS, VERSION, FolderError, ResultsFolder, config_document,
+                                     latest_by_trial, read_config, read_records)
+from npdpw.experiment.summary import (BOOTSTRAP_RESAMPLES, CLAIM_FIELDS, PAIRED_CSV, PAIRED_FIELDS, SUMMARY_CSV, SUMMARY_FIELDS,
+                                      SUMMARY_MD, claim_markdown, claim_verdicts, paired_differences, paired_markdown, summarize, summary_markdown,
+                                      write_summary)
+from npdpw.experiment.sweep import SweepOutcome, prepare_sweep, run_sweep
+from npdpw.experiment.trial import TrialContext, World, execute, failed_record, run_trial, trial_com, trial_key

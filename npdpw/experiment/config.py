@@ -1,0 +1,264 @@
+"""What decides a sweep's results: `ExperimentConfig`, the presets, `TrialSpec`."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import os
+from typing import Any, Iterable
+
+VERSION = 1
+ENGINES = ("mjx", "mujoco")  # the worlds; "auto" in a config picks one (`resolve_engine`)
+BUDGET_UNITS = ("seconds", "simulations", "paper")
+TABLE_NAMES = ("open", "strip", "ring")
+DEFAULT_CHECKPOINT = "checkpoints/default"
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything that decides a sweep's results (what config.json records and resume compares).
+
+    Attributes:
+      tables: what `sim.tables.get_table` loads: open, strip, ring, or a JSON file's path. Trials
+        and records use each table's name (`table_names`); two entries with one name (the same
+        table twice, or two tables sharing a name) are refused.
+      planners: agent names (`npdpw.pushing.make_agent`: npt, pft<N>, oracle, greedy, random).
+      budgets: planning budget per push, in ``budget_unit`` (seconds of the planner's clock, or
+        search simulations).
+      trials: trials per table x planner x budget (trial i of a table is the same block for all).
+      seed: seed of the COMs, world noise and agent keys.
+      max_steps: pushes per trial at most (the paper's 30).
+      budget_unit: "seconds" (wall-clock on this machine), "simulations" (machine-independent), or
+        "paper": a budget of t seconds gives each planner the simulations the paper's planner ran
+        in t seconds (`paper_simulations`, Table I), with the batch of `paper_batch_size`.
+      engine: the world: "mjx", "mujoco" (MuJoCo C; the same physics, tested, 10x faster on a
+        CPU), or "auto" (the default): MJX on an accelerator, MuJoCo C on a CPU, resolved when the
+        config is made, so config.json records the world that ran.
+      checkpoint: training run folder with the PNP and supervised models.
+      search: search settings that replace the planners' defaults (`npdpw.pushing.search_settings`:
+        `DPWConfig` fields and rollout keywords), e.g. ``{"k_action": 1.0}``; {} for the defaults.
+    """
+
+    tables: tuple[str, ...]
+    planners: tuple[str, ...]
+    budgets: tuple[float, ...]
+    trials: int
+    seed: int = 0
+    max_steps: int = 30
+    budget_unit: str = "seconds"
+    engine: str = "auto"
+    checkpoint: str = DEFAULT_CHECKPOINT
+    search: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        for name in ("tables", "planners", "budgets"):
+            v = getattr(self, name)
+            if isinstance(v, str) or not isinstance(v, Iterable):
+                raise ValueError(f"{name} must be a list, got {v!r}")
+            object.__setattr__(self, name, tuple(v))
+            if not getattr(self, name):
+                raise ValueError(f"{name} must not be empty")
+            if len(set(getattr(self, name))) != len(getattr(self, name)):
+                raise ValueError(f"{name} has repeated entries: {list(getattr(self, name))}")
+        from sim.tables import get_table
+
+        loaded: dict[str, tuple[str, Any]] = {}  # table name -> (entry, Table)
+        for t in self.tables:
+            table = get_table(t)  # raises TableError (a ValueError) naming the table
+            if table.name in loaded:
+                first, other = loaded[table.name]
+                what = "the same table" if other == table else f"two different tables both named {table.name!r}"
+                raise ValueError(f"tables {first!r} and {t!r} are {what}; a sweep names its trials by table name")
+            loaded[table.name] = (t, table)
+        object.__setattr__(self, "_tables", {name: table for name, (_, table) in loaded.items()})
+        from npdpw.pushing import PLANNERS, is_planner
+
+        for p in self.planners:
+            if not is_planner(p):
+                raise ValueError(f"unknown planner {p!r}; choose from {', '.join(PLANNERS)} "
+                                 "(or pft<N>, pft<N>rs for N particles)")
+        if self.budget_unit not in BUDGET_UNITS:
+            raise ValueError(f"budget_unit must be one of {BUDGET_UNITS}, got {self.budget_unit!r}")
+        if self.budget_unit == "paper":
+            for p in self.planners:
+                paper_simulations(p, 1.0)  # ValueError for a planner the paper's Table I cannot price
+        budgets = []
+        for b in self.budgets:
+            if isinstance(b, bool) or not isinstance(b, (int, float)) or not math.isfinite(b) or b <= 0:
+                raise ValueError(f"budgets must be numbers > 0, got {b!r}")
+            if self.budget_unit == "simulations" and float(b) != int(b):
+                raise ValueError(f"a simulation budget must be a whole number, got {b!r}")
+            budgets.append(float(b))
+        object.__setattr__(self, "budgets", tuple(budgets))
+        for name, lo in (("trials", 1), ("max_steps", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        if self.engine not in ("auto",) + ENGINES:
+            raise ValueError(f"engine must be one of {('auto',) + ENGINES}, got {self.engine!r}")
+        object.__setattr__(self, "engine", resolve_engine(self.engine))
+        if not isinstance(self.search, dict):
+            raise ValueError(f"search must be a dict of search settings, got {self.search!r}")
+        from npdpw.pushing import search_settings
+
+        search_settings(self.search)  # raises ValueError naming a bad setting
+        object.__setattr__(self, "search", dict(sorted(self.search.items())))
+
+    @property
+    def table_names(self) -> tuple[str, ...]:
+        """The tables' names (`Table.name`), in ``tables`` order: what trials and records use."""
+        return tuple(self._tables)
+
+    def table(self, name: str):
+        """The `sim.tables.Table` named ``name`` (KeyError if the sweep has none)."""
+        return self._tables[name]
+
+    @property
+    def tables_by_name(self) -> dict[str, Any]:
+        """{`Table.name`: `sim.tables.Table`} of the sweep's tables, in ``tables`` order (a copy)."""
+        return dict(self._tables)
+
+    def replace(self, **changes) -> "ExperimentConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ExperimentConfig":
+        return cls(**d)
+
+    def specs(self) -> list["TrialSpec"]:
+        """Every trial, grouped by planner and table (agents and compiled code are reused)."""
+        return [TrialSpec(t, p, b, i) for p in self.planners for t in self.table_names for b in self.budgets
+                for i in range(self.trials)]
+
+
+# Presets. quick: the README's main job, about 10 minutes on the 2-core CPU from a cold cache
+# (measured; see the README): paper-equivalent budgets in the C world, so the paired intervals
+# mean something. paper: the paper's tables, planners (and the oracle and greedy as ceiling and
+# floor), budgets and trial count, in paper-equivalent budgets; `--budget-unit seconds` for
+# real time on this machine.
+# Worker processes a preset runs on by default (capped at the usable cores; 0: in this process).
+PRESET_WORKERS = {"quick": 2, "paper": 2}
+PRESETS: dict[str, dict[str, Any]] = {
+    "quick": dict(tables=("strip", "ring"), planners=("npt", "pft30", "pft100", "oracle", "greedy"),
+                  budgets=(1.0, 5.0), budget_unit="paper", trials=6, max_steps=30),
+    "paper": dict(tables=TABLE_NAMES, planners=("npt", "pft10", "pft30", "pft100", "oracle", "greedy"),
+                  budgets=(0.5, 1.0, 2.0, 3.0, 5.0, 10.0), budget_unit="paper", trials=15, max_steps=30),
+}
+
+
+def default_workers(preset_name: str) -> int:
+    """The preset's worker processes on this machine: PRESET_WORKERS capped at the usable cores
+    (0, in this process, when only one core is usable)."""
+    n = min(PRESET_WORKERS.get(preset_name, 0), len(os.sched_getaffinity(0)))
+    return n if n >= 2 else 0
+
+
+def preset(name: str, **overrides) -> ExperimentConfig:
+    """The named preset with ``overrides`` (None values are ignored). ValueError on an unknown name."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
+    d = dict(PRESETS[name])
+    d.update({k: v for k, v in overrides.items() if v is not None})
+    return ExperimentConfig(**d)
+
+
+@dataclasses.dataclass(frozen=True, order=True)
+class TrialSpec:
+    """One trial of a sweep: which block (table name, trial index) and which agent (planner, budget)."""
+
+    table: str
+    planner: str
+    budget: float
+    trial: int
+
+    @property
+    def key(self) -> tuple[str, str, float, int]:
+        return (self.table, self.planner, float(self.budget), int(self.trial))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def record_key(record: dict[str, Any]) -> tuple[str, str, float, int]:
+    return (record["table"], record["planner"], float(record["budget"]), int(record["trial"]))
+
+
+def checkpoint_fingerprint(run: str) -> str:
+    """sha256 over the PNP and supervised checkpoint files of a run (what the planners load)."""
+    from npdpw import checkpoint
+
+    h = hashlib.sha256()
+    for kind in ("pnp", "supervised"):
+        with open(checkpoint.resolve(run, kind), "rb") as f:
+            h.update(f.read())
+    return h.hexdigest()[:16]
+
+
+
+def resolve_engine(engine: str) -> str:
+    """The world for ``engine``: "auto" is "mjx" when JAX's default backend is an accelerator, else
+    "mujoco" (on a CPU a MuJoCo C push costs about 0.03 s against MJX's 0.4 s at batch 1)."""
+    if engine != "auto":
+        return engine
+    import jax
+
+    return "mujoco" if jax.default_backend() == "cpu" else "mjx"
+
+
+# The paper's Table I: simulations per plan of each planner at 1, 5 and 10 s of planning.
+PAPER_SECONDS = (1.0, 5.0, 10.0)
+PAPER_TABLE_I = {
+    "npt": (325.3, 2291.0, 4807.0),
+    "pft10": (157.6, 806.6, 1910.0),
+    "pft30": (62.8, 646.0, 1410.0),
+    "pft100": (30.2, 322.2, 977.1),
+}
+# Planners the paper did not run: the oracle gets NPT-DPW's count (the most any planner got, so the
+# oracle stays the ceiling at equal compute); greedy and random do not search.
+PAPER_SAME_AS = {"oracle": "npt"}
+PAPER_NO_SEARCH = ("greedy", "random")
+
+
+def paper_simulations(planner: str, seconds: float) -> int:
+    """Simulations per plan the paper's ``planner`` ran in ``seconds`` (paper Table I).
+
+    Piecewise linear in the budget through (0 s, 0) and Table I's points at 1, 5 and 10 s, the
+    5-10 s segment extended beyond 10 s; rounded, at least 1 (0 for greedy and random, which do not
+    search). 0.5 / 2 / 3 s give NPT-DPW 163 / 817 / 1,308, PFT-DPW(100) 15 / 103 / 176.
+    ``pft<N>rs`` is priced as ``pft<N>``; the oracle as NPT-DPW. ValueError for other planners.
+    """
+    if planner in PAPER_NO_SEARCH:
+        return 0
+    base = planner[:-2] if planner.startswith("pft") and planner.endswith("rs") else planner
+    base = PAPER_SAME_AS.get(base, base)
+    if base not in PAPER_TABLE_I:
+        raise ValueError(f"the paper budget unit has no simulation count for planner {planner!r}: "
+                         f"its Table I has {', '.join(PAPER_TABLE_I)} (and oracle, greedy, random)")
+    if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"a paper budget must be seconds > 0, got {seconds!r}")
+    xs, ys = (0.0, *PAPER_SECONDS), (0.0, *PAPER_TABLE_I[base])
+    i = min(next((k for k in range(1, len(xs)) if seconds <= xs[k]), len(xs) - 1), len(xs) - 1)
+    x0, x1, y0, y1 = xs[i - 1], xs[i], ys[i - 1], ys[i]
+    return max(1, int(round(y0 + (y1 - y0) * (seconds - x0) / (x1 - x0))))
+
+
+def paper_batch_size(num_simulations: int, largest: int = 64) -> int:
+    """The search batch for a paper budget of ``num_simulations``: the largest power of 4 (1, 4,
+    16, 64, capped at ``largest``) that leaves at least 16 rounds of simulations.
+
+    The paper's planners ran one simulation at a time; a round of B simulations descends before
+    any of them is evaluated, so 30 simulations in one round of 64 would be a flat Monte Carlo,
+    not a tree search. At least 16 rounds keeps the tree close to the sequential one (tested
+    exactly equal at batch 1); a few powers of 4 keep the compiled shapes few.
+    """
+    b = 1
+    while b * 4 <= min(largest, num_simulations / 16):
+        b *= 4
+    return b

@@ -1,0 +1,154 @@
+"""The results folder of a sweep: config.json, results.jsonl (append-only), reading them back."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from typing import Any, Iterable
+
+from npdpw.experiment.config import ExperimentConfig, checkpoint_fingerprint, paper_simulations, record_key
+
+VERSION = 1
+RESULTS, CONFIG = "results.jsonl", "config.json"
+
+
+class FolderError(ValueError):
+    """The output folder cannot be used: unreadable, or it holds another experiment."""
+
+
+
+def _first_difference(a: dict, b: dict) -> str | None:
+    for k in sorted(set(a) | set(b)):
+        if a.get(k) != b.get(k):
+            return f"{k}: {b.get(k, '(absent)')!r} here, {a.get(k, '(absent)')!r} in the folder"
+    return None
+
+
+class ResultsFolder:
+    """An output folder of one experiment: config.json, results.jsonl (append-only), summaries."""
+
+    def __init__(self, path: str):
+        self.path = path
+        self.results = os.path.join(path, RESULTS)
+        self.config_path = os.path.join(path, CONFIG)
+
+    def check(self, config_doc: dict[str, Any]) -> list[dict[str, Any]]:
+        """The records already in the folder, after checking it holds this experiment (or nothing).
+
+        Reads only; raises `FolderError` for a folder that is a file, unreadable, or that holds
+        another experiment (named by the first field that differs).
+        """
+        if os.path.exists(self.path) and not os.path.isdir(self.path):
+            raise FolderError(f"{self.path} exists and is not a folder")
+        if not os.path.exists(self.config_path):
+            if os.path.exists(self.results):
+                raise FolderError(f"{self.path} has {RESULTS} but no {CONFIG}: not a folder this tool wrote")
+            return []
+        theirs = read_config(self.path)
+        theirs_exp = {"search": {}, **theirs.get("experiment", {})}  # folders from before `search`
+        diff = _first_difference(theirs_exp, config_doc["experiment"])
+        if diff is None and theirs.get("checkpoint_fingerprint") != config_doc["checkpoint_fingerprint"]:
+            diff = "the checkpoint files differ from the ones its results were planned with"
+        if diff is not None:
+            raise FolderError(f"{self.path} holds another experiment ({diff}); use another --out")
+        return read_records(self.path)
+
+    def create(self, config_doc: dict[str, Any]) -> None:
+        """Write config.json (once) and repair a partial last line left by a killed run."""
+        os.makedirs(self.path, exist_ok=True)
+        if not os.path.exists(self.config_path):
+            tmp = self.config_path + ".tmp"
+            with open(tmp, "w") as f:
+                json.dump(config_doc, f, indent=2)
+                f.write("\n")
+            os.replace(tmp, self.config_path)
+        if os.path.exists(self.results):
+            with open(self.results, "rb+") as f:
+                data = f.read()
+                if data and not data.endswith(b"\n"):  # a write cut short by a kill: never a finished trial
+                    f.truncate(data.rfind(b"\n") + 1)
+
+    def append(self, record: dict[str, Any]) -> None:
+        """Append one record as one line, flushed and synced (a kill loses at most this line)."""
+        line = json.dumps(record, separators=(",", ":")) + "\n"
+        with open(self.results, "a") as f:
+            f.write(line)
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def read_config(path: str) -> dict[str, Any]:
+    """config.json of a results folder; `FolderError` if missing or unreadable."""
+    p = os.path.join(path, CONFIG)
+    try:
+        with open(p) as f:
+            doc = json.load(f)
+    except FileNotFoundError:
+        raise FolderError(f"{path} is not a results folder (no {CONFIG})") from None
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise FolderError(f"{p} is unreadable ({e})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("experiment"), dict):
+        raise FolderError(f"{p} is not an experiment config (no 'experiment' object)")
+    return doc
+
+
+def read_records(path: str) -> list[dict[str, Any]]:
+    """The records of results.jsonl (empty when absent). A partial last line (a killed write) is
+    skipped; any other bad line raises `FolderError` naming it."""
+    p = os.path.join(path, RESULTS)
+    if not os.path.exists(p):
+        return []
+    try:
+        with open(p, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise FolderError(f"{p} is unreadable ({e})") from None
+    lines = data.split(b"\n")
+    complete = lines[:-1]  # the last element is "" after a final newline, else a partial line
+    records = []
+    for i, line in enumerate(complete, 1):
+        if not line.strip():
+            continue
+        try:
+            r = json.loads(line)
+            record_key(r)
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError):
+            raise FolderError(f"{p} line {i} is not a trial record") from None
+        records.append(r)
+    return records
+
+
+def latest_by_trial(records: Iterable[dict[str, Any]]) -> dict[tuple, dict[str, Any]]:
+    """The last record of each trial (a failed trial re-run with --retry-failed has two)."""
+    out: dict[tuple, dict[str, Any]] = {}
+    for r in records:
+        out[record_key(r)] = r
+    return out
+
+
+def config_document(config: ExperimentConfig) -> dict[str, Any]:
+    """What config.json holds: the experiment (compared on resume), checkpoint fingerprint, and
+    for the record the simulator config of the models and the search settings."""
+    from npdpw import pushing
+
+    models_sim = pushing.load_models(config.checkpoint).sim
+    dpw, rollout = pushing.search_settings(config.search)
+    extra = {}
+    if config.budget_unit == "paper":  # what each planner ran: simulations and batch per budget
+        from npdpw.experiment.trial import planner_budget
+
+        extra["paper_budgets"] = {p: {f"{b:g}": {"num_simulations": paper_simulations(p, b),
+                                                 "batch_size": planner_budget(dpw, p, b, config).batch_size}
+                                          for b in config.budgets} for p in config.planners}
+    return {
+        "version": VERSION,
+        "experiment": config.to_dict(),
+        "checkpoint_fingerprint": checkpoint_fingerprint(config.checkpoint),
+        "sim": models_sim.to_dict(),
+        "dpw": dpw.to_dict(),
+        "rollout": rollout,
+        **extra,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+

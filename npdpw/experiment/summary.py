@@ -1,0 +1,307 @@
+"""Summaries of a sweep's records: per-cell means, paired differences with bootstrap intervals."""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any, Iterable
+
+import numpy as np
+
+from npdpw.experiment.config import ExperimentConfig
+from npdpw.experiment.folder import latest_by_trial
+
+SUMMARY_MD, SUMMARY_CSV, PAIRED_CSV = "summary.md", "summary.csv", "paired.csv"
+
+
+SUMMARY_FIELDS = ("table", "planner", "budget", "budget_unit", "trials", "crashed", "progress_mean", "progress_se",
+                  "progress_lo", "progress_hi",
+                  "fall_rate", "goal_rate", "tipped_rate", "steps_mean", "sims_per_step", "plan_time_per_step",
+                  "wall_time_per_step")
+
+
+def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None = None) -> list[dict[str, Any]]:
+    """One row per table x planner x budget (config order if given, else first-seen order).
+
+    ``trials`` counts finished trials (crashed ones are in ``crashed`` and excluded from the rest).
+    Progress is in percent of the start-to-goal distance; ``progress_se`` is the standard error of
+    the mean (sample std / sqrt(n), None for n < 2) and ``progress_lo`` / ``progress_hi`` its 95%
+    percentile bootstrap interval (as `paired_differences`); rates are fractions of finished trials;
+    per-step figures are means over all pushes of the finished trials.
+    """
+    latest = latest_by_trial(records)
+    groups: dict[tuple, list[dict]] = {}
+    if config is not None:
+        for t in config.table_names:
+            for p in config.planners:
+                for b in config.budgets:
+                    groups[(t, p, float(b))] = []
+    for r in latest.values():
+        groups.setdefault((r["table"], r["planner"], float(r["budget"])), []).append(r)
+    rows = []
+    for (t, p, b), rs in groups.items():
+        ok = [r for r in rs if not r.get("failed")]
+        prog = np.asarray([100.0 * r["progress"] for r in ok], np.float64)
+        n = len(ok)
+        steps = sum(r["steps"] for r in ok)
+
+        def per_step(field):
+            vals = [v for r in ok for v in r[field]]
+            return float(np.mean(vals)) if vals else None
+
+        unit = rs[0].get("budget_unit") if rs else (config.budget_unit if config else None)
+        lo, hi = _bootstrap_mean(prog[:, None])
+        rows.append({
+            "table": t, "planner": p, "budget": b, "budget_unit": unit, "trials": n,
+            "crashed": len(rs) - n,
+            "progress_mean": float(prog.mean()) if n else None,
+            "progress_se": float(prog.std(ddof=1) / math.sqrt(n)) if n >= 2 else None,
+            "progress_lo": lo[0], "progress_hi": hi[0],
+            "fall_rate": sum(r["fell"] for r in ok) / n if n else None,
+            "goal_rate": sum(r["goal"] for r in ok) / n if n else None,
+            "tipped_rate": sum(r["tipped"] for r in ok) / n if n else None,
+            "steps_mean": steps / n if n else None,
+            "sims_per_step": per_step("simulations"),
+            "plan_time_per_step": per_step("plan_time"),
+            "wall_time_per_step": per_step("wall_time"),
+        })
+    return rows
+
+
+def _fmt(v, spec):
+    return "-" if v is None else format(v, spec)
+
+
+_UNIT = {"seconds": "s", "simulations": "sims", "paper": "paper-s"}
+
+
+def summary_markdown(rows: list[dict[str, Any]]) -> str:
+    """The summary as a markdown table (progress in % +- standard error, rates in %)."""
+    unit = _UNIT
+    out = ["| table | planner | budget | trials | progress % | fell % | goal % | tipped % | steps | sims / step "
+           "| plan s / step | wall s / step | crashed |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        prog = _fmt(r["progress_mean"], ".1f") + ("" if r["progress_se"] is None else f" ± {r['progress_se']:.1f}")
+        pct = [_fmt(None if r[k] is None else 100 * r[k], ".0f") for k in ("fall_rate", "goal_rate", "tipped_rate")]
+        out.append(f"| {r['table']} | {r['planner']} | {r['budget']:g} {unit.get(r['budget_unit'], '')} | {r['trials']} "
+                   f"| {prog} | {' | '.join(pct)} | {_fmt(r['steps_mean'], '.1f')} | {_fmt(r['sims_per_step'], '.0f')} "
+                   f"| {_fmt(r['plan_time_per_step'], '.3f')} | {_fmt(r['wall_time_per_step'], '.2f')} | {r['crashed']} |")
+    return "\n".join(out) + "\n"
+
+
+PAIRED_FIELDS = ("table", "budget", "budget_unit", "planner_a", "planner_b", "pairs", "progress_diff",
+                 "progress_lo", "progress_hi", "fall_diff", "fall_lo", "fall_hi", "goal_diff", "goal_lo", "goal_hi",
+                 "verdict")
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def paired_differences(records: Iterable[dict[str, Any]], config: ExperimentConfig | None = None,
+                       resamples: int = BOOTSTRAP_RESAMPLES) -> list[dict[str, Any]]:
+    """Planner A minus planner B, trial by trial, per table x budget (trial i is the same block).
+
+    One row per table x budget and pair of planners both present there (A before B in config
+    order if given, else first-seen order), over the trials both finished (``pairs``; crashed
+    trials are left out): the mean per-trial difference of progress (``progress_diff``,
+    percentage points of the start-to-goal distance), of fell and of goal (``fall_diff``,
+    ``goal_diff``: differences of rates in percentage points), each with a 95% percentile
+    bootstrap interval (``*_lo``, ``*_hi``; ``resamples`` resamples of the pairs, the same for
+    the three, from ``numpy.random.default_rng(0)`` per row, so reproducible; None for fewer than
+    2 pairs). ``verdict`` reads the progress interval: "<A> better" when it lies above 0,
+    "<B> better" below 0, else "undecided".
+    """
+    latest = list(latest_by_trial(records).values())
+    cells: dict[tuple, list[dict]] = {}
+    for r in latest:
+        cells.setdefault((r["table"], float(r["budget"]), r["planner"]), []).append(r)
+
+    def ordered(seen, first):
+        return list(dict.fromkeys([*first, *seen]))
+
+    tables = ordered((r["table"] for r in latest), config.table_names if config else ())
+    budgets = ordered((float(r["budget"]) for r in latest), config.budgets if config else ())
+    planners = ordered((r["planner"] for r in latest), config.planners if config else ())
+    rows = []
+    for t in tables:
+        for b in budgets:
+            present = [p for p in planners if (t, b, p) in cells]
+            for i, a in enumerate(present):
+                for other in present[i + 1:]:
+                    rows.append(_paired_row(t, b, a, other, cells[(t, b, a)], cells[(t, b, other)], resamples))
+    return rows
+
+
+def _paired_row(table, budget, a, b, records_a, records_b, resamples) -> dict[str, Any]:
+    fin_a = {int(r["trial"]): r for r in records_a if not r.get("failed")}
+    fin_b = {int(r["trial"]): r for r in records_b if not r.get("failed")}
+    common = sorted(set(fin_a) & set(fin_b))
+    d = 100.0 * np.asarray([[float(fin_a[i][k]) - float(fin_b[i][k]) for k in ("progress", "fell", "goal")]
+                            for i in common], np.float64).reshape(-1, 3)  # [pairs, 3] percentage points
+    n = len(common)
+    mean = d.mean(axis=0).tolist() if n else [None] * 3
+    lo, hi = _bootstrap_mean(d, resamples)
+    verdict = "undecided"
+    if lo[0] is not None and lo[0] > 0:
+        verdict = f"{a} better"
+    elif hi[0] is not None and hi[0] < 0:
+        verdict = f"{b} better"
+    unit = (records_a + records_b)[0].get("budget_unit")
+    row = {"table": table, "budget": budget, "budget_unit": unit, "planner_a": a, "planner_b": b, "pairs": n}
+    for k, name in enumerate(("progress", "fall", "goal")):
+        row.update({f"{name}_diff": mean[k], f"{name}_lo": lo[k], f"{name}_hi": hi[k]})
+    return {**row, "verdict": verdict}
+
+
+def _bootstrap_mean(d: np.ndarray, resamples: int = BOOTSTRAP_RESAMPLES) -> tuple[list, list]:
+    """95% percentile bootstrap interval of the column means of ``d`` [n, k] (resampling rows with
+    ``numpy.random.default_rng(0)``, so reproducible): (lo [k], hi [k]); Nones for n < 2."""
+    n, k = d.shape
+    if n < 2:
+        return [None] * k, [None] * k
+    idx = np.random.default_rng(0).integers(0, n, size=(resamples, n))
+    lo, hi = np.percentile(d[idx].mean(axis=1), [2.5, 97.5], axis=0)
+    return lo.tolist(), hi.tolist()
+
+
+def _interval(row: dict[str, Any], name: str) -> str:
+    """"+12.3 [+3.1, +20.5]*": the mean difference, its interval, * when the interval excludes 0."""
+    m, lo, hi = row[f"{name}_diff"], row[f"{name}_lo"], row[f"{name}_hi"]
+    if lo is None:
+        return _fmt(m, "+.1f")
+    return f"{m:+.1f} [{lo:+.1f}, {hi:+.1f}]" + ("*" if lo > 0 or hi < 0 else "")
+
+
+def paired_markdown(rows: list[dict[str, Any]]) -> str:
+    """The paired differences (`paired_differences`) as a markdown section."""
+    out = ["## Paired differences (A minus B)", "",
+           "Per trial, A minus B over the trials both finished, in percentage points: mean [95% bootstrap "
+           "interval]; * marks an interval that excludes 0.", "",
+           "| table | budget | A | B | pairs | progress pp | fell pp | goal pp |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['table']} | {r['budget']:g} {_UNIT.get(r['budget_unit'], '')} | {r['planner_a']} "
+                   f"| {r['planner_b']} | {r['pairs']} | {_interval(r, 'progress')} | {_interval(r, 'fall')} "
+                   f"| {_interval(r, 'goal')} |")
+    return "\n".join(out) + "\n"
+
+
+def _write_csv(path: str, fields: tuple[str, ...], rows: list[dict[str, Any]]) -> None:
+    import csv
+
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: "" if r[k] is None else r[k] for k in fields})
+
+
+def write_summary(path: str, rows: list[dict[str, Any]], paired: list[dict[str, Any]] | None = None,
+                  claim: list[dict[str, Any]] | None = None) -> None:
+    """summary.md and summary.csv in results folder ``path``; with ``paired`` (`paired_differences`)
+    also paired.csv and the paired section of summary.md (after the per-cell table); with
+    ``claim`` (`claim_verdicts`) the verdicts section before it."""
+    md = summary_markdown(rows)
+    if claim:
+        md += "\n" + claim_markdown(claim)
+    if paired:
+        md += "\n" + paired_markdown(paired)
+    with open(os.path.join(path, SUMMARY_MD), "w") as f:
+        f.write(md)
+    _write_csv(os.path.join(path, SUMMARY_CSV), SUMMARY_FIELDS, rows)
+    if paired is not None:
+        _write_csv(os.path.join(path, PAIRED_CSV), PAIRED_FIELDS, paired)
+
+
+
+# ----------------------------------------------------------------------------------------------
+# The paper's claim: NPT-DPW makes more progress than PFT-DPW(N) once it has >= 1 s per push.
+
+CLAIM_FIELDS = ("table", "treatment", "baseline", "budgets", "budget_unit", "pairs", "progress_diff", "progress_lo",
+                "progress_hi", "cells", "better_at", "worse_at", "verdict")
+
+
+def claim_verdicts(records: Iterable[dict[str, Any]], config: ExperimentConfig | None = None,
+                   treatment: str = "npt", min_budget: float = 1.0,
+                   resamples: int = BOOTSTRAP_RESAMPLES) -> list[dict[str, Any]]:
+    """Does ``treatment`` make more progress than each PFT-DPW baseline at budgets >= ``min_budget``?
+
+    One row per table and baseline (every ``pft*`` planner in the records), then one per baseline
+    pooled over all tables (table "all"). The budgets are those >= ``min_budget`` for seconds and
+    paper budgets, all of them for simulation budgets. A unit is one block (table, trial) that both
+    planners finished at every one of those budgets; its difference is the mean over the budgets of
+    treatment minus baseline progress (percentage points), and the interval is the 95% percentile
+    bootstrap over blocks. ``verdict``: "holds" when the interval lies above 0, "fails" when it
+    lies below 0, else "undecided". ``better_at`` / ``worse_at`` count the budgets whose own paired
+    interval (`paired_differences`) lies above / below 0. Empty when the treatment is absent.
+    """
+    latest = [r for r in latest_by_trial(records).values() if not r.get("failed")]
+    if not any(r["planner"] == treatment for r in latest):
+        return []
+    unit = next((r.get("budget_unit") for r in latest), None)
+    budgets = sorted({float(r["budget"]) for r in latest})
+    if unit in ("seconds", "paper"):
+        budgets = [b for b in budgets if b >= min_budget]
+    planners = list(dict.fromkeys([*(config.planners if config else ()), *(r["planner"] for r in latest)]))
+    baselines = [p for p in planners if p.startswith("pft") and p != treatment]
+    tables = list(dict.fromkeys([*(config.table_names if config else ()), *(r["table"] for r in latest)]))
+    prog = {(r["table"], r["planner"], float(r["budget"]), int(r["trial"])): 100.0 * float(r["progress"])
+            for r in latest}
+    per_budget = {(r["table"], r["budget"], r["planner_a"], r["planner_b"]): r
+                  for r in paired_differences(latest, config, resamples)}
+    rows = []
+    for base in baselines:
+        pooled: list[float] = []
+        for t in [*tables, "all"]:
+            if t == "all":
+                diffs, counts = pooled, [rw for rw in rows if rw["baseline"] == base]
+                better = sum(rw["better_at"] for rw in counts)
+                worse = sum(rw["worse_at"] for rw in counts)
+                cells = sum(rw["cells"] for rw in counts)
+            else:
+                trials = sorted({k[3] for k in prog if k[0] == t})
+                diffs = [float(np.mean([prog[(t, treatment, b, i)] - prog[(t, base, b, i)] for b in budgets]))
+                         for i in trials if budgets and all((t, p, b, i) in prog for p in (treatment, base)
+                                                            for b in budgets)]
+                pooled += diffs
+                better = worse = cells = 0
+                for b in budgets:
+                    pr = per_budget.get((t, b, treatment, base)) or per_budget.get((t, b, base, treatment))
+                    if pr is None or pr["progress_lo"] is None:
+                        continue
+                    cells += 1
+                    sign = 1 if pr["planner_a"] == treatment else -1
+                    lo, hi = sorted((sign * pr["progress_lo"], sign * pr["progress_hi"]))
+                    better += lo > 0
+                    worse += hi < 0
+            d = np.asarray(diffs, np.float64)[:, None]
+            lo, hi = _bootstrap_mean(d, resamples)
+            verdict = "undecided"
+            if lo[0] is not None and lo[0] > 0:
+                verdict = "holds"
+            elif hi[0] is not None and hi[0] < 0:
+                verdict = "fails"
+            rows.append({"table": t, "treatment": treatment, "baseline": base, "budgets": budgets,
+                         "budget_unit": unit, "pairs": len(diffs),
+                         "progress_diff": float(d.mean()) if len(diffs) else None,
+                         "progress_lo": lo[0], "progress_hi": hi[0], "cells": int(cells), "better_at": int(better),
+                         "worse_at": int(worse), "verdict": verdict})
+    return rows
+
+
+def claim_markdown(rows: list[dict[str, Any]]) -> str:
+    """The verdicts of `claim_verdicts` as a markdown section."""
+    if not rows:
+        return ""
+    r0 = rows[0]
+    unit = _UNIT.get(r0["budget_unit"], "")
+    budgets = ", ".join(f"{b:g}" for b in r0["budgets"])
+    at = "at >= 1 s per push" if r0["budget_unit"] in ("seconds", "paper") else "over the budgets"
+    out = [f"## The paper's claim: {r0['treatment']} >= PFT-DPW(N) {at}", "",
+           f"Per block, {r0['treatment']} minus the baseline's progress averaged over the budgets {budgets} {unit}, "
+           "in percentage points: mean [95% bootstrap interval over blocks]. holds: the interval lies above 0; "
+           "fails: below 0; undecided: it contains 0. Budgets won / lost: budgets whose own paired interval lies "
+           "above / below 0.", "",
+           "| table | baseline | blocks | progress pp | budgets won / lost | verdict |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['table']} | {r['baseline']} | {r['pairs']} | {_interval(r, 'progress')} "
+                   f"| {r['better_at']} / {r['worse_at']} of {r['cells']} | **{r['verdict']}** |")
+    return "\n".join(out) + "\n"

@@ -1,0 +1,182 @@
+"""One trial: the block's COM and keys from (seed, table, trial), the world, the closed-loop episode."""
+
+from __future__ import annotations
+
+import json
+import time
+import zlib
+from typing import Any
+
+import numpy as np
+
+from npdpw.experiment.config import ENGINES, ExperimentConfig, TrialSpec, paper_batch_size, paper_simulations
+
+
+def _name_hash(name: str) -> int:
+    return zlib.crc32(name.encode()) & 0x7FFFFFFF
+
+
+def trial_key(seed: int, table: str, trial: int):
+    """The jax key of trial ``trial`` on the table named ``table`` (`Table.name`, not a path): every
+    random draw of the trial derives from it."""
+    import jax
+
+    return jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), _name_hash(table)), trial)
+
+
+def trial_com(seed: int, table: str, trial: int, com_range: tuple[float, float]) -> np.ndarray:
+    """[2] the trial's true COM, uniform in the footprint box [-hx, hx] x [-hy, hy]."""
+    import jax
+
+    u = jax.random.uniform(jax.random.fold_in(trial_key(seed, table, trial), 0), (2,), minval=-1.0, maxval=1.0)
+    return np.asarray(u, np.float64) * np.asarray(com_range, np.float64)
+
+
+class World:
+    """The real system of a trial: one push at a time with the true COM (MJX or MuJoCo C)."""
+
+    def __init__(self, sim_cfg, engine: str = "mjx"):
+        from sim import push
+
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+        self.cfg, self.engine = sim_cfg, engine
+        self._push = push.make_push_fn(sim_cfg) if engine == "mjx" else push.CEngine(sim_cfg, nthread=1).push
+
+    def push(self, key, pose: np.ndarray, angle: float, com: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(true pose [3], observed pose [3], valid) after pushing the block at ``pose`` along ``angle``."""
+        from sim import push
+
+        noise = push.sample_noise(self.cfg, key, 1)
+        f = np.float32 if self.engine == "mjx" else np.float64
+        res = self._push(np.asarray(pose, f)[None], np.asarray([angle], f), np.asarray(com, f)[None], noise)
+        return (np.asarray(res.pose[0], np.float64), np.asarray(res.observed[0], np.float64), bool(res.valid[0]))
+
+
+def _floats(x, nd=6):
+    return [round(float(v), nd) for v in np.ravel(x)]
+
+
+def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentConfig, com_range) -> dict[str, Any]:
+    """Run one closed-loop episode and return its record (one results.jsonl line).
+
+    Per step: the pose before and after (``poses`` [steps + 1, 3], the true pose), the observation
+    (``observed``), the world push angle (``actions``), Eq. 1 reward at the new pose, planning time
+    (the planner's own clock), wall time of the step (planning, simulation and belief update) and
+    search simulations. Per trial: progress, fell, goal, tipped, steps.
+    """
+    import jax
+
+    if table.name != spec.table:
+        raise ValueError(f"trial of table {spec.table!r} given the table named {table.name!r}")
+    t_start = time.perf_counter()
+    key = trial_key(config.seed, spec.table, spec.trial)
+    k_world, k_reset, k_act, k_obs = (jax.random.fold_in(key, i) for i in (1, 2, 3, 4))
+    com = trial_com(config.seed, spec.table, spec.trial, com_range)
+    pose = np.asarray(table.start, np.float64)
+    t0 = time.perf_counter()
+    state = agent.reset(k_reset, pose, com)
+    reset_s = time.perf_counter() - t0
+    poses, observed, actions, rewards, plan_t, wall_t, sims = [_floats(pose)], [], [], [], [], [], []
+    fell = goal = tipped = False
+    for step in range(config.max_steps):
+        t0 = time.perf_counter()
+        d = agent.act(jax.random.fold_in(k_act, step), state)
+        new_pose, obs, valid = world.push(jax.random.fold_in(k_world, step), pose, d.action, com)
+        actions.append(round(float(d.action), 6))
+        plan_t.append(round(float(d.elapsed), 6))
+        sims.append(int(d.num_simulations))
+        if not valid:  # tipped or the physics failed: the trial ends, the block stays where it was
+            tipped = True
+            wall_t.append(round(time.perf_counter() - t0, 6))
+            break
+        pose = new_pose
+        xy = pose[:2]
+        poses.append(_floats(pose))
+        observed.append(_floats(obs))
+        rewards.append(round(float(table.reward(xy)), 4))
+        fell, goal = not bool(table.on_table(xy)), bool(table.in_goal(xy))
+        if not (fell or goal) and step + 1 < config.max_steps:
+            state = agent.observe(jax.random.fold_in(k_obs, step), state, d.action, obs)
+        wall_t.append(round(time.perf_counter() - t0, 6))
+        if fell or goal:
+            break
+    return {
+        **spec.to_dict(), "budget_unit": config.budget_unit, "seed": config.seed, "engine": config.engine,
+        "failed": False, "com": _floats(com), "steps": len(actions),
+        "progress": round(float(table.progress(np.asarray(pose[:2]))), 6), "fell": fell, "goal": goal,
+        "tipped": tipped, "final_pose": _floats(pose), "poses": poses, "observed": observed, "actions": actions,
+        "rewards": rewards, "plan_time": plan_t, "wall_time": wall_t, "simulations": sims,
+        "reset_s": round(reset_s, 4), "trial_s": round(time.perf_counter() - t_start, 4),
+    }
+
+
+def failed_record(spec: TrialSpec, config: ExperimentConfig, error: str, attempts: int) -> dict[str, Any]:
+    """The record of a trial that crashed on every attempt."""
+    return {**spec.to_dict(), "budget_unit": config.budget_unit, "seed": config.seed, "engine": config.engine,
+            "failed": True, "error": error, "attempts": attempts}
+
+
+def planner_budget(dpw, planner: str, budget: float, config: ExperimentConfig):
+    """``dpw`` (a `DPWConfig`) with the budget of one planner's push under ``config.budget_unit``:
+    a time budget in seconds, a simulation count, or the paper's count (`paper_simulations`) at a
+    batch of `paper_batch_size` unless the sweep's search settings fix ``batch_size``."""
+    if config.budget_unit == "seconds":
+        return dpw.replace(time_budget=float(budget), num_simulations=None)
+    if config.budget_unit == "simulations":
+        return dpw.replace(num_simulations=int(budget), time_budget=None)
+    n = paper_simulations(planner, float(budget))
+    if n == 0:  # greedy / random: no search, the budget is not used
+        return dpw.replace(num_simulations=1, time_budget=None)
+    batch = config.search.get("batch_size") or paper_batch_size(n)
+    return dpw.replace(num_simulations=n, time_budget=None, batch_size=int(batch))
+
+
+class TrialContext:
+    """What one process needs to run trials: models, tables, the world, agents (all cached).
+
+    Agent construction and ``reset`` compile jitted code once per (table, planner) in a process,
+    so agents are kept per (table, planner, budget) and reused across trials.
+    """
+
+    def __init__(self, config: ExperimentConfig):
+        from npdpw import pushing
+
+        pushing.use_sync_dispatch()  # the search blocks on every call: async dispatch only costs
+        self.config = config
+        self.models = pushing.load_models(config.checkpoint)
+        self.tables = config.tables_by_name
+        self.world = World(self.models.sim, config.engine)
+        self._agents: dict[tuple, Any] = {}
+
+    def agent(self, spec: TrialSpec):
+        from npdpw import pushing
+
+        k = (spec.table, spec.planner, spec.budget)
+        if k not in self._agents:
+            table = self.tables[spec.table]
+            dpw, rollout = pushing.search_settings(self.config.search)
+            dpw = planner_budget(dpw, spec.planner, spec.budget, self.config)
+            self._agents[k] = pushing.make_agent(spec.planner, table, self.models, dpw=dpw, **rollout)
+        return self._agents[k]
+
+    def run(self, spec: TrialSpec) -> dict[str, Any]:
+        return run_trial(spec, self.agent(spec), self.world, self.tables[spec.table], self.config,
+                         self.models.sim.com_range)
+
+
+_CONTEXTS: dict[str, TrialContext] = {}
+
+
+def execute(spec: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
+    """Run one trial from plain dicts (what workers receive), with a per-process `TrialContext`."""
+    cfg = ExperimentConfig.from_dict(config)
+    k = json.dumps(cfg.to_dict(), sort_keys=True)
+    if k not in _CONTEXTS:
+        from sim.cache import enable_compilation_cache
+
+        enable_compilation_cache()
+        _CONTEXTS.clear()
+        _CONTEXTS[k] = TrialContext(cfg)
+    return _CONTEXTS[k].run(TrialSpec(**spec))
+
