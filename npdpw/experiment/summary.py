@@ -168,7 +168,10 @@ def _interval(row: dict[str, Any], name: str) -> str:
     m, lo, hi = row[f"{name}_diff"], row[f"{name}_lo"], row[f"{name}_hi"]
     if lo is None:
         return _fmt(m, "+.1f")
-    return f"{m:+.1f} [{lo:+.1f}, {hi:+.1f}]" + ("*" if lo > 0 or hi < 0 else "")
+    def bound(v):  # a bound that is not 0 but rounds to it keeps its sign in two decimals
+        return f"{v:+.2f}" if v != 0 and abs(v) < 0.05 else f"{v:+.1f}"
+
+    return f"{m:+.1f} [{bound(lo)}, {bound(hi)}]" + ("*" if lo > 0 or hi < 0 else "")
 
 
 def paired_markdown(rows: list[dict[str, Any]]) -> str:
