@@ -147,7 +147,7 @@ class ExperimentConfig:
 PRESET_WORKERS = {"quick": 2, "paper": 2}
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": dict(tables=("strip", "ring"), planners=("npt", "pft30", "pft100", "oracle", "greedy"),
-                  budgets=(1.0, 5.0), budget_unit="paper", trials=6, max_steps=30),
+                  budgets=(1.0, 5.0), budget_unit="paper", trials=10, max_steps=30),
     "paper": dict(tables=TABLE_NAMES, planners=("npt", "pft10", "pft30", "pft100", "oracle", "greedy"),
                   budgets=(0.5, 1.0, 2.0, 3.0, 5.0, 10.0), budget_unit="paper", trials=15, max_steps=30),
 }
