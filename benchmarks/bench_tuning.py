@@ -61,6 +61,9 @@ CANDIDATES: dict[str, dict] = {
                  "rollout_extra": 0, "exploration": 30.0},
     "alg1_extra2": {**OLD, "k_action": 1.0, "k_observation": 10.0, "alpha_observation": 0.5,
                     "final_action": "visits", "rollout_depth": 4, "rollout_extra": 2},
+    # issue 10's open lead: do blocks with a COM near the footprint edge need a longer horizon?
+    "alg1_long": {**OLD, "k_action": 1.0, "k_observation": 10.0, "alpha_observation": 0.5,
+                  "final_action": "visits", "rollout_depth": 8, "rollout_extra": 6},
     "random_rollout": {**OLD, "k_action": 1.0, "k_observation": 10.0, "alpha_observation": 0.5,
                        "final_action": "visits", "rollout_policy": "random"},
 }
