@@ -155,8 +155,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     from npdpw.experiment import BUDGET_UNITS, ENGINES, PRESETS, TABLE_NAMES
 
     p.add_argument("--preset", default="quick",
-                   help=f"experiment preset: {', '.join(PRESETS)} (default: quick, about 10 min on a 2-core CPU; "
-                        "paper: budgets 0.5 1 2 3 5 10 s, 15 trials); the flags below override it")
+                   help=f"experiment preset: {', '.join(PRESETS)} (default: quick, strip and ring, paper budgets 1 and 5 s, "
+                        "10 trials, about 8 min on a 2-core CPU; paper: open, strip, ring, paper budgets "
+                        "0.5 1 2 3 5 10 s, 15 trials, about 45 min); the flags below override it")
     p.add_argument("--maps", nargs="+", metavar="TABLE", help=f"tables ({', '.join(TABLE_NAMES)} or a JSON file)")
     p.add_argument("--planners", nargs="+", metavar="NAME",
                    help="planners: npt, pft<N> (e.g. pft10 pft30 pft100; pft<N>rs resamples), oracle, greedy, random")
