@@ -214,7 +214,7 @@ def run_run(args: argparse.Namespace) -> int:
     outcome = experiment.run_sweep(cfg, out, workers=workers, ray_address=args.ray,
                                    progress=not args.no_progress, retry_failed=args.retry_failed, prepared=prepared,
                                    trial_timeout=args.trial_timeout)
-    figures = [] if args.no_figures else report.write_figures(out, outcome.rows, outcome.records)
+    figures = [] if args.no_figures else report.write_figures(out, outcome.rows, outcome.records, paired=outcome.paired)
     stream = sys.stderr if args.json else sys.stdout
     print(experiment.summary_markdown(outcome.rows), file=stream, end="")
     if outcome.paired:

@@ -118,14 +118,11 @@ def plot_paired(paired: list[dict[str, Any]], path: str, treatment: str = "npt")
     progress with its 95% bootstrap interval; False (nothing drawn) without such pairs."""
     rows = []
     for r in paired:
-        if {r["planner_a"], r["planner_b"]} & {treatment} and (r["planner_a"] + r["planner_b"]).count("pft") == 1 \
-                and r["progress_diff"] is not None:
-            sign = 1.0 if r["planner_a"] == treatment else -1.0
-            base = r["planner_b"] if sign > 0 else r["planner_a"]
-            lo, hi = r["progress_lo"], r["progress_hi"]
-            if lo is not None:
-                lo, hi = sorted((sign * lo, sign * hi))
-            rows.append((r["table"], base, float(r["budget"]), sign * r["progress_diff"], lo, hi, r["budget_unit"]))
+        if treatment not in (r["planner_a"], r["planner_b"]):
+            continue
+        base, diff, lo, hi = ex.oriented_progress(r, treatment)
+        if base.startswith("pft") and diff is not None:
+            rows.append((r["table"], base, float(r["budget"]), diff, lo, hi, r["budget_unit"]))
     if not rows:
         return False
     plt = _plt()
@@ -269,14 +266,15 @@ def animate_episode(record: dict[str, Any], path: str, fps: float = 2.0, table=N
 
 
 def write_figures(path: str, rows: list[dict[str, Any]], records: list[dict[str, Any]],
-                  tables: dict[str, Any] | None = None) -> list[str]:
-    """results.png, example_plan.png and episode.gif in folder ``path``; returns the files written.
-    ``tables`` maps the records' table names to tables (default: the folder's `folder_tables`)."""
+                  tables: dict[str, Any] | None = None, paired: list[dict[str, Any]] | None = None) -> list[str]:
+    """results.png, paired.png, example_plan.png and episode.gif in folder ``path``; returns the
+    files written. ``tables`` maps the records' table names to tables (default: the folder's
+    `folder_tables`); ``paired`` is the records' `paired_differences` (computed when None)."""
     written = []
     if any(r["progress_mean"] is not None for r in rows):
         plot_results(rows, os.path.join(path, "results.png"))
         written.append("results.png")
-    if plot_paired(ex.paired_differences(records), os.path.join(path, "paired.png")):
+    if plot_paired(ex.paired_differences(records) if paired is None else paired, os.path.join(path, "paired.png")):
         written.append("paired.png")
     example = pick_example(records)
     if example is not None:
@@ -336,9 +334,9 @@ def write_report(path: str, figures: bool = True) -> str:
         raise ex.FolderError(f"{path}/{ex.CONFIG} has an unreadable experiment ({e})") from None
     rows = ex.summarize(records, cfg)
     paired = ex.paired_differences(records, cfg)
-    claim = ex.claim_verdicts(records, cfg)
+    claim = ex.claim_verdicts(records, cfg, paired=paired)
     ex.write_summary(path, rows, paired, claim)
-    made = write_figures(path, rows, records, cfg.tables_by_name) if figures else []
+    made = write_figures(path, rows, records, cfg.tables_by_name, paired) if figures else []
     e = doc["experiment"]
     n_failed = sum(1 for r in records if r.get("failed"))
     names = [n if n == t else f"{n} ({t})" for n, t in zip(cfg.table_names, cfg.tables)]

@@ -201,7 +201,6 @@ def checkpoint_fingerprint(run: str) -> str:
     return h.hexdigest()[:16]
 
 
-
 def resolve_engine(engine: str) -> str:
     """The world for ``engine``: "auto" is "mjx" when JAX's default backend is an accelerator, else
     "mujoco" (on a CPU a MuJoCo C push costs about 0.03 s against MJX's 0.4 s at batch 1)."""
@@ -244,7 +243,7 @@ def paper_simulations(planner: str, seconds: float) -> int:
     if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
         raise ValueError(f"a paper budget must be seconds > 0, got {seconds!r}")
     xs, ys = (0.0, *PAPER_SECONDS), (0.0, *PAPER_TABLE_I[base])
-    i = min(next((k for k in range(1, len(xs)) if seconds <= xs[k]), len(xs) - 1), len(xs) - 1)
+    i = next((k for k in range(1, len(xs)) if seconds <= xs[k]), len(xs) - 1)  # its segment; past 10 s the last
     x0, x1, y0, y1 = xs[i - 1], xs[i], ys[i - 1], ys[i]
     return max(1, int(round(y0 + (y1 - y0) * (seconds - x0) / (x1 - x0))))
 

@@ -8,6 +8,7 @@ import time
 from typing import Any, Iterable
 
 from npdpw.experiment.config import ExperimentConfig, checkpoint_fingerprint, paper_simulations, record_key
+from npdpw.experiment.trial import planner_budget
 
 VERSION = 1
 RESULTS, CONFIG = "results.jsonl", "config.json"
@@ -136,8 +137,6 @@ def config_document(config: ExperimentConfig) -> dict[str, Any]:
     dpw, rollout = pushing.search_settings(config.search)
     extra = {}
     if config.budget_unit == "paper":  # what each planner ran: simulations and batch per budget
-        from npdpw.experiment.trial import planner_budget
-
         extra["paper_budgets"] = {p: {f"{b:g}": {"num_simulations": paper_simulations(p, b),
                                                  "batch_size": planner_budget(dpw, p, b, config).batch_size}
                                           for b in config.budgets} for p in config.planners}

@@ -222,9 +222,19 @@ CLAIM_FIELDS = ("table", "treatment", "baseline", "budgets", "budget_unit", "pai
                 "progress_hi", "cells", "better_at", "worse_at", "verdict")
 
 
+def oriented_progress(row: dict[str, Any], planner: str) -> tuple[str, float | None, float | None, float | None]:
+    """A `paired_differences` row seen from ``planner``'s side (one of its two planners): (the other
+    planner, ``planner`` minus it in progress points, the interval's lo, hi)."""
+    if row["planner_a"] == planner:
+        return row["planner_b"], row["progress_diff"], row["progress_lo"], row["progress_hi"]
+    flip = (lambda v: None if v is None else -v)
+    return row["planner_a"], flip(row["progress_diff"]), flip(row["progress_hi"]), flip(row["progress_lo"])
+
+
 def claim_verdicts(records: Iterable[dict[str, Any]], config: ExperimentConfig | None = None,
                    treatment: str = "npt", min_budget: float = 1.0,
-                   resamples: int = BOOTSTRAP_RESAMPLES) -> list[dict[str, Any]]:
+                   resamples: int = BOOTSTRAP_RESAMPLES,
+                   paired: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
     """Does ``treatment`` make more progress than each PFT-DPW baseline at budgets >= ``min_budget``?
 
     One row per table and baseline (every ``pft*`` planner in the records), then one per baseline
@@ -234,7 +244,8 @@ def claim_verdicts(records: Iterable[dict[str, Any]], config: ExperimentConfig |
     treatment minus baseline progress (percentage points), and the interval is the 95% percentile
     bootstrap over blocks. ``verdict``: "holds" when the interval lies above 0, "fails" when it
     lies below 0, else "undecided". ``better_at`` / ``worse_at`` count the budgets whose own paired
-    interval (`paired_differences`) lies above / below 0. Empty when the treatment is absent.
+    interval (`paired_differences`; pass its rows as ``paired`` when already computed) lies above /
+    below 0. Empty when the treatment is absent.
     """
     latest = [r for r in latest_by_trial(records).values() if not r.get("failed")]
     if not any(r["planner"] == treatment for r in latest):
@@ -249,7 +260,7 @@ def claim_verdicts(records: Iterable[dict[str, Any]], config: ExperimentConfig |
     prog = {(r["table"], r["planner"], float(r["budget"]), int(r["trial"])): 100.0 * float(r["progress"])
             for r in latest}
     per_budget = {(r["table"], r["budget"], r["planner_a"], r["planner_b"]): r
-                  for r in paired_differences(latest, config, resamples)}
+                  for r in (paired if paired is not None else paired_differences(latest, config, resamples))}
     rows = []
     for base in baselines:
         pooled: list[float] = []
@@ -271,10 +282,8 @@ def claim_verdicts(records: Iterable[dict[str, Any]], config: ExperimentConfig |
                     if pr is None or pr["progress_lo"] is None:
                         continue
                     cells += 1
-                    sign = 1 if pr["planner_a"] == treatment else -1
-                    lo, hi = sorted((sign * pr["progress_lo"], sign * pr["progress_hi"]))
-                    better += lo > 0
-                    worse += hi < 0
+                    better += pr["verdict"] == f"{treatment} better"
+                    worse += pr["verdict"] == f"{base} better"
             d = np.asarray(diffs, np.float64)[:, None]
             lo, hi = _bootstrap_mean(d, resamples)
             verdict = "undecided"

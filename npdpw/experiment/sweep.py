@@ -91,7 +91,7 @@ def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_addre
             bar.close()
     rows = summarize(latest.values(), config)
     paired = paired_differences(latest.values(), config)
-    claim = claim_verdicts(latest.values(), config)
+    claim = claim_verdicts(latest.values(), config, paired=paired)
     write_summary(out, rows, paired, claim)
     return SweepOutcome(rows, ran, skipped, failed, list(latest.values()), paired, claim)
 
