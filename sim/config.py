@@ -3,7 +3,9 @@
 One `SimConfig` fixes the world: the block, the pusher, the physics settings and the noise a
 real robot has. Presets: `SimConfig()` is the default (a 10 x 10 x 5 cm block, chosen because it
 is well-conditioned, see README "Why this block"), `paper_block()` is the paper's
-2.5 x 2.5 x 1.5 cm block.
+2.5 x 2.5 x 1.5 cm block, `box_family()` a family of boxes whose extents are observable and whose
+COM, block-table friction and mass are hidden, all sampled per object (`FamilyConfig`), and
+`box_family_heldout()` the same family with extents outside the training range (generalisation).
 """
 
 from __future__ import annotations
@@ -118,18 +120,85 @@ class NoiseConfig:
         return all(getattr(self, f.name) == 0 for f in dataclasses.fields(self))
 
 
+def _range(name: str, value, dim: int | None = None) -> tuple:
+    """A (lo, hi) pair (dim None) or a [dim] extent tuple as floats; ConfigError names the field."""
+    try:
+        t = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a tuple of numbers, got {value!r}") from None
+    n = 2 if dim is None else dim
+    if len(t) != n or not all(math.isfinite(v) for v in t):
+        raise ConfigError(f"{name} must be {n} finite numbers, got {value!r}")
+    return t
+
+
+@dataclasses.dataclass(frozen=True)
+class FamilyConfig:
+    """A family of boxes, one sampled per object: extents observable, COM, friction and mass hidden.
+
+    Per object: full extents (x, y, z) uniform in [size_min, size_max] per axis (observable: the
+    dataset's `properties` are the half extents); the COM uniform in the object's footprint, the
+    block-table friction coefficient uniform in `friction` and the mass uniform in `mass` (hidden:
+    the dataset's `coms` and `dynamics`). With `heldout`, extents are instead drawn uniformly in
+    [heldout_min, heldout_max] and kept only if at least one axis lies outside
+    [size_min, size_max]: objects the models never saw, for generalisation tests.
+    """
+
+    size_min: tuple[float, float, float] = (0.06, 0.06, 0.03)  # [m]
+    size_max: tuple[float, float, float] = (0.14, 0.14, 0.06)  # [m]
+    friction: tuple[float, float] = (0.3, 0.7)  # block-table sliding friction coefficient
+    mass: tuple[float, float] = (0.1, 0.5)  # [kg]
+    heldout: bool = False
+    heldout_min: tuple[float, float, float] = (0.045, 0.045, 0.025)  # [m]
+    heldout_max: tuple[float, float, float] = (0.16, 0.16, 0.07)  # [m]
+
+    def __post_init__(self):
+        for name in ("size_min", "size_max", "heldout_min", "heldout_max"):
+            object.__setattr__(self, name, _range(f"family.{name}", getattr(self, name), 3))
+        for name in ("friction", "mass"):
+            object.__setattr__(self, name, _range(f"family.{name}", getattr(self, name)))
+        if not isinstance(self.heldout, bool):
+            raise ConfigError(f"family.heldout must be true or false, got {self.heldout!r}")
+
+    def validate(self):
+        lo, hi = self.size_min, self.size_max
+        if any(v <= 0 for v in lo) or any(a > b for a, b in zip(lo, hi)):
+            raise ConfigError(f"family.size_min must be positive and <= family.size_max, got {lo} and {hi}")
+        hlo, hhi = self.heldout_min, self.heldout_max
+        if any(v <= 0 for v in hlo) or any(a > b for a, b in zip(hlo, lo)) or any(a < b for a, b in zip(hhi, hi)):
+            raise ConfigError(f"family.heldout_min / heldout_max must be positive and contain "
+                              f"[size_min, size_max], got {hlo} and {hhi}")
+        if self.heldout and hlo == lo and hhi == hi:
+            raise ConfigError("family.heldout needs heldout_min / heldout_max wider than size_min / size_max")
+        for name in ("friction", "mass"):
+            a, b = getattr(self, name)
+            if not 0 < a <= b:
+                raise ConfigError(f"family.{name} must be a range 0 < lo <= hi, got {(a, b)}")
+
+    @property
+    def mid_size(self) -> tuple[float, float, float]:
+        return tuple(0.5 * (a + b) for a, b in zip(self.size_min, self.size_max))
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     block: BlockConfig = BlockConfig()
     pusher: PusherConfig = PusherConfig()
     physics: PhysicsConfig = PhysicsConfig()
     noise: NoiseConfig = NoiseConfig()
+    # None: every object is `block` with its own COM; else objects are sampled from the family
+    # (`block` is then the family's middle object, the MJX base model the batch edits).
+    family: FamilyConfig | None = None
 
     def __post_init__(self):
         self.block.validate()
         self.pusher.validate()
         self.physics.validate()
         self.noise.validate()
+        if self.family is not None:
+            if not isinstance(self.family, FamilyConfig):
+                raise ConfigError(f"family must be a FamilyConfig or None, got {type(self.family).__name__}")
+            self.family.validate()
 
     @property
     def n_push_steps(self) -> int:
@@ -154,11 +223,15 @@ class SimConfig:
         new = {}
         for name, value in sections.items():
             cur = getattr(self, name)
-            new[name] = dataclasses.replace(cur, **value) if isinstance(value, dict) else value
+            if isinstance(value, dict):
+                value = dataclasses.replace(cur, **value) if cur is not None else FamilyConfig(**value)
+            new[name] = value
         return dataclasses.replace(self, **new)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
+        if self.family is None:  # single-block configs serialise as before the family existed
+            d.pop("family")
         d["version"] = CONFIG_VERSION
         return d
 
@@ -171,12 +244,17 @@ class SimConfig:
         version = d.pop("version", CONFIG_VERSION)
         if version != CONFIG_VERSION:
             raise ConfigError(f"sim config version {version}, this code reads version {CONFIG_VERSION}")
-        sections = {"block": BlockConfig, "pusher": PusherConfig, "physics": PhysicsConfig, "noise": NoiseConfig}
+        sections = {"block": BlockConfig, "pusher": PusherConfig, "physics": PhysicsConfig, "noise": NoiseConfig,
+                    "family": FamilyConfig}
+        if d.get("family", 0) is None:
+            d.pop("family")
         unknown = set(d) - set(sections)
         if unknown:
             raise ConfigError(f"unknown sim config section(s): {sorted(unknown)}")
         kwargs = {}
         for name, klass in sections.items():
+            if name == "family" and name not in d:
+                continue
             sub = dict(d.get(name, {}))
             fields = {f.name: f for f in dataclasses.fields(klass)}
             bad = set(sub) - set(fields)
@@ -198,7 +276,23 @@ def paper_block(**sections) -> SimConfig:
     return cfg.replace(**sections) if sections else cfg
 
 
-PRESETS = {"default": SimConfig, "paper_block": paper_block}
+def box_family(heldout: bool = False, **sections) -> SimConfig:
+    """The box family (`FamilyConfig` defaults): 6-14 cm sides, 3-6 cm high, friction 0.3-0.7,
+    mass 0.1-0.5 kg, COM uniform in the footprint. `block` is its middle object."""
+    fam = FamilyConfig(heldout=heldout)
+    block = BlockConfig(size=fam.mid_size, mass=0.5 * sum(fam.mass), friction=0.5 * sum(fam.friction))
+    cfg = SimConfig(block=block, family=fam)
+    return cfg.replace(**sections) if sections else cfg
+
+
+def box_family_heldout(**sections) -> SimConfig:
+    """`box_family` with extents outside its training range on at least one axis (4.5-16 cm sides,
+    2.5-7 cm high); friction and mass in the same ranges."""
+    return box_family(heldout=True, **sections)
+
+
+PRESETS = {"default": SimConfig, "paper_block": paper_block, "box_family": box_family,
+           "box_family_heldout": box_family_heldout}
 
 
 def preset(name: str) -> SimConfig:

@@ -2,7 +2,8 @@
 
     python -m sim.datagen --objects 1000 --pushes 24 --out data/pushes.npz
 
-Each object gets a COM sampled uniformly in the block's footprint; each push starts with the
+Each object gets a COM sampled uniformly in the block's footprint (with `--preset box_family`,
+also its extents, block-table friction and mass: `sim.objects.sample_objects`); each push starts with the
 block at rest at the origin (yaw 0), at an angle uniform in [0, 2pi), so the world frame is the
 block frame. Outcomes are what the robot observes (with the config's observation noise).
 Invalid pushes (physics failure) are zeroed, masked out by `valid`, and counted.
@@ -24,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sim import objects as sim_objects
 from sim import push as sim_push
 from sim.cache import enable_compilation_cache
 from sim.config import ConfigError, SimConfig, preset
@@ -86,14 +88,18 @@ def generate(
         raise ValueError(f"chunk must be >= 1, got {chunk}")
     engine = resolve_backend(backend)
     coms, angles = sample_problem(cfg, n_objects, n_pushes, seed)
+    if cfg.family is not None:  # a family samples whole objects (the single-block COM draw is kept as it was)
+        objects = sim_objects.sample_objects(cfg, n_objects, seed)
+        coms = objects[:, sim_objects.COM].astype(np.float32)
+    else:
+        objects = sim_objects.object_rows(cfg, coms)
     total = n_objects * n_pushes
     flat_angles = angles.reshape(-1)
-    flat_coms = np.repeat(coms, n_pushes, axis=0)
+    flat_coms = np.repeat(coms if cfg.family is None else objects, n_pushes, axis=0)
     outcomes = np.zeros((total, 3), np.float32)
     valid = np.zeros((total,), bool)
 
     c_engine = sim_push.CEngine(cfg, chunk=chunk) if engine == "mujoco" else None
-    push_fn = sim_push.make_push_fn(cfg) if engine == "mjx" else None
     bar = _progress(total, progress, f"datagen [{engine}]")
     t0 = time.perf_counter()
     try:
@@ -106,10 +112,8 @@ def generate(
                 pad = chunk - (hi - lo)  # keep one compiled shape
                 padded = lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)]) if pad else a
                 noise_p = sim_push.PushNoise(*(jnp.asarray(padded(np.asarray(x))) for x in noise))
-                res = push_fn(
-                    jnp.asarray(padded(poses)), jnp.asarray(padded(flat_angles[lo:hi])),
-                    jnp.asarray(padded(flat_coms[lo:hi])), noise_p,
-                )
+                res = sim_push.push_batch(cfg, padded(poses), padded(flat_angles[lo:hi]), padded(flat_coms[lo:hi]),
+                                          noise=noise_p)
                 obs, ok = np.asarray(res.observed)[: hi - lo], np.asarray(res.valid)[: hi - lo]
             else:
                 res = c_engine.push(poses, flat_angles[lo:hi], flat_coms[lo:hi], noise)
@@ -133,7 +137,8 @@ def generate(
         outcomes=outcomes.reshape(n_objects, n_pushes, 3),
         valid=valid.reshape(n_objects, n_pushes),
         coms=coms,
-        properties=np.tile(np.asarray(cfg.block.half, np.float32), (n_objects, 1)),
+        properties=objects[:, sim_objects.PROPERTIES].astype(np.float32),
+        dynamics=objects[:, sim_objects.DYNAMICS].astype(np.float32),
         config=config,
     )
     generate.last_rate = total / max(elapsed, 1e-9)  # pushes/s of the last call (for sim.bench)
@@ -155,7 +160,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed for COMs, angles and noise (default 0)")
     p.add_argument("--backend", choices=BACKENDS, default="auto",
                    help="mjx, mujoco (C on all cores), or auto: MJX on an accelerator, else MuJoCo C")
-    p.add_argument("--preset", default="default", help="simulator preset: default or paper_block")
+    p.add_argument("--preset", default="default",
+                   help="simulator preset: default, paper_block, box_family (6-14 cm boxes with hidden COM, "
+                        "friction and mass) or box_family_heldout (extents outside that range)")
     p.add_argument("--noise-free", action="store_true", help="turn all simulator noise off")
     p.add_argument("--chunk", type=int, default=256, help="pushes per batch (memory stays flat)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")

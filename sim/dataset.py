@@ -11,6 +11,9 @@ Fields (shapes in brackets):
   valid:      [N, K] bool     False where the physics failed; those entries are zero, mask them out
   coms:       [N, 2] float32  COM offset from the geometric centre in the block frame [m] (the label)
   properties: [N, P] float32  observable properties x of each object (block half extents hx, hy, hz [m])
+  dynamics:   [N, 2] float32  the other hidden values: block-table friction coefficient and mass [kg]
+                              (constant but for an object family; files written before the family
+                              existed lack it and load with the config's block values)
 """
 
 from __future__ import annotations
@@ -31,7 +34,9 @@ _ARRAYS = {
     "valid": (np.bool_, 2),
     "coms": (np.float32, 2),
     "properties": (np.float32, 2),
+    "dynamics": (np.float32, 2),
 }
+_OPTIONAL = ("dynamics",)
 
 
 class DatasetError(ValueError):
@@ -48,6 +53,7 @@ class PushDataset:
     coms: np.ndarray  # [N, 2]
     properties: np.ndarray  # [N, P]
     config: dict[str, Any]  # simulator + generation config, JSON-serialisable
+    dynamics: np.ndarray | None = None  # [N, 2] (friction, mass); None: the config's block values
 
     @property
     def n_objects(self) -> int:
@@ -62,7 +68,19 @@ class PushDataset:
         return int((~self.valid).sum())
 
     def __post_init__(self):
+        if self.dynamics is None:
+            block = self.config.get("sim", {}).get("block", {}) if isinstance(self.config, dict) else {}
+            row = np.array([block.get("friction", np.nan), block.get("mass", np.nan)], np.float32)
+            object.__setattr__(self, "dynamics", np.tile(row, (self.angles.shape[0], 1)))
         check_shapes(self)
+
+    def hidden(self, dim: int = 2) -> np.ndarray:
+        """The hidden values [N, dim] of each object: the COM (dim 2) or COM, friction, mass (dim 4)."""
+        if dim == 2:
+            return self.coms
+        if dim == 4:
+            return np.concatenate([self.coms, self.dynamics], axis=1)
+        raise DatasetError(f"hidden values have 2 (COM) or 4 (COM, friction, mass) dimensions, not {dim}")
 
     def subset(self, objects: np.ndarray | slice) -> "PushDataset":
         """The same dataset restricted to some objects (e.g. a train/validation split)."""
@@ -73,6 +91,7 @@ class PushDataset:
             valid=self.valid[objects],
             coms=self.coms[objects],
             properties=self.properties[objects],
+            dynamics=self.dynamics[objects],
         )
 
 
@@ -86,7 +105,7 @@ def check_shapes(ds: PushDataset) -> None:
                 f"{getattr(a, 'dtype', type(a).__name__)} with shape {getattr(a, 'shape', None)}"
             )
     n, k = ds.angles.shape
-    expected = {"outcomes": (n, k, 3), "valid": (n, k), "coms": (n, 2)}
+    expected = {"outcomes": (n, k, 3), "valid": (n, k), "coms": (n, 2), "dynamics": (n, 2)}
     for name, shape in expected.items():
         if getattr(ds, name).shape != shape:
             raise DatasetError(
@@ -132,7 +151,7 @@ def load_dataset(path: str | os.PathLike) -> PushDataset:
     except Exception as e:  # zipfile / format errors
         raise DatasetError(f"cannot read dataset {path}: {e}") from None
     for name in ["version", "config_json", *_ARRAYS]:
-        if name not in files:
+        if name not in files and name not in _OPTIONAL:
             raise DatasetError(f"dataset {path} has no field '{name}'")
     version = int(files["version"])
     if version != DATASET_VERSION:
@@ -142,6 +161,6 @@ def load_dataset(path: str | os.PathLike) -> PushDataset:
     except json.JSONDecodeError as e:
         raise DatasetError(f"dataset {path} has an unreadable config: {e}") from None
     try:
-        return PushDataset(config=config, **{name: files[name] for name in _ARRAYS})
+        return PushDataset(config=config, **{name: files[name] for name in _ARRAYS if name in files})
     except DatasetError as e:
         raise DatasetError(f"dataset {path}: {e}") from None

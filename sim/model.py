@@ -83,6 +83,30 @@ def model_for(cfg: SimConfig, com, friction_scale=(1.0, 1.0)) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(mjcf(cfg, com, friction_scale))
 
 
+# Fields of the compiled model that depend on an object's extents, COM, mass or friction (found by
+# compiling objects that differ in each and comparing every field), including the constants the
+# compiler derives from them (invweights, dof_M0, bounding volumes); pair_friction is set per push.
+OBJECT_MODEL_FIELDS = ("body_pos", "body_mass", "body_inertia", "body_invweight0", "body_subtreemass", "body_ipos",
+                       "body_iquat", "dof_M0", "dof_invweight0", "geom_size", "geom_rbound", "geom_aabb", "qpos0",
+                       "qpos_spring")
+
+
+@functools.lru_cache(maxsize=4096)
+def _object_fields_one(cfg: SimConfig, row: tuple[float, ...]) -> dict[str, np.ndarray]:
+    from sim.objects import object_config
+
+    m = model_for(object_config(cfg, row), row[3:5])
+    return {k: np.array(getattr(m, k)) for k in OBJECT_MODEL_FIELDS}
+
+
+def object_fields(cfg: SimConfig, objects) -> dict[str, np.ndarray]:
+    """`OBJECT_MODEL_FIELDS` of each object row [B, 7] (`sim.objects`): dict of [B, ...] arrays,
+    from MuJoCo's compiler (one compile per distinct object, cached), for MJX to edit in batch."""
+    rows = [tuple(float(v) for v in r) for r in np.asarray(objects, np.float64)]
+    per = [_object_fields_one(cfg, r) for r in rows]
+    return {k: np.stack([p[k] for p in per]) for k in OBJECT_MODEL_FIELDS}
+
+
 def block_body_id(model: mujoco.MjModel) -> int:
     return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, BLOCK_BODY)
 

@@ -8,7 +8,10 @@ settles for `cfg.physics.settle_time`. The observation is the block's new pose (
 SE(2), with Gaussian observation noise.
 
 Poses are [..., 3] = (x [m], y [m], yaw [rad]); COMs are [..., 2] offsets from the geometric
-centre in the block frame [m].
+centre in the block frame [m]. Where a COM [B, 2] is taken, an object row [B, 7] may be given
+instead (`sim.objects`: half extents, COM, block-table friction, mass): every push then simulates
+its own object, as the object family needs (MJX edits the batched model fields and the constants
+MuJoCo's compiler derives from them; MuJoCo C compiles each object's MJCF).
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ with contextlib.redirect_stdout(io.StringIO()):  # mjx prints "Failed to import 
     from mujoco import mjx
 
 from sim import model as sim_model
+from sim import objects as sim_objects
 from sim.config import SimConfig, angle_wrap
 from sim.config import array_module as _xp
 
@@ -68,14 +72,15 @@ def zero_noise(batch: int) -> PushNoise:
     return PushNoise(jnp.zeros((batch,)), jnp.ones((batch, 2)), jnp.zeros((batch, 3)))
 
 
-def pusher_path(cfg: SimConfig, pose, angle, contact_offset):
+def pusher_path(cfg: SimConfig, pose, angle, contact_offset, half=None):
     """World positions of the pusher before each physics step: [n_steps, 3] (numpy or jax inputs).
 
     The pusher starts just outside the block inflated by its radius + standoff, on the line
     through the centre (offset across by `contact_offset`), so it pushes for the whole duration.
+    `half` [3]: the object's half extents (None: `cfg.block`'s).
     """
-    xp = _xp(pose)
-    hx, hy, _ = cfg.block.half
+    xp = _xp(pose, half)
+    hx, hy, hz = cfg.block.half if half is None else (half[0], half[1], half[2])
     rel = angle - pose[2]
     u = xp.stack([xp.cos(rel), xp.sin(rel)])  # push direction, block frame
     n = xp.stack([-u[1], u[0]])
@@ -92,8 +97,8 @@ def pusher_path(cfg: SimConfig, pose, angle, contact_offset):
     rot = xp.array([[c, -si], [si, c]])
     pts = p[None, :] + s[:, None] * u[None, :]  # block frame
     world = pose[None, :2] + pts @ rot.T
-    z = cfg.pusher.height * cfg.block.size[2]
-    return xp.concatenate([world, xp.full((world.shape[0], 1), z)], axis=1)
+    z = cfg.pusher.height * 2 * hz
+    return xp.concatenate([world, xp.zeros((world.shape[0], 1), world.dtype) + z], axis=1)
 
 
 def yaw_from_quat(q):
@@ -109,12 +114,13 @@ def quat_from_yaw(yaw):
     return xp.stack([xp.cos(yaw / 2), zero, zero, xp.sin(yaw / 2)], axis=-1)
 
 
-def _tilt_and_lift(cfg: SimConfig, qpos):
-    """Per-state tilt (1 - z component of the block's z axis) and |z - rest height| / half height."""
+def _tilt_and_lift(cfg: SimConfig, qpos, hz=None):
+    """Per-state tilt (1 - z component of the block's z axis) and |z - rest height| / half height
+    (`hz`, broadcastable against qpos[..., 0]; None: `cfg.block`'s)."""
     xp = _xp(qpos)
     q = qpos[..., 3:7] / xp.linalg.norm(qpos[..., 3:7], axis=-1, keepdims=True)
     tilt = 2 * (q[..., 1] ** 2 + q[..., 2] ** 2)
-    hz = cfg.block.half[2]
+    hz = cfg.block.half[2] if hz is None else hz
     return tilt, xp.abs(qpos[..., 2] - hz) / hz
 
 
@@ -177,6 +183,43 @@ def _mjx_push_one(cfg: SimConfig, mx, block_id, rel_angle, com, offset, fscale):
     return d.qpos, worst
 
 
+def _mjx_object_push_one(cfg: SimConfig, mx, rel_angle, obj, fields, offset, fscale):
+    """`_mjx_push_one` for one object row [7] whose model fields (`sim.model.object_fields`, one
+    object's slice) replace the base model's; under vmap."""
+    friction = jnp.asarray(sim_model.pair_friction(cfg, np.ones(2)), jnp.float32)
+    friction = friction.at[0, :2].set(obj[5]).at[:, :2].multiply(fscale[:, None])
+    mx = mx.replace(pair_friction=friction, **fields)
+    d = mjx.make_data(mx)
+    qpos = jnp.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], jnp.float32).at[2].set(obj[2])
+    path = pusher_path(cfg, jnp.zeros(3, jnp.float32), rel_angle, offset, half=obj[:3])
+    d = d.replace(qpos=qpos, mocap_pos=path[:1])
+    d = mjx.forward(mx, d)
+
+    def step(carry, p):
+        d, worst = carry
+        d = mjx.step(mx, d.replace(mocap_pos=p[None]))
+        return (d, jnp.maximum(worst, jnp.stack(_tilt_and_lift(cfg, d.qpos, obj[2])))), None
+
+    (d, worst), _ = jax.lax.scan(step, (d, jnp.zeros(2)), path)
+    return d.qpos, worst
+
+
+@functools.lru_cache(maxsize=16)
+def make_object_push_fn(cfg: SimConfig):
+    """A jitted MJX push of per-push objects: fn(poses[B,3], angles[B], objects[B,7], fields, noise)
+    -> PushResult, with `fields` = `sim.model.object_fields(cfg, objects)` (dict of [B, ...])."""
+    mx, _ = _mjx_model(cfg)
+
+    @jax.jit
+    def push(poses, angles, objects, fields, noise: PushNoise) -> PushResult:
+        one = functools.partial(_mjx_object_push_one, cfg, mx)
+        rel = angles - poses[:, 2]
+        qpos, worst = jax.vmap(one)(rel, objects, fields, noise.contact_offset, noise.friction_scale)
+        return _finish(cfg, poses, qpos, noise.obs, worst)
+
+    return push
+
+
 @functools.lru_cache(maxsize=16)
 def make_push_fn(cfg: SimConfig):
     """A jitted MJX push for this config: fn(poses[B,3], angles[B], coms[B,2], noise) -> PushResult."""
@@ -192,25 +235,30 @@ def make_push_fn(cfg: SimConfig):
     return push
 
 
-def push_batch(cfg: SimConfig, poses, angles, coms, key=None) -> PushResult:
+def push_batch(cfg: SimConfig, poses, angles, coms, key=None, noise: PushNoise | None = None) -> PushResult:
     """Simulate B pushes in MJX, jitted and vmapped.
 
     Args:
       cfg: simulator config (hashable; one compile per config and batch size).
       poses: [B, 3] block poses before the push (x, y, yaw).
       angles: [B] world-frame push directions [rad].
-      coms: [B, 2] COM offsets in the block frame [m].
-      key: PRNG key for the noise; None simulates noise-free.
+      coms: [B, 2] COM offsets in the block frame [m], or object rows [B, 7] (`sim.objects`).
+      key: PRNG key for the noise; None simulates noise-free (unless `noise` is given).
+      noise: the pushes' noise draws instead of `key`.
     Returns:
       PushResult with pose [B, 3], observed [B, 3], valid [B].
     """
     poses = jnp.asarray(poses, jnp.float32)
     angles = jnp.asarray(angles, jnp.float32)
-    coms = jnp.asarray(coms, jnp.float32)
     _check_batch(poses, angles, coms)
     b = poses.shape[0]
-    noise = zero_noise(b) if key is None else sample_noise(cfg, key, b)
-    return make_push_fn(cfg)(poses, angles, coms, noise)
+    if noise is None:
+        noise = zero_noise(b) if key is None else sample_noise(cfg, key, b)
+    if np.shape(coms)[1] == sim_objects.OBJECT_DIM:
+        objects = sim_objects.check_objects(coms)
+        fields = {k: jnp.asarray(v, jnp.float32) for k, v in sim_model.object_fields(cfg, objects).items()}
+        return make_object_push_fn(cfg)(poses, angles, jnp.asarray(objects, jnp.float32), fields, noise)
+    return make_push_fn(cfg)(poses, angles, jnp.asarray(coms, jnp.float32), noise)
 
 
 def _check_batch(poses, angles, coms):
@@ -219,8 +267,10 @@ def _check_batch(poses, angles, coms):
         raise ValueError(f"poses must be [B, 3], got shape {tuple(poses.shape)}")
     if angles.shape != (b,):
         raise ValueError(f"angles must be [B] = [{b}], got shape {tuple(angles.shape)}")
-    if coms.shape != (b, 2):
-        raise ValueError(f"coms must be [B, 2] = [{b}, 2], got shape {tuple(coms.shape)}")
+    shape = tuple(np.shape(coms))
+    if len(shape) != 2 or shape[0] != b or shape[1] not in (2, sim_objects.OBJECT_DIM):
+        raise ValueError(f"coms must be [B, 2] = [{b}, 2] (or object rows [{b}, {sim_objects.OBJECT_DIM}]), "
+                         f"got shape {shape}")
 
 
 # ------------------------------------------------------------------------------ MuJoCo C engine
@@ -247,23 +297,25 @@ class CEngine:
         self._datas = [mujoco.MjData(base) for _ in range(self.nthread)]
         self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         self._nstate = mujoco.mj_stateSize(base, self._spec)
-        self._by_com: dict[tuple[float, float], mujoco.MjModel] = {}
+        self._by_com: dict[tuple[float, ...], mujoco.MjModel] = {}
 
     def _model(self, com, friction_scale) -> mujoco.MjModel:
-        """A model with this COM (compiled once per COM, set in the MJCF) and this push's friction.
+        """A model with this COM [2] or object row [7] (compiled once per COM or object, set in the
+        MJCF) and this push's friction.
 
         Pair friction is read as is at every collision (no derived constants), so it is set on a
         copy of the COM's compiled model instead of compiling again.
         """
-        key = (float(com[0]), float(com[1]))
+        key = tuple(float(c) for c in com)
+        cfg = self.cfg if len(key) == 2 else sim_objects.object_config(self.cfg, key)
         base = self._by_com.pop(key, None)
         if base is None:
-            base = sim_model.model_for(self.cfg, com)
+            base = sim_model.model_for(cfg, key[:2] if len(key) == 2 else key[3:5])
             if len(self._by_com) >= _MODEL_CACHE:
                 self._by_com.pop(next(iter(self._by_com)))
         self._by_com[key] = base  # most recent last
         m = copy.copy(base)
-        m.pair_friction[:] = sim_model.pair_friction(self.cfg, friction_scale)
+        m.pair_friction[:] = sim_model.pair_friction(cfg, friction_scale)
         return m
 
     def close(self):
@@ -277,9 +329,9 @@ class CEngine:
     def __exit__(self, *exc):
         self.close()
 
-    def _initial_state(self, m: mujoco.MjModel, d: mujoco.MjData, pose, path0) -> np.ndarray:
+    def _initial_state(self, m: mujoco.MjModel, d: mujoco.MjData, pose, path0, hz) -> np.ndarray:
         mujoco.mj_resetData(m, d)
-        d.qpos[:3] = (pose[0], pose[1], self.cfg.block.half[2])
+        d.qpos[:3] = (pose[0], pose[1], hz)
         d.qpos[3:7] = (np.cos(pose[2] / 2), 0.0, 0.0, np.sin(pose[2] / 2))
         d.mocap_pos[0] = path0
         state = np.empty(self._nstate)
@@ -287,11 +339,16 @@ class CEngine:
         return state
 
     def push(self, poses, angles, coms, noise: PushNoise) -> PushResult:
-        """Simulate B pushes; inputs as `push_batch` (numpy), noise from `sample_noise`."""
+        """Simulate B pushes; inputs as `push_batch` (numpy; COMs [B, 2] or object rows [B, 7]),
+        noise from `sample_noise`."""
         poses = np.asarray(poses, np.float64)
         angles = np.asarray(angles, np.float64)
         coms = np.asarray(coms, np.float64)
         _check_batch(poses, angles, coms)
+        if coms.shape[1] == sim_objects.OBJECT_DIM:
+            half = sim_objects.check_objects(coms)[:, :3]
+        else:
+            half = np.broadcast_to(np.asarray(self.cfg.block.half), (coms.shape[0], 3))
         offsets = np.asarray(noise.contact_offset, np.float64)
         fscale = np.asarray(noise.friction_scale, np.float64)
         b = poses.shape[0]
@@ -302,8 +359,8 @@ class CEngine:
             models, states, controls = [], [], []
             for i in range(lo, hi):
                 m = self._model(coms[i], fscale[i])
-                path = pusher_path(self.cfg, _ORIGIN, angles[i] - poses[i, 2], offsets[i])
-                states.append(self._initial_state(m, self._datas[0], _ORIGIN, path[0]))
+                path = pusher_path(self.cfg, _ORIGIN, angles[i] - poses[i, 2], offsets[i], half=half[i])
+                states.append(self._initial_state(m, self._datas[0], _ORIGIN, path[0], half[i, 2]))
                 controls.append(path)
                 models.append(m)
             initial = np.stack(states)
@@ -315,7 +372,7 @@ class CEngine:
             )
             # full-physics state = [time, qpos(7), qvel(6), ...]
             final_qpos[lo:hi] = state[:, -1, 1:8]
-            tilt, lift = _tilt_and_lift(self.cfg, state[:, :, 1:8])
+            tilt, lift = _tilt_and_lift(self.cfg, state[:, :, 1:8], half[lo:hi, 2, None])
             worst[lo:hi, 0], worst[lo:hi, 1] = tilt.max(axis=1), lift.max(axis=1)
         return _finish(self.cfg, poses, final_qpos, np.asarray(noise.obs, np.float64), worst)
 
