@@ -40,12 +40,18 @@ def reference_of(ph: PhysicsConfig) -> PhysicsConfig:
                                ls_iterations=10 * ph.ls_iterations)
 
 
-def sample_pushes(cfg: SimConfig, n: int, seed: int):
+def sample_pushes(cfg: SimConfig, n: int, seed: int, obj=None):
+    """Poses [n, 3] at the origin, angles [n] and COMs [n, 2] uniform in the footprint; with an
+    object row `obj` [7], rows [n, 7] of that object with the COM uniform in its footprint."""
     rng = np.random.default_rng(seed)
-    hx, hy = cfg.com_range
+    hx, hy = cfg.com_range if obj is None else (obj[0], obj[1])
     poses = np.zeros((n, 3))
     angles = rng.uniform(0, 2 * np.pi, n)
     coms = rng.uniform(-1, 1, (n, 2)) * np.array([hx, hy])
+    if obj is not None:
+        rows = np.tile(np.asarray(obj, np.float64), (n, 1))
+        rows[:, 3:5] = coms
+        return poses, angles, rows
     return poses, angles, coms
 
 
@@ -58,9 +64,10 @@ def simulate(cfg: SimConfig, engine: str, poses, angles, coms):
     return sim_push.PushResult(*(np.asarray(x, np.float64) for x in res))
 
 
-def study(base: SimConfig, candidates, n_pushes: int = 32, seed: int = 0, engine: str = "mujoco"):
-    """Rows of {settings, mean/max xy error [mm], mean/max yaw error [deg], displacement, ok}."""
-    poses, angles, coms = sample_pushes(base, n_pushes, seed)
+def study(base: SimConfig, candidates, n_pushes: int = 32, seed: int = 0, engine: str = "mujoco", obj=None):
+    """Rows of {settings, mean/max xy error [mm], mean/max yaw error [deg], displacement, ok}; of
+    one object row `obj` [7] (`sim.objects`) when given."""
+    poses, angles, coms = sample_pushes(base, n_pushes, seed, obj)
     rows = []
     for ph in candidates:
         cfg = dataclasses.replace(base, physics=ph)
@@ -86,12 +93,13 @@ def study(base: SimConfig, candidates, n_pushes: int = 32, seed: int = 0, engine
 
 
 def format_table(rows) -> str:
+    obj = any("object" in r for r in rows)
     head = ("| dt ms | iter | ls | cone | xy mean / max mm | yaw mean / max deg | xy / displacement | "
             "pushes/s | meets bar |\n|---|---|---|---|---|---|---|---|---|")
-    lines = [head]
+    lines = [("| object " if obj else "") + head.replace("\n", "\n" + ("|---" if obj else ""))]
     for r in rows:
         lines.append(
-            f"| {r['timestep_ms']:g} | {r['iterations']} | {r['ls_iterations']} | {r['cone']} | "
+            (f"| {r.get('object', '')} " if obj else "") + f"| {r['timestep_ms']:g} | {r['iterations']} | {r['ls_iterations']} | {r['cone']} | "
             f"{r['xy_mean_mm']:.2f} / {r['xy_max_mm']:.1f} | {r['yaw_mean_deg']:.2f} / {r['yaw_max_deg']:.1f} | "
             f"{100 * r['xy_rel']:.1f}% of {r['displacement_mm']:.0f} mm | {r['pushes_per_s']:.0f} | "
             f"{'yes' if r['ok'] else 'no'} |"
@@ -105,7 +113,10 @@ def main(argv=None) -> int:
     p.add_argument("--pushes", type=int, default=32, help="random pushes per setting (default 32)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--engine", choices=["mujoco", "mjx"], default="mujoco")
-    p.add_argument("--preset", default="default", help="simulator preset: default or paper_block")
+    p.add_argument("--preset", default="default",
+                   help="simulator preset: default, paper_block, or box_family (the study then runs the default "
+                        "settings, or with --all-settings every candidate, on each of the family's extreme objects)")
+    p.add_argument("--all-settings", action="store_true", help="with a family preset: every candidate setting")
     p.add_argument("--default-only", action="store_true", help="only the default settings")
     p.add_argument("--json", action="store_true", help="print the rows as a JSON last line")
     args = p.parse_args(argv)
@@ -122,6 +133,24 @@ def main(argv=None) -> int:
 
         enable_compilation_cache()
     cands = [base.physics] if args.default_only else [base.physics] + CANDIDATES[1:]
+    if base.family is not None:
+        from sim.objects import family_extremes
+
+        if not args.all_settings:
+            cands = [base.physics]
+        rows = []
+        for name, obj in family_extremes(base).items():
+            rows += [{"object": name, **r} for r in study(base, cands, args.pushes, args.seed, args.engine, obj)]
+        print(f"{args.pushes} random pushes per extreme object, {args.engine}, preset {args.preset}; "
+              f"reference: dt/4, 10x iterations")
+        print(format_table(rows))
+        default = [r for r, c in zip(rows, cands * (len(rows) // len(cands))) if c == base.physics]
+        bad = [r["object"] for r in default if not r["ok"]]
+        print(f"default settings: {len(default) - len(bad)} of {len(default)} extreme objects meet the bar"
+              + (f"; FAIL: {', '.join(bad)}" if bad else ""))
+        if args.json:
+            print(json.dumps({"rows": rows}))
+        return 0 if not bad else 1
     rows = study(base, cands, args.pushes, args.seed, args.engine)
     print(f"{args.pushes} random pushes, {args.engine}, preset {args.preset}; reference: dt/4, 10x iterations")
     print(format_table(rows))

@@ -81,10 +81,11 @@ def sample_extents(cfg: SimConfig, rng: np.random.Generator, n: int) -> np.ndarr
     return out[:n]
 
 
-def sample_objects(cfg: SimConfig, n: int, seed: int) -> np.ndarray:
+def sample_objects(cfg: SimConfig, n: int, seed) -> np.ndarray:
     """Rows [n, 7] of n objects: the family's (extents, COM, friction, mass) or, without a family,
-    `cfg.block` with a COM uniform in its footprint. Seeded by `seed` alone."""
-    rng = np.random.default_rng([seed, 0x0B1EC7])
+    `cfg.block` with a COM uniform in its footprint. Seeded by `seed` alone (an int >= 0 or a
+    sequence of them)."""
+    rng = np.random.default_rng([*np.atleast_1d(np.asarray(seed, np.int64)).tolist(), 0x0B1EC7])
     if cfg.family is None:
         half = np.broadcast_to(np.asarray(cfg.block.half), (n, 3))
         dyn = np.broadcast_to(np.array([cfg.block.friction, cfg.block.mass]), (n, 2))
@@ -94,6 +95,26 @@ def sample_objects(cfg: SimConfig, n: int, seed: int) -> np.ndarray:
         dyn = np.stack([rng.uniform(*fam.friction, n), rng.uniform(*fam.mass, n)], axis=1)
     com = rng.uniform(-1.0, 1.0, (n, 2)) * half[:, :2]
     return np.concatenate([half, com, dyn], axis=1)
+
+
+def family_extremes(cfg: SimConfig, com_fraction=(0.3, -0.25)) -> dict[str, np.ndarray]:
+    """Object rows [7] at the family's extremes: smallest, largest, lightest, heaviest, lowest and
+    highest friction; each with one value at its bound, the rest mid-range, and its COM at
+    `com_fraction` of its half extents (the physics tests and `sim.convergence --preset`)."""
+    f = cfg.family
+    if f is None:
+        raise ConfigError("family_extremes needs a config with a family (e.g. preset('box_family'))")
+    mid_mu, mid_m = sum(f.friction) / 2, sum(f.mass) / 2
+
+    def row(size=f.mid_size, mu=mid_mu, m=mid_m):
+        half = np.asarray(size, np.float64) / 2
+        return np.array([*half, *(np.asarray(com_fraction) * half[:2]), mu, m])
+
+    return {
+        "smallest": row(size=f.size_min), "largest": row(size=f.size_max),
+        "lightest": row(m=f.mass[0]), "heaviest": row(m=f.mass[1]),
+        "lowest_friction": row(mu=f.friction[0]), "highest_friction": row(mu=f.friction[1]),
+    }
 
 
 def hidden_prior_box(cfg: SimConfig, half_extents) -> tuple[np.ndarray, np.ndarray]:
