@@ -2,6 +2,7 @@
 
     python train.py                          # default preset: data/pushes.npz -> runs/default
     python train.py --preset tiny            # a smoke run in well under a minute
+    python train.py --preset box_family      # the object family: data/box_family.npz -> runs/box_family
     python train.py --model pnp --resume     # continue an interrupted run exactly
     python train.py --data my.npz --out runs/mine --overwrite
 
@@ -69,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def load_or_generate(path: str, default_path: str, n_objects: int, n_pushes: int, seed: int, progress: bool):
+def load_or_generate(path: str, default_path: str, n_objects: int, n_pushes: int, seed: int, progress: bool,
+                     sim_preset: str = "default"):
     """Load `path`; when it is the preset's default file and missing, simulate it first."""
     from sim.dataset import DatasetError, load_dataset, save_dataset
 
@@ -79,11 +81,11 @@ def load_or_generate(path: str, default_path: str, n_objects: int, n_pushes: int
         raise DatasetError(f"no dataset at {path} (omit --data to generate the preset's dataset)")
     try:  # lazily: the simulator is heavy and optional for training on an existing file
         from sim import datagen
-        from sim.config import SimConfig
+        from sim.config import preset
     except ImportError as e:
         raise DatasetError(f"no dataset at {path} and the simulator cannot generate one ({e})") from None
     print(f"generating {n_objects} objects x {n_pushes} pushes into {path} ...", file=sys.stderr)
-    ds = datagen.generate(SimConfig(), n_objects, n_pushes, seed, progress=progress)
+    ds = datagen.generate(preset(sim_preset), n_objects, n_pushes, seed, progress=progress)
     save_dataset(path, ds)
     return ds
 
@@ -114,8 +116,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         ds = load_or_generate(
             data_path, preset.data.path, args.objects or preset.data.n_objects, args.pushes or preset.data.n_pushes,
-            preset.data.seed, progress,
+            preset.data.seed, progress, preset.data.sim_preset,
         )
+        training.check_data_for_preset(ds, preset)
         overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("learning_rate", args.lr)) if v is not None}
         train_configs = {
             kind: dataclasses.replace(getattr(preset, f"{kind}_train"), seed=args.seed, **overrides) for kind in kinds

@@ -96,7 +96,7 @@ class PushBatch(NamedTuple):
     angles: jax.Array  # [B, K] relative push angle [rad]
     outcomes: jax.Array  # [B, K, 3] block-frame (dx, dy, dyaw)
     valid: jax.Array  # [B, K] bool
-    coms: jax.Array  # [B, 2] COM label [m] (only the supervised model reads it)
+    coms: jax.Array  # [B, H] hidden label: COM [m] (H = 2) or COM, friction, mass (H = 4); only the supervised model reads it
     properties: jax.Array  # [B, P] observable properties x
 
 
@@ -104,22 +104,24 @@ class PushBatch(NamedTuple):
 class FeatureStats:
     """Normalisation constants from the training split, stored in every model config.
 
-    Outcomes are normalised per dimension as (o - outcome_mean) / outcome_std, properties and COMs
-    likewise. A dimension that is constant in the data gets std 1 (it then normalises to 0).
+    Outcomes are normalised per dimension as (o - outcome_mean) / outcome_std, properties and
+    hidden values likewise. `com_mean` / `com_std` are those of the supervised model's hidden label:
+    the COM [2], or for an object family (COM, friction, mass) [4]. A dimension that is constant in
+    the data gets std 1 (it then normalises to 0).
     """
 
     outcome_mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
     outcome_std: tuple[float, float, float] = (1.0, 1.0, 1.0)
     property_mean: tuple[float, ...] = (0.05, 0.05, 0.025)
     property_std: tuple[float, ...] = (1.0, 1.0, 1.0)
-    com_mean: tuple[float, float] = (0.0, 0.0)
-    com_std: tuple[float, float] = (1.0, 1.0)
+    com_mean: tuple[float, ...] = (0.0, 0.0)
+    com_std: tuple[float, ...] = (1.0, 1.0)
 
     @classmethod
     def from_arrays(
         cls, outcomes: np.ndarray, valid: np.ndarray, properties: np.ndarray, coms: np.ndarray
     ) -> "FeatureStats":
-        """Statistics of outcomes [N, K, 3] (valid [N, K] only), properties [N, P], coms [N, 2]."""
+        """Statistics of outcomes [N, K, 3] (valid [N, K] only), properties [N, P], hidden labels coms [N, H]."""
         o = np.asarray(outcomes, np.float64)[np.asarray(valid, bool)]
         if o.shape[0] < 2:
             raise ValueError("need at least 2 valid pushes to compute normalisation statistics")
@@ -135,9 +137,10 @@ class FeatureStats:
         return cls(om, os_, pm, ps, cm, cs)
 
     @classmethod
-    def from_dataset(cls, ds) -> "FeatureStats":
-        """Statistics of a `sim.dataset.PushDataset` (pass the training split)."""
-        return cls.from_arrays(ds.outcomes, ds.valid, ds.properties, ds.coms)
+    def from_dataset(cls, ds, n_hidden: int = 2) -> "FeatureStats":
+        """Statistics of a `sim.dataset.PushDataset` (pass the training split); the hidden label has
+        `n_hidden` dimensions (`PushDataset.hidden`)."""
+        return cls.from_arrays(ds.outcomes, ds.valid, ds.properties, ds.hidden(n_hidden))
 
 
 def _const(values) -> jax.Array:

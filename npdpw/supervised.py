@@ -2,7 +2,9 @@
 
 An MLP from the push angle, the observable properties x and the centre of mass (the label the PNP
 never sees) to a diagonal Gaussian over the block-frame outcome (dx, dy, dyaw), trained by maximum
-likelihood on the same pushes (`nll_loss`). A particle filter over the COM uses it as its
+likelihood on the same pushes (`nll_loss`). For an object family the label is every hidden value,
+(com_x, com_y, friction, mass) (`SupervisedConfig.n_hidden` = 4): "coms" below then means these
+hidden vectors [..., H]. A particle filter over the COM uses it as its
 likelihood: `log_likelihood` scores one push under P COM hypotheses, `history_log_likelihood` a
 whole masked history; `sample` draws outcomes for a particle set.
 
@@ -53,9 +55,10 @@ class SupervisedConfig:
     min_outcome_std: float = 0.01  # std is min + softplus(.), in normalised outcome units
     n_properties: int = 3  # P, length of x
     stats: FeatureStats = FeatureStats()
+    n_hidden: int = 2  # H, length of the hidden label: 2 (COM) or 4 (COM, friction, mass)
 
     def __post_init__(self):
-        for name in ("hidden", "layers", "n_properties"):
+        for name in ("hidden", "layers", "n_properties", "n_hidden"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SupervisedConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.min_outcome_std <= 0.0:
@@ -65,6 +68,10 @@ class SupervisedConfig:
                 f"SupervisedConfig.n_properties is {self.n_properties} but stats have "
                 f"{len(self.stats.property_mean)} properties"
             )
+        if len(self.stats.com_mean) != self.n_hidden:
+            raise ValueError(
+                f"SupervisedConfig.n_hidden is {self.n_hidden} but stats have {len(self.stats.com_mean)} hidden values"
+            )
 
 
 class ObservationModel(nnx.Module):
@@ -72,11 +79,11 @@ class ObservationModel(nnx.Module):
 
     def __init__(self, config: SupervisedConfig, *, rngs: nnx.Rngs):
         self.config = config
-        sizes = [2 + 2 + config.n_properties] + [config.hidden] * config.layers + [2 * OUTCOME_DIM]
+        sizes = [2 + config.n_hidden + config.n_properties] + [config.hidden] * config.layers + [2 * OUTCOME_DIM]
         self.net = MLP(sizes, rngs=rngs)
 
     def __call__(self, com: jax.Array, action: jax.Array, props: jax.Array) -> Gaussian:
-        """com [..., 2], angle features [..., 2], props [..., P] (normalised, same leading shape)
+        """com [..., H], angle features [..., 2], props [..., P] (normalised, same leading shape)
         -> Gaussian [..., 3] over normalised outcomes."""
         stats = self.config.stats
         com_n = (com - _const(stats.com_mean)) / _const(stats.com_std)
@@ -92,7 +99,7 @@ def nll_loss(model: ObservationModel, batch: PushBatch, key: jax.Array) -> tuple
     del key
     stats, (B, K) = model.config.stats, batch.valid.shape
     pred = model(
-        jnp.broadcast_to(batch.coms[:, None], (B, K, 2)),
+        jnp.broadcast_to(batch.coms[:, None], (B, K, batch.coms.shape[-1])),
         angle_features(batch.angles),
         jnp.broadcast_to(property_features(stats, batch.properties)[:, None], (B, K, batch.properties.shape[-1])),
     )
@@ -129,19 +136,20 @@ def predict(
     """p(o | a, x, COM) with broadcasting over leading axes.
 
     Args:
-      coms: [..., 2] COM hypotheses [m].
+      coms: [..., H] hidden-value hypotheses: COM [m] (H = 2), or COM, friction, mass (H = 4).
       action: [..., 1] relative push angles [rad], broadcastable against coms[..., :1].
       properties: [..., P] broadcastable, or None for the training mean.
     Returns:
       Gaussian(mean [..., 3], std [..., 3]) over raw outcomes; ... is the broadcast leading shape.
     """
-    chex.assert_axis_dimension(coms, -1, 2)
+    chex.assert_axis_dimension(coms, -1, sup.config.n_hidden)
     chex.assert_axis_dimension(action, -1, ACTION_DIM)
     stats = sup.config.stats
+    h = sup.config.n_hidden
     props = default_properties(stats, properties, ())
     lead = jnp.broadcast_shapes(coms.shape[:-1], action.shape[:-1], props.shape[:-1])
     pred = sup.model()(
-        jnp.broadcast_to(jnp.asarray(coms, jnp.float32), (*lead, 2)),
+        jnp.broadcast_to(jnp.asarray(coms, jnp.float32), (*lead, h)),
         jnp.broadcast_to(angle_features(jnp.asarray(action[..., 0], jnp.float32)), (*lead, 2)),
         jnp.broadcast_to(property_features(stats, props), (*lead, props.shape[-1])),
     )
@@ -158,7 +166,7 @@ def log_likelihood(
 ) -> jax.Array:
     """log p(outcome | action, x, com_i) for each of P particles.
 
-    coms [P, 2], action [1], outcome [3], properties [P_x] or None -> [P] (raw units, nats).
+    coms [P, H], action [1], outcome [3], properties [P_x] or None -> [P] (raw units, nats).
     """
     chex.assert_rank([coms, action, outcome], [2, 1, 1])
     chex.assert_shape(outcome, (OUTCOME_DIM,))
@@ -175,7 +183,7 @@ def log_likelihood_batch(
 ) -> jax.Array:
     """`log_likelihood` for B independent filters at once.
 
-    coms [B, P, 2], action [B, 1], outcome [B, 3], properties [B, P_x] or None -> [B, P].
+    coms [B, P, H], action [B, 1], outcome [B, 3], properties [B, P_x] or None -> [B, P].
     """
     chex.assert_rank([coms, action, outcome], [3, 2, 2])
     chex.assert_equal_shape_prefix([coms, action, outcome], 1)
@@ -193,7 +201,7 @@ def history_log_likelihood(
 ) -> jax.Array:
     """sum_t mask_t log p(o_t | a_t, x, com_i): the log importance weight of each particle.
 
-    coms [P, 2], history [T, 4] (angle, dx, dy, dyaw), mask [T], properties [P_x] or None -> [P].
+    coms [P, H], history [T, 4] (angle, dx, dy, dyaw), mask [T], properties [P_x] or None -> [P].
     """
     chex.assert_rank([coms, history, mask], [2, 2, 1])
     chex.assert_axis_dimension(history, 1, HISTORY_DIM)
@@ -211,7 +219,7 @@ def sample(
     action: jax.Array,
     properties: jax.Array | None = None,
 ) -> jax.Array:
-    """One outcome per particle: coms [P, 2], action [1], properties [P_x] or None -> [P, 3]."""
+    """One outcome per particle: coms [P, H], action [1], properties [P_x] or None -> [P, 3]."""
     chex.assert_rank([coms, action], [2, 1])
     return predict(sup, coms, action[None], properties).sample(key)
 
@@ -242,6 +250,8 @@ def load_supervised(path: str | os.PathLike, config: SupervisedConfig | None = N
         raise checkpoint.CheckpointError(f"checkpoint {file} holds a '{header.get('kind')}' model, expected '{KIND}'")
     stored = checkpoint.config_from_dict(SupervisedConfig, header.get("config"), where="config")
     expected = checkpoint.config_to_dict(config if config is not None else stored)
+    if "n_hidden" not in (header.get("config") or {}) and expected.get("n_hidden") == 2:
+        expected.pop("n_hidden")  # checkpoints from before the object family: the COM only
     graphdef, template = abstract_params(stored)
     tree, _ = checkpoint.load_tree(file, {"params": template}, kind=KIND, expected_config=expected)
     return SupervisedInference(graphdef, tree["params"], stored)

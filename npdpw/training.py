@@ -86,6 +86,7 @@ class DataConfig:
     n_pushes: int = 25
     seed: int = 0  # simulator seed when generating
     val_fraction: float = 0.1  # held-out objects for validation (and `evaluate.py context`)
+    sim_preset: str = "default"  # `sim.config.PRESETS` name the data is generated with
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,6 +119,18 @@ PRESETS: dict[str, Preset] = {
         data=DataConfig(),
         pnp=pnp.PNPConfig(),
         supervised=supervised.SupervisedConfig(),
+        pnp_train=TrainConfig(steps=12000, batch_size=32, learning_rate=1e-3, warmup_steps=300),
+        supervised_train=TrainConfig(steps=6000, batch_size=32, learning_rate=1e-3, warmup_steps=200),
+    ),
+    # The object family (`sim.config.box_family`): extents observable (x), COM, friction and mass
+    # hidden. The PNP is conditioned on x; the supervised model gets x and all 4 hidden values.
+    # Same architectures and schedules as the default, on 2160 training objects x 20 pushes.
+    "box_family": Preset(
+        name="box_family",
+        data=DataConfig(path="data/box_family.npz", n_objects=2400, n_pushes=20, sim_preset="box_family"),
+        pnp=pnp.PNPConfig(),
+        supervised=supervised.SupervisedConfig(n_hidden=4, stats=pnp.FeatureStats(com_mean=(0.0,) * 4,
+                                                                                  com_std=(1.0,) * 4)),
         pnp_train=TrainConfig(steps=12000, batch_size=32, learning_rate=1e-3, warmup_steps=300),
         supervised_train=TrainConfig(steps=6000, batch_size=32, learning_rate=1e-3, warmup_steps=200),
     ),
@@ -169,22 +182,36 @@ def split_objects(n_objects: int, val_fraction: float, seed: int) -> tuple[np.nd
 
 
 def dataset_fingerprint(ds) -> str:
-    """sha256 over the dataset's arrays (not its config): identifies the data a model saw."""
+    """sha256 over the dataset's arrays (not its config): identifies the data a model saw. The
+    hidden dynamics (friction, mass) count only for an object family (they are constant otherwise,
+    and fingerprints from before the family existed stay valid)."""
     h = hashlib.sha256()
-    for name in ("angles", "outcomes", "valid", "coms", "properties"):
+    family = isinstance(ds.config, dict) and ds.config.get("sim", {}).get("family") is not None
+    for name in ("angles", "outcomes", "valid", "coms", "properties") + (("dynamics",) if family else ()):
         a = np.ascontiguousarray(getattr(ds, name))
         h.update(f"{name}{a.dtype.str}{a.shape}".encode())
         h.update(a.tobytes())
     return h.hexdigest()
 
 
-def to_batch(ds) -> pnp.PushBatch:
-    """The whole dataset as one `PushBatch` of float32 / bool device arrays."""
+def check_data_for_preset(ds, preset: Preset) -> None:
+    """ValueError when a preset whose supervised model reads all hidden values (the object family)
+    is given a dataset without a family, whose friction and mass never vary."""
+    family = isinstance(ds.config, dict) and ds.config.get("sim", {}).get("family") is not None
+    if preset.supervised.n_hidden > 2 and not family:
+        raise ValueError(f"preset {preset.name!r} learns from friction and mass as well as the COM, but this "
+                         f"dataset's objects have no family (generate one with `python -m sim.datagen --preset "
+                         f"{preset.data.sim_preset}`)")
+
+
+def to_batch(ds, n_hidden: int = 2) -> pnp.PushBatch:
+    """The whole dataset as one `PushBatch` of float32 / bool device arrays, with the hidden label
+    of `n_hidden` dimensions (`PushDataset.hidden`)."""
     return pnp.PushBatch(
         angles=jnp.asarray(ds.angles, jnp.float32),
         outcomes=jnp.asarray(ds.outcomes, jnp.float32),
         valid=jnp.asarray(ds.valid, bool),
-        coms=jnp.asarray(ds.coms, jnp.float32),
+        coms=jnp.asarray(ds.hidden(n_hidden), jnp.float32),
         properties=jnp.asarray(ds.properties, jnp.float32),
     )
 
@@ -394,8 +421,9 @@ def fit(
         _write_json(config_path, config_json)
         open(metrics_path, "w").close()
 
-    train = to_batch(train_data)
-    val = to_batch(val_data)
+    n_hidden = getattr(model_config, "n_hidden", 2)
+    train = to_batch(train_data, n_hidden)
+    val = to_batch(val_data, n_hidden)
     val_key = jax.random.key(0x7A1)
     n_train, bs = train_data.n_objects, train_config.batch_size
     per_epoch = n_train // bs
@@ -561,7 +589,7 @@ def train_run(
     if configs is None:
         if preset is None:
             raise ValueError("pass configs or a preset")
-        stats = pnp.FeatureStats.from_dataset(train_ds)
+        stats = pnp.FeatureStats.from_dataset(train_ds, preset.supervised.n_hidden)
         configs = model_configs(preset, stats, int(ds.properties.shape[1]))
     fingerprint = {"fingerprint": info["fingerprint"], "val_fraction": val_fraction, "split_seed": split_seed}
     results = {}
