@@ -66,8 +66,15 @@ def add_context_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-supervised", action="store_true", help="evaluate the PNP only (no true-COM limit, no particle filter)")
     p.add_argument("--max-context", type=_int_at_least(1), default=20, help="context pushes 0..N (default: 20)")
     p.add_argument("--samples", type=_int_at_least(1), default=16, help="z samples per object for the PNP (default: 16)")
-    p.add_argument("--particles", type=_int_at_least(1), default=1000, help="COM particles of the filter (default: 1000)")
+    p.add_argument("--particles", type=_int_at_least(1), nargs="+", default=[1000],
+                   help="particles of the filter over the hidden values; several give one curve each "
+                        "(pf, pf<N>; default: 1000)")
     p.add_argument("--objects", type=_int_at_least(1), help="evaluate at most this many held-out objects (default: all)")
+    p.add_argument("--all-objects", action="store_true",
+                   help="--data is a test set the run never saw (e.g. `sim.datagen --preset box_family_heldout`): "
+                        "evaluate all its objects, not the run's held-out split")
+    p.add_argument("--goal-ratio", type=_positive_float, default=1.2,
+                   help="goal: PNP error at 10 context pushes <= this x the true-hidden-values limit (default: 1.2)")
     p.add_argument("--seed", type=int, default=0, help="seed of push order, z samples and particles")
     p.add_argument("--plot", help="PNG path (default: out/context.png)")
     p.add_argument("--json", action="store_true", help="print the results as JSON on the last line")
@@ -85,9 +92,12 @@ def run_context(args: argparse.Namespace) -> int:
 
     enable_compilation_cache()  # JAX's persistent cache, shared with the simulator's CLIs
     cfg = context_eval.ContextEvalConfig(
-        max_context=args.max_context, latent_samples=args.samples, particles=args.particles,
-        max_objects=args.objects, seed=args.seed, goal_context=min(10, args.max_context),
+        max_context=args.max_context, latent_samples=args.samples, particles=args.particles[0],
+        more_particles=tuple(args.particles[1:]), max_objects=args.objects, seed=args.seed,
+        goal_context=min(10, args.max_context), goal_ratio=args.goal_ratio,
     )
+    if args.all_objects and not args.data:
+        raise UsageError("--all-objects needs --data (a test set)")
     data_cfg, _, val_objects = checkpoint.load_run_split(args.run)
     data_path = args.data or data_cfg.get("path")
     if not data_path:
@@ -95,8 +105,20 @@ def run_context(args: argparse.Namespace) -> int:
     if not args.data and not os.path.isabs(data_path):
         data_path = os.path.join(args.run, data_path)  # a shipped run names its dataset relative to itself
     ds = load_dataset(data_path)
-    if training.dataset_fingerprint(ds) != data_cfg.get("fingerprint"):
-        raise UsageError(f"dataset {data_path} is not the one run {args.run} was trained on (fingerprint differs)")
+    from sim.config import ConfigError, SimConfig
+
+    try:
+        sim_cfg = SimConfig.from_dict(data_cfg["sim_config"]["sim"])
+    except (KeyError, TypeError, ConfigError) as e:
+        raise UsageError(f"{args.run}/data_config.json has no readable sim config ({e})") from None
+    if args.all_objects:
+        if training.dataset_fingerprint(ds) == data_cfg.get("fingerprint"):
+            raise UsageError(f"--all-objects: {data_path} is the run's training data; omit --all-objects "
+                             "to evaluate its held-out split")
+        val_objects = np.arange(ds.n_objects)
+    elif training.dataset_fingerprint(ds) != data_cfg.get("fingerprint"):
+        raise UsageError(f"dataset {data_path} is not the one run {args.run} was trained on (fingerprint differs; "
+                         "pass --all-objects to evaluate it as a test set)")
     if val_objects.size == 0 or val_objects.max() >= ds.n_objects:
         raise UsageError(f"{args.run}/data_config.json has held-out objects outside the dataset")
     pnp = load_pnp(args.pnp or args.run)
@@ -111,7 +133,9 @@ def run_context(args: argparse.Namespace) -> int:
             raise CheckpointError(
                 f"{name} checkpoint expects {model.config.n_properties} properties, the dataset has {ds.properties.shape[1]}"
             )
-    results = context_eval.evaluate_context(pnp, sup, ds, np.asarray(val_objects), cfg)
+    if sup is not None and sup.config.n_hidden == 4 and sim_cfg.family is None:
+        raise UsageError(f"supervised checkpoint reads friction and mass but run {args.run} has no object family")
+    results = context_eval.evaluate_context(pnp, sup, ds, np.asarray(val_objects), cfg, sim_cfg)
     plot = args.plot or os.path.join("out", "context.png")
     os.makedirs(os.path.dirname(os.path.abspath(plot)), exist_ok=True)
     context_eval.plot_context(results, plot)
@@ -157,7 +181,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="quick",
                    help=f"experiment preset: {', '.join(PRESETS)} (default: quick, strip and ring, paper budgets 1 and 5 s, "
                         "10 trials, about 8 min on a 2-core CPU; paper: open, strip, ring, paper budgets "
-                        "0.5 1 2 3 5 10 s, 15 trials, about 45 min); the flags below override it")
+                        "0.5 1 2 3 5 10 s, 15 trials, about 45 min; family: the object family's checkpoints "
+                        "(checkpoints/box_family), strip and ring, npt pft10 pft30 pft100 oracle greedy, paper budgets "
+                        "1 and 5 s, 20 trials); the flags below override it")
     p.add_argument("--maps", nargs="+", metavar="TABLE", help=f"tables ({', '.join(TABLE_NAMES)} or a JSON file)")
     p.add_argument("--planners", nargs="+", metavar="NAME",
                    help="planners: npt, pft<N> (e.g. pft10 pft30 pft100; pft<N>rs resamples), oracle, greedy, random")

@@ -8,10 +8,14 @@ pushes and predict every target push:
               NLL of the Monte-Carlo mixture), as the planner uses it.
   pnp_mean    PNP with z at the mean of q(z | x, D_n).
   true_com    the supervised model p(o | a, x, COM) given the true COM: the limit (no context).
+              For an object family (a supervised model with `n_hidden` 4): given the true COM,
+              friction and mass, "the true-hidden-values limit".
   pf          the supervised model under a particle belief over the COM: `particles` COMs uniform
               over the block footprint, importance-weighted by the likelihood of the n context
-              pushes; prediction = weighted mixture. (Self-contained and minimal; the project's
+              pushes; prediction = weighted mixture. For a family the particles span COM, friction
+              and mass (`sim.objects.hidden_prior_box`). (Self-contained and minimal; the project's
               generic particle belief will replace it.)
+  pf<N>       the same with N particles, for each N in `more_particles`.
 
 Metrics per target push, averaged per object, then mean and standard error over objects:
 position error ||(dx, dy)_pred - (dx, dy)|| [mm] of the predictive mean, yaw error [deg] and the
@@ -32,7 +36,7 @@ import numpy as np
 from npdpw import pnp as pnp_lib
 from npdpw import supervised as sup_lib
 
-CURVES = ("pnp_sample", "pnp_mean", "true_com", "pf")
+CURVES = ("pnp_sample", "pnp_mean", "true_com", "pf")  # then pf<N> for ContextEvalConfig.more_particles
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,10 +47,15 @@ class ContextEvalConfig:
     max_objects: int | None = None  # evaluate at most this many objects (None: all given)
     seed: int = 0
     goal_context: int = 10  # where the goal ratios are taken
+    goal_ratio: float = 1.2  # the PNP's error at goal_context may be this many times the true_com limit
+    more_particles: tuple[int, ...] = ()  # further filters, curves pf<N>
 
     def __post_init__(self):
-        if self.max_context < 1 or self.latent_samples < 1 or self.particles < 1:
+        object.__setattr__(self, "more_particles", tuple(int(n) for n in self.more_particles))
+        if self.max_context < 1 or self.latent_samples < 1 or self.particles < 1 or min(self.more_particles, default=1) < 1:
             raise ValueError("max_context, latent_samples and particles must be >= 1")
+        if not self.goal_ratio > 0:
+            raise ValueError(f"goal_ratio must be > 0, got {self.goal_ratio}")
         if self.max_objects is not None and self.max_objects < 1:
             raise ValueError("max_objects must be >= 1")
         if not 0 <= self.goal_context <= self.max_context:
@@ -61,10 +70,11 @@ class EvalData(NamedTuple):
     outcomes: jax.Array  # [N, M, 3] target outcomes
     target_mask: jax.Array  # [N, M] bool
     properties: jax.Array  # [N, P]
-    coms: jax.Array  # [N, 2]
+    coms: jax.Array  # [N, H] the hidden values: COM (H = 2) or COM, friction, mass (H = 4)
 
 
-def prepare(ds, objects: np.ndarray, max_context: int, seed: int, max_objects: int | None = None) -> EvalData:
+def prepare(ds, objects: np.ndarray, max_context: int, seed: int, max_objects: int | None = None,
+            n_hidden: int = 2) -> EvalData:
     """Context pools and targets of `objects` of a `PushDataset` (see the module docstring).
 
     Objects with fewer than max_context + 1 valid pushes are left out.
@@ -98,7 +108,7 @@ def prepare(ds, objects: np.ndarray, max_context: int, seed: int, max_objects: i
         outcomes=f(outcomes[:, c:]),
         target_mask=jnp.asarray(valid[:, c:]),
         properties=f(ds.properties[keep]),
-        coms=f(ds.coms[keep]),
+        coms=f(ds.hidden(n_hidden)[keep]),
     )
 
 
@@ -163,13 +173,26 @@ def uniform_particles(seed: int, half_extent: np.ndarray, n: int) -> jax.Array:
     return jnp.asarray(u * half_extent[:, None, :], jnp.float32)
 
 
+def prior_particles(seed: int, data: EvalData, n: int, sim_cfg) -> jax.Array:
+    """Particles [N, n, H] from each object's uniform prior: the COM in its footprint (H = 2,
+    `uniform_particles`), or for a family COM, friction and mass (`sim.objects.hidden_prior_box`)."""
+    if sim_cfg is None or sim_cfg.family is None or data.coms.shape[-1] == 2:
+        return uniform_particles(seed, footprint(data), n)
+    from sim.objects import hidden_prior_box
+
+    props = np.asarray(data.properties, np.float64)
+    lo, hi = (np.stack(v) for v in zip(*(hidden_prior_box(sim_cfg, p) for p in props)))
+    u = np.random.default_rng([seed, 0xF2]).uniform(0.0, 1.0, (props.shape[0], n, lo.shape[1]))
+    return jnp.asarray(lo[:, None] + (hi - lo)[:, None] * u, jnp.float32)
+
+
 @jax.jit
 def particle_filter_metrics(
     sup: sup_lib.SupervisedInference, data: EvalData, particles: jax.Array
 ) -> dict[str, jax.Array]:
     """Per-object metrics of the supervised model under an importance-weighted particle belief.
 
-    particles: [N, P, 2] prior COM samples. Returns {name: [C + 1, N]}.
+    particles: [N, P, H] prior samples of the hidden values. Returns {name: [C + 1, N]}.
     """
 
     def one(args):
@@ -213,19 +236,27 @@ def evaluate_context(
     ds,
     objects: np.ndarray,
     cfg: ContextEvalConfig = ContextEvalConfig(),
+    sim_cfg=None,
 ) -> dict[str, Any]:
-    """All curves for `objects` of `ds`; a JSON-able dict (see the module docstring)."""
-    data = prepare(ds, objects, cfg.max_context, cfg.seed, cfg.max_objects)
+    """All curves for `objects` of `ds`; a JSON-able dict (see the module docstring).
+
+    `sim_cfg`: the training data's `SimConfig`; a family's gives the particles' friction and mass
+    prior (None: the COM only)."""
+    n_hidden = sup.config.n_hidden if sup is not None else 2
+    data = prepare(ds, objects, cfg.max_context, cfg.seed, cfg.max_objects, n_hidden)
     n_obj, c = data.history.shape[:2]
     key = jax.random.key(cfg.seed)
     raw = {k: np.asarray(v) for k, v in pnp_metrics(pnp, data, jax.random.fold_in(key, 1), cfg.latent_samples).items()}
     if sup is not None:
         tc = {k: np.asarray(v) for k, v in true_com_metrics(sup, data).items()}
         raw.update({k: np.broadcast_to(v, (c + 1, n_obj)) for k, v in tc.items()})
-        parts = uniform_particles(cfg.seed, footprint(data), cfg.particles)
-        raw.update({k: np.asarray(v) for k, v in particle_filter_metrics(sup, data, parts).items()})
+        for n in (cfg.particles, *cfg.more_particles):
+            parts = prior_particles(cfg.seed, data, n, sim_cfg)
+            name = "pf" if n == cfg.particles else f"pf{n}"
+            out = particle_filter_metrics(sup, data, parts)
+            raw.update({f"{name}/{k.split('/')[1]}": np.asarray(v) for k, v in out.items()})
     curves: dict[str, dict[str, list[float]]] = {}
-    for name in CURVES:
+    for name in (*CURVES, *(f"pf{n}" for n in cfg.more_particles if n != cfg.particles)):
         if f"{name}/pos" not in raw:
             continue
         pos, pos_se = _summary(raw[f"{name}/pos"], 1000.0)
@@ -243,15 +274,17 @@ def evaluate_context(
         entry = {"ratio_to_own_0": round(err[g] / err[0], 4) if err[0] > 0 else None}
         if "true_com" in curves:
             entry["ratio_to_true_com"] = round(err[g] / curves["true_com"]["pos_error_mm"][g], 4)
-            entry["met"] = bool(entry["ratio_to_true_com"] <= 1.2 and (entry["ratio_to_own_0"] or 9) <= 0.6)
+            entry["met"] = bool(entry["ratio_to_true_com"] <= cfg.goal_ratio and (entry["ratio_to_own_0"] or 9) <= 0.6)
         goal[name] = entry
     return {
         "context": list(range(c + 1)),
         "n_objects": int(n_obj),
         "n_targets": int(np.asarray(data.target_mask).sum()),
+        "hidden": ["com_x", "com_y", "friction", "mass"][:n_hidden],
         "config": dataclasses.asdict(cfg),
         "curves": curves,
-        "goal": {"context": g, "criteria": "error <= 1.2 x true_com and <= 0.6 x own 0-context error", **goal},
+        "goal": {"context": g, "criteria": f"error <= {cfg.goal_ratio:g} x true_com and <= 0.6 x own 0-context error",
+                 **goal},
     }
 
 
@@ -267,9 +300,12 @@ def plot_context(results: dict[str, Any], path: str, title: str | None = None) -
     style = {
         "pnp_sample": ("PNP, z ~ q(z|D_t)", "C0", "o"),
         "pnp_mean": ("PNP, z = mean", "C1", "s"),
-        "pf": ("supervised + particle filter", "C2", "^"),
-        "true_com": ("supervised, true COM (limit)", "k", None),
+        "pf": (f"supervised + particle filter ({results['config']['particles']})", "C2", "^"),
+        "true_com": ("supervised, true " + ("COM" if len(results.get("hidden", "xy")) == 2 else "COM, friction, mass")
+                     + " (limit)", "k", None),
     }
+    for i, n in enumerate(results["config"].get("more_particles") or ()):
+        style.setdefault(f"pf{n}", (f"supervised + particle filter ({n})", f"C{3 + i}", "v"))
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, (metric, se, label) in zip(
         axes, [("pos_error_mm", "pos_error_se_mm", "position error [mm]"), ("nll", "nll_se", "NLL [nats]")]

@@ -15,6 +15,10 @@ Belief models (each implements `npdpw.search.BeliefModel`; ``params`` is the net
   * `pft_model` (PFT-DPW): a weighted particle set over (pose, COM) with the supervised model as
     generative model and likelihood (`npdpw.search.particles`), the same filter on real pushes.
     The oracle is the same model with one particle at the true COM.
+For an object family (`sim.config.FamilyConfig`) each trial has its own object: the agents
+condition on its observable properties x (half extents) through ``params`` = `Conditioned(network,
+x)`, and PFT-DPW's particles span every hidden value (COM, friction, mass) with a uniform prior
+(`sim.objects.hidden_prior_box`). With one block, ``params`` is the bare network, as before.
 Rollouts (Algorithm 1's Rollout at a new node) run ``rollout_depth`` pushes from the new belief
 under the same model (NPT: with one z drawn from the child's q; PFT: from one sampled particle),
 either greedy (the best of ``rollout_candidates`` random angles by predicted mean reward) or
@@ -24,6 +28,7 @@ Agents (what the closed-loop experiment calls) share one small interface::
 
   agent = make_agent("npt", table, models, budget=1.0)     # or pft10/pft30/pft100/oracle/greedy/random
   state = agent.reset(key, pose, true_com)                 # true_com is read by the oracle only
+                                                           # (an object family: the object row [7])
   decision = agent.act(key, state)                         # Decision: action, simulations, time
   state = agent.observe(key, state, decision.action, observed_pose)
 """
@@ -154,6 +159,49 @@ class PushProblem:
 
 
 # ----------------------------------------------------------------------------------------------
+# Planner params: a network, or a network and the observable properties x of one object.
+
+
+class Conditioned(NamedTuple):
+    """A network and the observable properties x [P] of the object planned for (an object family).
+
+    The planners' ``params`` when objects differ; x is a leaf, so a new object does not recompile.
+    """
+
+    net: Any  # PNPInference or SupervisedInference
+    properties: jax.Array  # [P]
+
+
+def split_params(params) -> tuple[Any, jax.Array | None]:
+    """(network, properties [P] or None: the training mean) of a bare network or `Conditioned`."""
+    if isinstance(params, Conditioned):
+        return params.net, params.properties
+    return params, None
+
+
+def _rows(x: jax.Array | None, b: int) -> jax.Array | None:
+    """Properties [P] as [b, P] (None stays None)."""
+    return None if x is None else jnp.broadcast_to(x, (b, x.shape[-1]))
+
+
+def object_properties(sim: SimConfig, true_object) -> jax.Array | None:
+    """The observable properties x [3] (half extents) of a trial's object row [7] for a family
+    config; None (the training mean) for a single block."""
+    if sim.family is None:
+        return None
+    row = np.ravel(np.asarray(true_object, np.float64)) if true_object is not None else None
+    if row is None or row.shape != (7,):
+        raise ValueError("an object family's agents need the trial's object row [7] (sim.objects), got "
+                         f"{None if row is None else row.shape}")
+    return jnp.asarray(row[:3], jnp.float32)
+
+
+def conditioned(net, properties):
+    """`Conditioned(net, properties)`, or the bare network when properties is None."""
+    return net if properties is None else Conditioned(net, properties)
+
+
+# ----------------------------------------------------------------------------------------------
 # NPT-DPW: the belief is the history, q(z | history) cached per node.
 
 
@@ -184,8 +232,10 @@ def empty_belief(pnp: pnp_lib.PNPInference, pose, capacity: int) -> NPTBelief:
 
 @jax.jit
 def npt_belief(pnp: pnp_lib.PNPInference, pose: jax.Array, history: jax.Array, mask: jax.Array) -> NPTBelief:
-    """An `NPTBelief` from a pose [3] and a history [H, 4] with mask [H] (encodes q(z | history))."""
-    q = pnp_lib.encode(pnp, history[None], mask[None])
+    """An `NPTBelief` from a pose [3] and a history [H, 4] with mask [H] (encodes q(z | history));
+    ``pnp`` is a `PNPInference` or a `Conditioned` one."""
+    net, x = split_params(pnp)
+    q = pnp_lib.encode(net, history[None], mask[None], _rows(x, 1))
     return NPTBelief(jnp.asarray(pose, jnp.float32), jnp.asarray(history, jnp.float32), jnp.asarray(mask, bool),
                      q.mean[0], q.std[0])
 
@@ -205,20 +255,22 @@ class NPTBeliefModel:
 
     def prepare(self, pnp, belief: NPTBelief) -> NPTBelief:
         """B beliefs -> the same with q(z | history) from the encoder (leaves [B, ...])."""
-        q = pnp_lib.encode(pnp, belief.history, belief.mask)
+        net, x = split_params(pnp)
+        q = pnp_lib.encode(net, belief.history, belief.mask, _rows(x, belief.history.shape[0]))
         return belief._replace(z_mean=q.mean, z_std=q.std)
 
     def step(self, pnp, key, belief: NPTBelief, action, depth=None) -> Transition:
         """B prepared beliefs (leaves [B, ...]), actions [B, 1] world angles, remaining depths [B]
         of the new beliefs (None: 0) -> `Transition` (observation [B, 3]: the new pose). The
         child's q is the parent's until it is prepared."""
-        if pnp.config.deterministic_path:
+        net, x = split_params(pnp)
+        if net.config.deterministic_path:
             raise ValueError("NPT-DPW needs a PNP without a deterministic path")
         b = action.shape[0]
         k_z, k_o, k_r = jax.random.split(key, 3)
         z = belief.z_mean + belief.z_std * jax.random.normal(k_z, belief.z_mean.shape)  # one z ~ q(z | h)
         rel = angle_wrap(action[:, 0] - belief.pose[:, 2])
-        outcome = pnp_lib.decode(pnp, z, rel[:, None]).sample(k_o)  # o ~ p(o | a, z)
+        outcome = pnp_lib.decode(net, z, rel[:, None], _rows(x, b)).sample(k_o)  # o ~ p(o | a, z)
         pose = compose(belief.pose, outcome)
         row = jnp.concatenate([rel[:, None], outcome], axis=1)
         history, mask = jax.vmap(_append)(belief.history, belief.mask, row)
@@ -235,8 +287,10 @@ class NPTBeliefModel:
         """Rollout of ``steps`` pushes from one pose [3] with latent z [Z] (the sample that
         generated the push)."""
 
+        net, x = split_params(pnp)
+
         def predict(pose, angles):
-            g = pnp_lib.decode_targets(pnp, z[None, None], angle_wrap(angles - pose[2])[None, :, None])
+            g = pnp_lib.decode_targets(net, z[None, None], angle_wrap(angles - pose[2])[None, :, None], _rows(x, 1))
             return pnp_lib.Gaussian(g.mean[0, 0], g.std[0, 0])
 
         return self.problem.rollout(key, pose, predict, steps)
@@ -247,8 +301,10 @@ class NPTBeliefModel:
 
 
 def _sup_predict(sup, com, rel):
-    """p(o | a, com) for one COM [2] and relative angles [K] -> Gaussian [K, 3]."""
-    return sup_lib.predict(sup, com[None], rel[:, None])
+    """p(o | a, x, com) for one hidden vector [H] (the COM, or COM, friction, mass) and relative
+    angles [K] -> Gaussian [K, 3]; ``sup`` is a `SupervisedInference` or a `Conditioned` one."""
+    net, x = split_params(sup)
+    return sup_lib.predict(net, com[None], rel[:, None], x)
 
 
 def pft_model(problem: PushProblem) -> ParticleModel:
@@ -301,7 +357,7 @@ def pft_belief_model(problem: PushProblem, filter_config: ParticleFilterConfig =
 
 
 def particle_states(pose: jax.Array, coms: jax.Array) -> jax.Array:
-    """[P, 5] particle states from one pose [3] and P COMs [P, 2]."""
+    """[P, 3 + H] particle states from one pose [3] and P hidden vectors [P, H] (COMs: H = 2)."""
     coms = jnp.asarray(coms, jnp.float32)
     return jnp.concatenate([jnp.broadcast_to(jnp.asarray(pose, jnp.float32), (coms.shape[0], 3)), coms], axis=1)
 
@@ -309,6 +365,15 @@ def particle_states(pose: jax.Array, coms: jax.Array) -> jax.Array:
 def uniform_coms(key: jax.Array, n: int, com_range: tuple[float, float]) -> jax.Array:
     """[n, 2] COMs uniform in the footprint box [-hx, hx] x [-hy, hy]."""
     return jax.random.uniform(key, (n, 2), jnp.float32, -1.0, 1.0) * jnp.asarray(com_range, jnp.float32)
+
+
+def uniform_hidden(key: jax.Array, n: int, sim: SimConfig, properties) -> jax.Array:
+    """[n, 4] hidden vectors (COM, friction, mass) uniform in the family's prior box for an object
+    with half extents ``properties`` [3] (`sim.objects.hidden_prior_box`)."""
+    from sim.objects import hidden_prior_box
+
+    lo, hi = (jnp.asarray(v, jnp.float32) for v in hidden_prior_box(sim, np.asarray(properties)))
+    return lo + (hi - lo) * jax.random.uniform(key, (n, lo.shape[0]), jnp.float32)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -408,29 +473,32 @@ class NPTAgent:
     name = "npt"
 
     def __init__(self, problem: PushProblem, pnp: pnp_lib.PNPInference, dpw: DPWConfig | None = None,
-                 budget: float | None = None, max_history: int = 10):
+                 budget: float | None = None, max_history: int = 10, sim: SimConfig | None = None):
         if max_history < 1:
             raise ValueError(f"max_history must be >= 1, got {max_history}")
         self.problem, self.pnp, self.max_history = problem, pnp, int(max_history)
+        self.sim = sim or SimConfig()
+        self.params = pnp  # Conditioned on the trial's object for a family (reset)
         self.config = _planner_config(dpw, budget)
         self.capacity = self.max_history + self.config.max_depth  # real pushes + the tree's own
         self.planner = DPWPlanner(NPTBeliefModel(problem), self.config)
         self._compiled = False
 
     def reset(self, key, pose, true_com=None) -> NPTBelief:
-        belief = empty_belief(self.pnp, pose, self.capacity)
+        self.params = conditioned(self.pnp, object_properties(self.sim, true_com))
+        belief = empty_belief(self.params, pose, self.capacity)
         if not self._compiled:
-            self.planner.compile(self.pnp, belief, planner_key(None))
+            self.planner.compile(self.params, belief, planner_key(None))
             self._compiled = True
         return belief
 
     def act(self, key, belief: NPTBelief) -> Decision:
-        res = self.planner.plan(self.pnp, planner_key(key), belief)
+        res = self.planner.plan(self.params, planner_key(key), belief)
         return Decision(float(res.action[0]), res.num_simulations, res.elapsed, res)
 
     def observe(self, key, belief: NPTBelief, action: float, pose) -> NPTBelief:
         """Add the real push (if fewer than ``max_history`` are kept) and move to the observed pose."""
-        return npt_observe(self.pnp, belief, action, pose, self.max_history)
+        return npt_observe(self.params, belief, action, pose, self.max_history)
 
 
 def npt_observe(pnp, belief: NPTBelief, action: float, pose, max_history: int) -> NPTBelief:
@@ -460,10 +528,12 @@ class PFTAgent:
     def __init__(self, problem: PushProblem, sup: sup_lib.SupervisedInference, num_particles: int = 100,
                  dpw: DPWConfig | None = None, budget: float | None = None,
                  filter_config: ParticleFilterConfig = ParticleFilterConfig(), oracle: bool = False,
-                 compact: bool = True):
+                 compact: bool = True, sim: SimConfig | None = None):
         if num_particles < 1:
             raise ValueError(f"num_particles must be >= 1, got {num_particles}")
         self.problem, self.sup = problem, sup
+        self.sim = sim or SimConfig()
+        self.params = sup  # Conditioned on the trial's object for a family (reset)
         self.num_particles = 1 if oracle else int(num_particles)
         self.oracle, self.compact = oracle, compact
         self.filter_config = filter_config
@@ -474,10 +544,15 @@ class PFTAgent:
         self._compiled: set[int] = set()
 
     def reset(self, key, pose, true_com=None) -> pf.ParticleBelief:
+        x = object_properties(self.sim, true_com)
+        self.params = conditioned(self.sup, x)
         if self.oracle:
             if true_com is None:
                 raise ValueError("the oracle needs the true COM")
-            coms = jnp.asarray(true_com, jnp.float32).reshape(1, 2)
+            hidden = np.ravel(np.asarray(true_com, np.float64))
+            coms = jnp.asarray(hidden if x is None else hidden[3:], jnp.float32).reshape(1, -1)
+        elif x is not None:
+            coms = uniform_hidden(key, self.num_particles, self.sim, x)
         else:
             coms = uniform_coms(key, self.num_particles, self.problem.com_range)
         return self._ready(pf.init(particle_states(pose, coms)))
@@ -490,17 +565,17 @@ class PFTAgent:
                 belief = pf.compact(belief, size)
         size = belief.particles.shape[0]
         if size not in self._compiled:
-            self.planner.compile(self.sup, belief, planner_key(None))
+            self.planner.compile(self.params, belief, planner_key(None))
             self._compiled.add(size)
         return belief
 
     def act(self, key, belief: pf.ParticleBelief) -> Decision:
-        res = self.planner.plan(self.sup, planner_key(key), belief)
+        res = self.planner.plan(self.params, planner_key(key), belief)
         return Decision(float(res.action[0]), res.num_simulations, res.elapsed, res)
 
     def observe(self, key, belief: pf.ParticleBelief, action: float, pose) -> pf.ParticleBelief:
         """The filter update on the real push: every particle moves to the observed pose, reweighted."""
-        new = pf.update(self.sup, key, belief, jnp.asarray([action], jnp.float32), jnp.asarray(pose, jnp.float32),
+        new = pf.update(self.params, key, belief, jnp.asarray([action], jnp.float32), jnp.asarray(pose, jnp.float32),
                         model=self.belief_model.model, config=self.filter_config)
         return self._ready(new)
 
@@ -535,20 +610,23 @@ class GreedyAgent:
     name = "greedy"
 
     def __init__(self, problem: PushProblem, pnp: pnp_lib.PNPInference, candidates: int = 64, samples: int = 16,
-                 max_history: int = 10):
+                 max_history: int = 10, sim: SimConfig | None = None):
         self.problem, self.pnp = problem, pnp
         self.candidates, self.samples, self.max_history = int(candidates), int(samples), int(max_history)
+        self.sim = sim or SimConfig()
+        self.params = pnp
 
     def reset(self, key, pose, true_com=None) -> NPTBelief:
-        return empty_belief(self.pnp, pose, self.max_history)
+        self.params = conditioned(self.pnp, object_properties(self.sim, true_com))
+        return empty_belief(self.params, pose, self.max_history)
 
     def act(self, key, belief: NPTBelief) -> Decision:
         t0 = time.perf_counter()
-        a = float(_greedy(self.problem, self.pnp, key, belief, self.candidates, self.samples))
+        a = float(_greedy(self.problem, self.params, key, belief, self.candidates, self.samples))
         return Decision(a, 0, time.perf_counter() - t0)
 
     def observe(self, key, belief, action, pose) -> NPTBelief:
-        return npt_observe(self.pnp, belief, action, pose, self.max_history)
+        return npt_observe(self.params, belief, action, pose, self.max_history)
 
 
 @functools.partial(jax.jit, static_argnames=("problem", "candidates", "samples"))
@@ -557,7 +635,8 @@ def _greedy(problem: PushProblem, pnp, key, belief: NPTBelief, candidates: int, 
     angles = problem.random_angles(k_a, (candidates,))
     z = belief.z_mean + belief.z_std * jax.random.normal(k_z, (samples, belief.z_mean.shape[0]))
     rel = angle_wrap(angles - belief.pose[2])
-    g = pnp_lib.decode_targets(pnp, z[None], rel[None, :, None])  # [1, S, K, 3]
+    net, x = split_params(pnp)
+    g = pnp_lib.decode_targets(net, z[None], rel[None, :, None], _rows(x, 1))  # [1, S, K, 3]
     out = g.sample(k_o)[0]
     poses = compose(jnp.broadcast_to(belief.pose, out.shape), out)
     return angles[jnp.argmax(jnp.mean(problem.reward(poses), axis=0))]
@@ -631,18 +710,22 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
             raise ValueError(f"planner {name!r} needs the {what} model")
         return model
 
+    sim = models.sim
     if name == "npt":
-        return NPTAgent(problem, need(models.pnp, "PNP"), dpw, budget, max_history)
+        return NPTAgent(problem, need(models.pnp, "PNP"), dpw, budget, max_history, sim=sim)
     if name == "oracle":
-        return PFTAgent(problem, need(models.sup, "supervised"), 1, dpw, budget, filter_config, oracle=True)
+        return PFTAgent(problem, need(models.sup, "supervised"), 1, dpw, budget, filter_config, oracle=True, sim=sim)
     n = parse_pft(name)
     if n is not None:
         fcfg = RESAMPLING_FILTER if name.endswith("rs") else filter_config
-        agent = PFTAgent(problem, need(models.sup, "supervised"), n, dpw, budget, fcfg)
+        if name.endswith("rs") and sim.family is not None:
+            raise ValueError(f"planner {name!r}: the resampling filter's jitter is set for COM particles only, "
+                             "not an object family's (COM, friction, mass)")
+        agent = PFTAgent(problem, need(models.sup, "supervised"), n, dpw, budget, fcfg, sim=sim)
         agent.name = name
         return agent
     if name == "greedy":
-        return GreedyAgent(problem, need(models.pnp, "PNP"), max_history=max_history)
+        return GreedyAgent(problem, need(models.pnp, "PNP"), max_history=max_history, sim=sim)
     if name == "random":
         return RandomAgent(problem)
     raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)} (or pft<N>, pft<N>rs for N particles)")

@@ -142,14 +142,19 @@ class ExperimentConfig:
 # (measured; see the README): paper-equivalent budgets in the C world, so the paired intervals
 # mean something. paper: the paper's tables, planners (and the oracle and greedy as ceiling and
 # floor), budgets and trial count, in paper-equivalent budgets; `--budget-unit seconds` for
-# real time on this machine.
+# real time on this machine. family: the object family (`sim.config.box_family`, checkpoints
+# trained by `train.py --preset box_family`): every trial a new box with hidden COM, friction and
+# mass; NPT-DPW against PFT-DPW(10 / 30 / 100) at paper budgets 1 and 5 s.
 # Worker processes a preset runs on by default (capped at the usable cores; 0: in this process).
-PRESET_WORKERS = {"quick": 2, "paper": 2}
+PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2}
+FAMILY_CHECKPOINT = "checkpoints/box_family"
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": dict(tables=("strip", "ring"), planners=("npt", "pft30", "pft100", "oracle", "greedy"),
                   budgets=(1.0, 5.0), budget_unit="paper", trials=10, max_steps=30),
     "paper": dict(tables=TABLE_NAMES, planners=("npt", "pft10", "pft30", "pft100", "oracle", "greedy"),
                   budgets=(0.5, 1.0, 2.0, 3.0, 5.0, 10.0), budget_unit="paper", trials=15, max_steps=30),
+    "family": dict(tables=("strip", "ring"), planners=("npt", "pft10", "pft30", "pft100", "oracle", "greedy"),
+                   budgets=(1.0, 5.0), budget_unit="paper", trials=20, max_steps=30, checkpoint=FAMILY_CHECKPOINT),
 }
 
 

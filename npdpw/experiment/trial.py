@@ -32,8 +32,16 @@ def trial_com(seed: int, table: str, trial: int, com_range: tuple[float, float])
     return np.asarray(u, np.float64) * np.asarray(com_range, np.float64)
 
 
+def trial_object(seed: int, table: str, trial: int, sim_cfg) -> np.ndarray:
+    """[7] the trial's object row (`sim.objects`) for an object family: extents, COM, friction and
+    mass drawn from the family, seeded by (seed, table, trial)."""
+    from sim.objects import sample_objects
+
+    return sample_objects(sim_cfg, 1, (seed, _name_hash(table), trial))[0]
+
+
 class World:
-    """The real system of a trial: one push at a time with the true COM (MJX or MuJoCo C)."""
+    """The real system of a trial: one push at a time with the true COM or object (MJX or MuJoCo C)."""
 
     def __init__(self, sim_cfg, engine: str = "mjx"):
         from sim import push
@@ -41,10 +49,14 @@ class World:
         if engine not in ENGINES:
             raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
         self.cfg, self.engine = sim_cfg, engine
-        self._push = push.make_push_fn(sim_cfg) if engine == "mjx" else push.CEngine(sim_cfg, nthread=1).push
+        if engine == "mjx":
+            self._push = lambda *a: push.push_batch(sim_cfg, *a[:3], noise=a[3])
+        else:
+            self._push = push.CEngine(sim_cfg, nthread=1).push
 
     def push(self, key, pose: np.ndarray, angle: float, com: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
-        """(true pose [3], observed pose [3], valid) after pushing the block at ``pose`` along ``angle``."""
+        """(true pose [3], observed pose [3], valid) after pushing the block at ``pose`` along ``angle``;
+        ``com`` is the true COM [2] or, for an object family, the object row [7]."""
         from sim import push
 
         noise = push.sample_noise(self.cfg, key, 1)
@@ -60,6 +72,10 @@ def _floats(x, nd=6):
 def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentConfig, com_range) -> dict[str, Any]:
     """Run one closed-loop episode and return its record (one results.jsonl line).
 
+    ``com_range``: the footprint half extents (hx, hy) the trial's COM is drawn in, or the
+    `SimConfig`: with a family, the trial draws a whole object (`trial_object`), the agents and
+    the world get its row [7] and the record its ``object``.
+
     Per step: the pose before and after (``poses`` [steps + 1, 3], the true pose), the observation
     (``observed``), the world push angle (``actions``), Eq. 1 reward at the new pose, planning time
     (the planner's own clock), wall time of the step (planning, simulation and belief update) and
@@ -72,17 +88,25 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
     t_start = time.perf_counter()
     key = trial_key(config.seed, spec.table, spec.trial)
     k_world, k_reset, k_act, k_obs = (jax.random.fold_in(key, i) for i in (1, 2, 3, 4))
-    com = trial_com(config.seed, spec.table, spec.trial, com_range)
+    from sim.config import SimConfig
+
+    obj = None
+    if isinstance(com_range, SimConfig):
+        if com_range.family is not None:
+            obj = trial_object(config.seed, spec.table, spec.trial, com_range)
+        com_range = com_range.com_range
+    com = trial_com(config.seed, spec.table, spec.trial, com_range) if obj is None else obj[3:5]
+    truth = com if obj is None else obj
     pose = np.asarray(table.start, np.float64)
     t0 = time.perf_counter()
-    state = agent.reset(k_reset, pose, com)
+    state = agent.reset(k_reset, pose, truth)
     reset_s = time.perf_counter() - t0
     poses, observed, actions, rewards, plan_t, wall_t, sims = [_floats(pose)], [], [], [], [], [], []
     fell = goal = tipped = False
     for step in range(config.max_steps):
         t0 = time.perf_counter()
         d = agent.act(jax.random.fold_in(k_act, step), state)
-        new_pose, obs, valid = world.push(jax.random.fold_in(k_world, step), pose, d.action, com)
+        new_pose, obs, valid = world.push(jax.random.fold_in(k_world, step), pose, d.action, truth)
         actions.append(round(float(d.action), 6))
         plan_t.append(round(float(d.elapsed), 6))
         sims.append(int(d.num_simulations))
@@ -103,7 +127,8 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
             break
     return {
         **spec.to_dict(), "budget_unit": config.budget_unit, "seed": config.seed, "engine": config.engine,
-        "failed": False, "com": _floats(com), "steps": len(actions),
+        "failed": False, "com": _floats(com), **({} if obj is None else {"object": _floats(obj)}),
+        "steps": len(actions),
         "progress": round(float(table.progress(np.asarray(pose[:2]))), 6), "fell": fell, "goal": goal,
         "tipped": tipped, "final_pose": _floats(pose), "poses": poses, "observed": observed, "actions": actions,
         "rewards": rewards, "plan_time": plan_t, "wall_time": wall_t, "simulations": sims,
@@ -161,8 +186,7 @@ class TrialContext:
         return self._agents[k]
 
     def run(self, spec: TrialSpec) -> dict[str, Any]:
-        return run_trial(spec, self.agent(spec), self.world, self.tables[spec.table], self.config,
-                         self.models.sim.com_range)
+        return run_trial(spec, self.agent(spec), self.world, self.tables[spec.table], self.config, self.models.sim)
 
 
 _CONTEXTS: dict[str, TrialContext] = {}
