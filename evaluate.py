@@ -183,7 +183,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "10 trials, about 8 min on a 2-core CPU; paper: open, strip, ring, paper budgets "
                         "0.5 1 2 3 5 10 s, 15 trials, about 45 min; family: the object family's checkpoints "
                         "(checkpoints/box_family), strip and ring, npt pft10 pft30 pft100 oracle greedy, paper budgets "
-                        "1 and 5 s, 20 trials); the flags below override it")
+                        "1 and 5 s, 30 trials, about 25 min); the flags below override it")
     p.add_argument("--maps", nargs="+", metavar="TABLE", help=f"tables ({', '.join(TABLE_NAMES)} or a JSON file)")
     p.add_argument("--planners", nargs="+", metavar="NAME",
                    help="planners: npt, pft<N> (e.g. pft10 pft30 pft100; pft<N>rs resamples), oracle, greedy, random")

@@ -124,15 +124,19 @@ PRESETS: dict[str, Preset] = {
     ),
     # The object family (`sim.config.box_family`): extents observable (x), COM, friction and mass
     # hidden. The PNP is conditioned on x; the supervised model gets x and all 4 hidden values.
-    # Same architectures and schedules as the default, on 2160 training objects x 20 pushes.
+    # Same architectures as the default, on 2160 training objects x 20 pushes.
     "box_family": Preset(
         name="box_family",
         data=DataConfig(path="data/box_family.npz", n_objects=2400, n_pushes=20, sim_preset="box_family"),
         pnp=pnp.PNPConfig(),
         supervised=supervised.SupervisedConfig(n_hidden=4, stats=pnp.FeatureStats(com_mean=(0.0,) * 4,
                                                                                   com_std=(1.0,) * 4)),
-        pnp_train=TrainConfig(steps=12000, batch_size=32, learning_rate=1e-3, warmup_steps=300),
-        supervised_train=TrainConfig(steps=6000, batch_size=32, learning_rate=1e-3, warmup_steps=200),
+        # 12000 steps (the default's) ended with the validation loss still falling (-2.75 at 6400,
+        # -3.14 at 12000): twice as long, about 20 min.
+        pnp_train=TrainConfig(steps=24000, batch_size=32, learning_rate=1e-3, warmup_steps=300),
+        # 6000 steps left it underfit (best at the last step, and the PNP below its "limit"); it is
+        # PFT-DPW's model, so it gets 5x the steps (about 2.5 min).
+        supervised_train=TrainConfig(steps=30000, batch_size=32, learning_rate=1e-3, warmup_steps=200),
     ),
 }
 

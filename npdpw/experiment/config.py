@@ -154,7 +154,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": dict(tables=TABLE_NAMES, planners=("npt", "pft10", "pft30", "pft100", "oracle", "greedy"),
                   budgets=(0.5, 1.0, 2.0, 3.0, 5.0, 10.0), budget_unit="paper", trials=15, max_steps=30),
     "family": dict(tables=("strip", "ring"), planners=("npt", "pft10", "pft30", "pft100", "oracle", "greedy"),
-                   budgets=(1.0, 5.0), budget_unit="paper", trials=20, max_steps=30, checkpoint=FAMILY_CHECKPOINT),
+                   budgets=(1.0, 5.0), budget_unit="paper", trials=30, max_steps=30, checkpoint=FAMILY_CHECKPOINT),
 }
 
 
