@@ -107,10 +107,10 @@ def run_context(args: argparse.Namespace) -> int:
     ds = load_dataset(data_path)
     from sim.config import ConfigError, SimConfig
 
-    try:
+    try:  # a family's gives the particle filter its friction and mass prior
         sim_cfg = SimConfig.from_dict(data_cfg["sim_config"]["sim"])
-    except (KeyError, TypeError, ConfigError) as e:
-        raise UsageError(f"{args.run}/data_config.json has no readable sim config ({e})") from None
+    except (KeyError, TypeError, ConfigError):
+        sim_cfg = None  # data not from the simulator (e.g. synthetic): COM particles only
     if args.all_objects:
         if training.dataset_fingerprint(ds) == data_cfg.get("fingerprint"):
             raise UsageError(f"--all-objects: {data_path} is the run's training data; omit --all-objects "
@@ -133,7 +133,7 @@ def run_context(args: argparse.Namespace) -> int:
             raise CheckpointError(
                 f"{name} checkpoint expects {model.config.n_properties} properties, the dataset has {ds.properties.shape[1]}"
             )
-    if sup is not None and sup.config.n_hidden == 4 and sim_cfg.family is None:
+    if sup is not None and sup.config.n_hidden == 4 and (sim_cfg is None or sim_cfg.family is None):
         raise UsageError(f"supervised checkpoint reads friction and mass but run {args.run} has no object family")
     results = context_eval.evaluate_context(pnp, sup, ds, np.asarray(val_objects), cfg, sim_cfg)
     plot = args.plot or os.path.join("out", "context.png")

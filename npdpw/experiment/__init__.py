@@ -1,7 +1,7 @@
 """The closed-loop experiment (paper Section V): planners push blocks of unknown COM to the goal.
 
-A *trial* (`run_trial`) is one episode: a COM drawn uniformly in the block's footprint, the block
-at the table's start pose, then up to ``max_steps`` pushes, each planned by an agent
+A *trial* (`run_trial`) is one episode: a COM drawn uniformly in the block's footprint (for an
+object family, a whole object: `trial_object`), the block at the table's start pose, then up to ``max_steps`` pushes, each planned by an agent
 (`npdpw.pushing.make_agent`) within its budget, executed in the world (MJX by default, the true COM
 and the simulator's noise) and observed; the agent updates its belief from the observation. The
 trial ends when the block is off the table (fell), in the goal, tipped (a push with
@@ -51,4 +51,5 @@ from npdpw.experiment.summary import (BOOTSTRAP_RESAMPLES, CLAIM_FIELDS, PAIRED_
                                       paired_differences, paired_markdown, summarize, summary_markdown,
                                       write_summary)
 from npdpw.experiment.sweep import SweepOutcome, prepare_sweep, run_sweep
-from npdpw.experiment.trial import TrialContext, World, execute, failed_record, run_trial, trial_com, trial_key
+from npdpw.experiment.trial import (TrialContext, World, execute, failed_record, run_trial, trial_com, trial_key,
+                                    trial_object)
