@@ -165,11 +165,17 @@ def pick_example(records: list[dict[str, Any]], table: str = "ring", planner: st
     return None
 
 
-def _block(ax, pose, **kw):
+def _footprint(record: dict[str, Any]) -> tuple[float, float]:
+    """(width, depth) [m] of the record's block: its object's (an object family), else `BLOCK`."""
+    obj = record.get("object")
+    return (2 * obj[0], 2 * obj[1]) if obj else BLOCK
+
+
+def _block(ax, pose, size=BLOCK, **kw):
     from matplotlib.patches import Rectangle
     from matplotlib.transforms import Affine2D
 
-    w, h = BLOCK
+    w, h = size
     rect = Rectangle((-w / 2, -h / 2), w, h, **kw)
     rect.set_transform(Affine2D().rotate(pose[2]).translate(pose[0], pose[1]) + ax.transData)
     ax.add_patch(rect)
@@ -220,7 +226,8 @@ def plot_example(record: dict[str, Any], path: str, table=None) -> None:
     poses = np.asarray(record["poses"])
     ax.plot(poses[:, 0], poses[:, 1], "-", color="#b03030", lw=1.2, label="block centre")
     for i, p in enumerate(poses[1:]):
-        _block(ax, p, facecolor="none", edgecolor="#b03030", lw=0.7, alpha=0.4 + 0.6 * (i + 1) / len(poses))
+        _block(ax, p, _footprint(record), facecolor="none", edgecolor="#b03030", lw=0.7,
+               alpha=0.4 + 0.6 * (i + 1) / len(poses))
     for p, a in zip(poses, record["actions"]):
         _push_arrow(ax, p, a, color="k")
     com = record.get("com")
@@ -253,7 +260,7 @@ def animate_episode(record: dict[str, Any], path: str, fps: float = 2.0, table=N
             a.remove()
         artists.clear()
         trail.set_data(poses[: i + 1, 0], poses[: i + 1, 1])
-        artists.append(_block(ax, poses[i], facecolor="#b03030", edgecolor="k", lw=0.8, alpha=0.8))
+        artists.append(_block(ax, poses[i], _footprint(record), facecolor="#b03030", edgecolor="k", lw=0.8, alpha=0.8))
         if i < len(actions):
             artists.append(_push_arrow(ax, poses[i], actions[i], color="k"))
         artists.append(ax.text(0.02, 0.02, f"push {i}/{len(actions)}", transform=ax.transAxes, fontsize=8))

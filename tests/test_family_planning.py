@@ -124,3 +124,10 @@ def test_family_preset_refuses_single_block_data():
     ds = load_dataset("checkpoints/default/pushes.npz")
     with pytest.raises(ValueError, match="friction and mass"):
         training.check_data_for_preset(ds, training.PRESETS["box_family"])
+
+
+def test_figures_draw_each_trials_own_box():
+    from npdpw import report
+
+    assert report._footprint({"object": [0.03, 0.045, 0.02, 0, 0, 0.5, 0.3]}) == (0.06, 0.09)
+    assert report._footprint({"com": [0.0, 0.0]}) == report.BLOCK
