@@ -242,7 +242,8 @@ def push_batch(cfg: SimConfig, poses, angles, coms, key=None, noise: PushNoise |
       cfg: simulator config (hashable; one compile per config and batch size).
       poses: [B, 3] block poses before the push (x, y, yaw).
       angles: [B] world-frame push directions [rad].
-      coms: [B, 2] COM offsets in the block frame [m], or object rows [B, 7] (`sim.objects`).
+      coms: [B, 2] COM offsets in the block frame [m], or object rows [B, 7] (`sim.objects`; concrete
+        values, not traced: their model fields come from MuJoCo's compiler, cached per object).
       key: PRNG key for the noise; None simulates noise-free (unless `noise` is given).
       noise: the pushes' noise draws instead of `key`.
     Returns:
