@@ -35,6 +35,7 @@ import numpy as np
 
 from npdpw import pnp as pnp_lib
 from npdpw import supervised as sup_lib
+from sim.objects import HIDDEN_FIELDS
 
 CURVES = ("pnp_sample", "pnp_mean", "true_com", "pf")  # then pf<N> for ContextEvalConfig.more_particles
 
@@ -280,7 +281,7 @@ def evaluate_context(
         "context": list(range(c + 1)),
         "n_objects": int(n_obj),
         "n_targets": int(np.asarray(data.target_mask).sum()),
-        "hidden": ["com_x", "com_y", "friction", "mass"][:n_hidden],
+        "hidden": list(HIDDEN_FIELDS[:n_hidden]),
         "config": dataclasses.asdict(cfg),
         "curves": curves,
         "goal": {"context": g, "criteria": f"error <= {cfg.goal_ratio:g} x true_com and <= 0.6 x own 0-context error",

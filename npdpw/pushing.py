@@ -51,6 +51,7 @@ from npdpw import supervised as sup_lib
 from npdpw.search import DPWConfig, DPWPlanner, ParticleBeliefModel, ParticleFilterConfig, ParticleModel, PlanResult
 from npdpw.search import particles as pf
 from npdpw.search.base import Transition
+from sim import objects as sim_objects
 from sim.config import SimConfig, angle_wrap
 from sim.push import block_frame_outcome, compose
 from sim.tables import Table
@@ -190,10 +191,10 @@ def object_properties(sim: SimConfig, true_object) -> jax.Array | None:
     if sim.family is None:
         return None
     row = np.ravel(np.asarray(true_object, np.float64)) if true_object is not None else None
-    if row is None or row.shape != (7,):
-        raise ValueError("an object family's agents need the trial's object row [7] (sim.objects), got "
-                         f"{None if row is None else row.shape}")
-    return jnp.asarray(row[:3], jnp.float32)
+    if row is None or row.shape != (sim_objects.OBJECT_DIM,):
+        raise ValueError(f"an object family's agents need the trial's object row [{sim_objects.OBJECT_DIM}] "
+                         f"(sim.objects), got {None if row is None else row.shape}")
+    return jnp.asarray(row[sim_objects.PROPERTIES], jnp.float32)
 
 
 def conditioned(net, properties):
@@ -370,9 +371,7 @@ def uniform_coms(key: jax.Array, n: int, com_range: tuple[float, float]) -> jax.
 def uniform_hidden(key: jax.Array, n: int, sim: SimConfig, properties) -> jax.Array:
     """[n, 4] hidden vectors (COM, friction, mass) uniform in the family's prior box for an object
     with half extents ``properties`` [3] (`sim.objects.hidden_prior_box`)."""
-    from sim.objects import hidden_prior_box
-
-    lo, hi = (jnp.asarray(v, jnp.float32) for v in hidden_prior_box(sim, np.asarray(properties)))
+    lo, hi = (jnp.asarray(v, jnp.float32) for v in sim_objects.hidden_prior_box(sim, np.asarray(properties)))
     return lo + (hi - lo) * jax.random.uniform(key, (n, lo.shape[0]), jnp.float32)
 
 
@@ -550,7 +549,7 @@ class PFTAgent:
             if true_com is None:
                 raise ValueError("the oracle needs the true COM")
             hidden = np.ravel(np.asarray(true_com, np.float64))
-            coms = jnp.asarray(hidden if x is None else hidden[3:], jnp.float32).reshape(1, -1)
+            coms = jnp.asarray(hidden if x is None else hidden[sim_objects.HIDDEN], jnp.float32).reshape(1, -1)
         elif x is not None:
             coms = uniform_hidden(key, self.num_particles, self.sim, x)
         else:

@@ -138,13 +138,14 @@ def main(argv=None) -> int:
 
         if not args.all_settings:
             cands = [base.physics]
-        rows = []
+        rows, default = [], []  # default: each object's row at the default settings (cands[0])
         for name, obj in family_extremes(base).items():
-            rows += [{"object": name, **r} for r in study(base, cands, args.pushes, args.seed, args.engine, obj)]
+            per = [{"object": name, **r} for r in study(base, cands, args.pushes, args.seed, args.engine, obj)]
+            rows += per
+            default.append(per[0])
         print(f"{args.pushes} random pushes per extreme object, {args.engine}, preset {args.preset}; "
               f"reference: dt/4, 10x iterations")
         print(format_table(rows))
-        default = [r for r, c in zip(rows, cands * (len(rows) // len(cands))) if c == base.physics]
         bad = [r["object"] for r in default if not r["ok"]]
         print(f"default settings: {len(default) - len(bad)} of {len(default)} extreme objects meet the bar"
               + (f"; FAIL: {', '.join(bad)}" if bad else ""))

@@ -22,6 +22,7 @@ HIDDEN_FIELDS = OBJECT_FIELDS[3:]  # what a particle filter over the full hidden
 PROPERTIES = slice(0, 3)
 COM = slice(3, 5)
 DYNAMICS = slice(5, 7)
+HIDDEN = slice(3, 7)
 
 
 def object_rows(cfg: SimConfig, coms, properties=None, dynamics=None) -> np.ndarray:

@@ -158,8 +158,28 @@ def _mjx_model(cfg: SimConfig):
     return mjx.put_model(m), sim_model.block_body_id(m)
 
 
+def _mjx_run(cfg: SimConfig, mx, rel_angle, offset, half=None):
+    """Final block-frame qpos [7] and worst (tilt, lift) [2] of one push from the origin in the
+    (already edited) model ``mx``; ``half`` [3]: the object's half extents (None: `cfg.block`'s)."""
+    d = mjx.make_data(mx)
+    hz = cfg.block.half[2] if half is None else half[2]
+    qpos = jnp.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], jnp.float32).at[2].set(hz)
+    path = pusher_path(cfg, jnp.zeros(3, jnp.float32), rel_angle, offset, half=half)
+    d = d.replace(qpos=qpos, mocap_pos=path[:1])
+    d = mjx.forward(mx, d)
+
+    def step(carry, p):
+        d, worst = carry
+        d = mjx.step(mx, d.replace(mocap_pos=p[None]))
+        return (d, jnp.maximum(worst, jnp.stack(_tilt_and_lift(cfg, d.qpos, None if half is None else hz)))), None
+
+    (d, worst), _ = jax.lax.scan(step, (d, jnp.zeros(2)), path)
+    return d.qpos, worst
+
+
 def _mjx_push_one(cfg: SimConfig, mx, block_id, rel_angle, com, offset, fscale):
-    """Final block-frame qpos [7] and worst (tilt, lift) [2] of one push from the origin; under vmap."""
+    """`_mjx_run` of one push of `cfg.block` with COM [2]: MJX edits the COM and the one constant
+    derived from it, and the pair friction; under vmap."""
     friction = jnp.asarray(sim_model.pair_friction(cfg, np.ones(2)), jnp.float32)
     friction = friction.at[:, :2].multiply(fscale[:, None])
     com3 = jnp.array([com[0], com[1], sim_model.COM_Z], jnp.float32)
@@ -168,40 +188,15 @@ def _mjx_push_one(cfg: SimConfig, mx, block_id, rel_angle, com, offset, fscale):
         dof_invweight0=mx.dof_invweight0.at[:6].set(sim_model.free_dof_invweight0(cfg, com3)),
         pair_friction=friction,
     )
-    d = mjx.make_data(mx)
-    qpos = jnp.array([0.0, 0.0, cfg.block.half[2], 1.0, 0.0, 0.0, 0.0], jnp.float32)
-    path = pusher_path(cfg, jnp.zeros(3, jnp.float32), rel_angle, offset)
-    d = d.replace(qpos=qpos, mocap_pos=path[:1])
-    d = mjx.forward(mx, d)
-
-    def step(carry, p):
-        d, worst = carry
-        d = mjx.step(mx, d.replace(mocap_pos=p[None]))
-        return (d, jnp.maximum(worst, jnp.stack(_tilt_and_lift(cfg, d.qpos)))), None
-
-    (d, worst), _ = jax.lax.scan(step, (d, jnp.zeros(2)), path)
-    return d.qpos, worst
+    return _mjx_run(cfg, mx, rel_angle, offset)
 
 
 def _mjx_object_push_one(cfg: SimConfig, mx, rel_angle, obj, fields, offset, fscale):
-    """`_mjx_push_one` for one object row [7] whose model fields (`sim.model.object_fields`, one
-    object's slice) replace the base model's; under vmap."""
+    """`_mjx_run` of one push of an object row [7] whose model fields (`sim.model.object_fields`,
+    one object's slice) replace the base model's; under vmap."""
     friction = jnp.asarray(sim_model.pair_friction(cfg, np.ones(2)), jnp.float32)
     friction = friction.at[0, :2].set(obj[5]).at[:, :2].multiply(fscale[:, None])
-    mx = mx.replace(pair_friction=friction, **fields)
-    d = mjx.make_data(mx)
-    qpos = jnp.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], jnp.float32).at[2].set(obj[2])
-    path = pusher_path(cfg, jnp.zeros(3, jnp.float32), rel_angle, offset, half=obj[:3])
-    d = d.replace(qpos=qpos, mocap_pos=path[:1])
-    d = mjx.forward(mx, d)
-
-    def step(carry, p):
-        d, worst = carry
-        d = mjx.step(mx, d.replace(mocap_pos=p[None]))
-        return (d, jnp.maximum(worst, jnp.stack(_tilt_and_lift(cfg, d.qpos, obj[2])))), None
-
-    (d, worst), _ = jax.lax.scan(step, (d, jnp.zeros(2)), path)
-    return d.qpos, worst
+    return _mjx_run(cfg, mx.replace(pair_friction=friction, **fields), rel_angle, offset, half=obj[:3])
 
 
 @functools.lru_cache(maxsize=16)
