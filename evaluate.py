@@ -165,18 +165,9 @@ def _positive_float(s: str) -> float:
     return v
 
 
-def _setting(s: str) -> tuple[str, object]:
-    key, sep, value = s.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {s!r}")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
-
-
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     from npdpw.experiment import BUDGET_UNITS, ENGINES, PRESETS, TABLE_NAMES
+    from npdpw.experiment.config import parse_setting
 
     p.add_argument("--preset", default="quick",
                    help=f"experiment preset: {', '.join(PRESETS)} (default: quick, strip and ring, paper budgets 1 and 5 s, "
@@ -200,10 +191,11 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--engine", choices=("auto",) + ENGINES,
                    help="the world: auto (default: MJX on an accelerator, MuJoCo C on a CPU), mjx, or mujoco "
                         "(MuJoCo C; the same physics, about 10x faster on a CPU)")
-    p.add_argument("--search", nargs="+", type=_setting, metavar="KEY=VALUE",
+    p.add_argument("--search", nargs="+", type=parse_setting, metavar="KEY=VALUE",
                    help="search settings replacing the planners' defaults, e.g. k_action=1 final_action=visits "
-                        "rollout_extra=0 (DPWConfig fields and rollout_depth / rollout_policy / rollout_candidates "
-                        "/ rollout_extra; values are JSON: numbers, true/false, null, or text)")
+                        "rollout_extra=0 leaf_value=geodesic (DPWConfig fields and rollout_depth / rollout_policy / "
+                        "rollout_candidates / rollout_extra / leaf_value / leaf_speed; values are JSON: numbers, "
+                        "true/false, null, or text)")
     p.add_argument("--run", dest="checkpoint", help=f"training run folder with the models (default: {SHIPPED_RUN})")
     p.add_argument("--out", help="results folder (default: out/<preset>); an existing one of the same experiment resumes")
     p.add_argument("--workers", type=_int_at_least(0),

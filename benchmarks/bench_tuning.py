@@ -67,6 +67,24 @@ CANDIDATES: dict[str, dict] = {
     "random_rollout": {**OLD, "k_action": 1.0, "k_observation": 10.0, "alpha_observation": 0.5,
                        "final_action": "visits", "rollout_policy": "random"},
 }
+# Issue 17 (a planner that looks further), every field that any of its candidates changes written
+# out, so the named settings do not move when the defaults do. "alg1" is the paper's Algorithm 1
+# with the issue-10 tuning (the shipped default before issue 17).
+ALG1 = dict(max_depth=3, exploration=10.0, k_action=1.0, alpha_action=0.5, k_observation=10.0,
+            alpha_observation=0.5, normalize_q=False, final_action="visits", value_at_depth_limit=False,
+            rollout_depth=3, rollout_extra=0, rollout_policy="greedy", leaf_value="none", leaf_speed=0.1)
+CANDIDATES.update({
+    "alg1": ALG1,
+    # a cost-to-go at the leaves: the Eq. 1 return of reaching the goal at 0.1 m per push
+    "euclid": {**ALG1, "leaf_value": "euclidean", "value_at_depth_limit": True},
+    "geo": {**ALG1, "leaf_value": "geodesic", "value_at_depth_limit": True},
+    # ... with fewer outcomes per action node, so that belief nodes are revisited (a real tree)
+    "geo_tree": {**ALG1, "leaf_value": "geodesic", "value_at_depth_limit": True, "k_observation": 2.0,
+                 "alpha_observation": 0.25},
+    # ... and a deeper tree (5 pushes; the rollout still spans the tree's depth)
+    "geo_deep": {**ALG1, "leaf_value": "geodesic", "value_at_depth_limit": True, "k_observation": 2.0,
+                 "alpha_observation": 0.25, "max_depth": 5, "rollout_depth": 5},
+})
 BENT = os.path.join("sim", "tables_json", "bend.json")
 
 

@@ -54,10 +54,11 @@ from npdpw.search.base import Transition
 from sim import objects as sim_objects
 from sim.config import SimConfig, angle_wrap
 from sim.push import block_frame_outcome, compose
-from sim.tables import Table
+from sim.tables import DISTANCE_WEIGHT, GOAL_REWARD, Table
 
 TWO_PI = 2.0 * math.pi
 ROLLOUT_POLICIES = ("greedy", "random")
+LEAF_VALUES = ("none", "euclidean", "geodesic")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -80,6 +81,13 @@ class PushProblem:
       rollout_extra: None: every rollout runs ``rollout_depth`` pushes; k >= 0: the new node's
         remaining tree depth plus k pushes, at most ``rollout_depth`` (k = 0: Algorithm 1's
         ``Rollout(hao, d - 1)``, every return spans the tree's depth).
+      leaf_value: the cost-to-go heuristic added where a rollout stops short of a terminal pose
+        (`leaf`): "none" (Algorithm 1: the return of the rollout's pushes only), "euclidean" or
+        "geodesic" (the Eq. 1 return of reaching the goal at ``leaf_speed``, over the straight or
+        the within-table distance, `Table.geodesic_distance`). With a leaf value the greedy
+        rollout policy also scores a candidate by reward + gamma * leaf value.
+      leaf_speed: progress per push [m] the leaf heuristic assumes (> 0; the default block moves
+        about 0.11 m per push).
     """
 
     table: Table
@@ -89,17 +97,22 @@ class PushProblem:
     rollout_candidates: int = 8
     discount: float = 0.8
     rollout_extra: int | None = None
+    leaf_value: str = "none"
+    leaf_speed: float = 0.1
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
             raise TypeError(f"PushProblem.table must be a sim.tables.Table, got {type(self.table).__name__}")
-        self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra)
+        self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra,
+                           self.leaf_value, self.leaf_speed)
+        object.__setattr__(self, "leaf_speed", float(self.leaf_speed))
         if not (0.0 < self.discount <= 1.0):
             raise ValueError(f"PushProblem.discount must be in (0, 1], got {self.discount!r}")
         object.__setattr__(self, "com_range", tuple(float(v) for v in self.com_range))
 
     @staticmethod
-    def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra) -> None:
+    def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
+                      leaf_speed=0.1) -> None:
         """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
         if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
             raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
@@ -109,6 +122,11 @@ class PushProblem:
             raise ValueError(f"PushProblem.rollout_candidates must be an int >= 1, got {rollout_candidates!r}")
         if rollout_extra is not None and not (isinstance(rollout_extra, int) and rollout_extra >= 0):
             raise ValueError(f"PushProblem.rollout_extra must be None or an int >= 0, got {rollout_extra!r}")
+        if leaf_value not in LEAF_VALUES:
+            raise ValueError(f"PushProblem.leaf_value must be one of {LEAF_VALUES}, got {leaf_value!r}")
+        if not (isinstance(leaf_speed, (int, float)) and not isinstance(leaf_speed, bool)
+                and math.isfinite(leaf_speed) and leaf_speed > 0):
+            raise ValueError(f"PushProblem.leaf_speed must be a number of metres per push > 0, got {leaf_speed!r}")
 
     def reward(self, pose: jax.Array) -> jax.Array:
         """Eq. 1 at poses [..., 3] -> [...]."""
@@ -123,39 +141,72 @@ class PushProblem:
         """World push angles uniform in [0, 2 pi)."""
         return jax.random.uniform(key, shape, jnp.float32, 0.0, TWO_PI)
 
+    def leaf(self, pose: jax.Array) -> jax.Array:
+        """Cost-to-go heuristic V(pose) at poses [..., 3] -> [...] (0 with ``leaf_value`` "none").
+
+        The Eq. 1 return of a block that from here gains ``leaf_speed`` v per push towards the goal
+        along the ``leaf_value`` distance g: n = max(g - goal radius, 0) / v pushes (continuous),
+        V = GOAL gamma^max(n - 1, 0) - DIST sum_{k=1..n} gamma^(k-1) (g - v k). Eq. 1 stays the
+        objective (every reward in the tree is Eq. 1); V only values the pushes after the horizon,
+        so a pose across a hole is not near the goal (geodesic) and a fall forfeits the goal.
+        """
+        if self.leaf_value == "none":
+            return jnp.zeros(pose.shape[:-1], jnp.float32)
+        xy = pose[..., :2]
+        g = self.table.geodesic_distance(xy) if self.leaf_value == "geodesic" else self.table.goal_distance(xy)
+        v, gamma = self.leaf_speed, self.discount
+        n = jnp.maximum(g - self.table.goal_radius, 0.0) / v
+        if gamma < 1.0:
+            gn = gamma ** n
+            s0 = (1.0 - gn) / (1.0 - gamma)  # sum_{k=1..n} gamma^(k-1)
+            s1 = (1.0 - (n + 1.0) * gn + n * gn * gamma) / (1.0 - gamma) ** 2  # sum k gamma^(k-1)
+        else:
+            s0, s1 = n, n * (n + 1.0) / 2.0
+        goal = GOAL_REWARD * gamma ** jnp.maximum(n - 1.0, 0.0)
+        return (goal - DISTANCE_WEIGHT * (g * s0 - v * s1)).astype(jnp.float32)
+
     def rollout(self, key: jax.Array, pose: jax.Array, predict, steps=None) -> jax.Array:
         """Discounted return of ``steps`` (scalar int <= ``rollout_depth``; None: all) pushes from
-        ``pose`` [3] (one belief, no batch); it stops at a terminal pose.
+        ``pose`` [3] (one belief, no batch); it stops at a terminal pose, and where it stops short
+        of one it adds gamma^pushes `leaf` (pose).
 
         ``predict(pose [3], angles [K]) -> Gaussian(mean [K, 3], std [K, 3])`` gives the model's
         block-frame outcomes of K world-angle pushes from ``pose``. The greedy policy picks the
-        angle whose mean outcome has the best Eq. 1 reward, then samples that outcome.
+        angle whose mean outcome has the best Eq. 1 reward (plus gamma `leaf` with a leaf value),
+        then samples that outcome.
         """
+        live0 = ~self.terminal(pose)
         if self.rollout_depth == 0:
-            return jnp.zeros((), jnp.float32)
+            return jnp.where(live0, self.leaf(pose), 0.0)
         k = self.rollout_candidates if self.rollout_policy == "greedy" else 1
+        use_leaf = self.leaf_value != "none"
 
         def body(carry, xs):
-            pose, ret, disc, alive = carry
+            pose, ret, disc, live = carry
             key, i = xs
-            if steps is not None:
-                alive = alive & (i < steps)
+            active = live if steps is None else live & (i < steps)
             k_a, k_o = jax.random.split(key)
             g = predict(pose, self.random_angles(k_a, (k,)))
             if k > 1:  # one-hot select (cheaper than a gather under vmap on CPU)
-                pick = jax.nn.one_hot(jnp.argmax(self.reward(compose(pose[None], g.mean))), k, dtype=g.mean.dtype)
+                ahead = compose(pose[None], g.mean)
+                score = self.reward(ahead) + (self.discount * jnp.where(self.terminal(ahead), 0.0, self.leaf(ahead))
+                                              if use_leaf else 0.0)
+                pick = jax.nn.one_hot(jnp.argmax(score), k, dtype=g.mean.dtype)
                 mean, std = pick @ g.mean, pick @ g.std
             else:
                 mean, std = g.mean[0], g.std[0]
             new = compose(pose, mean + std * jax.random.normal(k_o, mean.shape, mean.dtype))
-            r = self.reward(new)
-            ret = ret + jnp.where(alive, disc * r, 0.0)
-            alive = alive & ~self.terminal(new)
-            return (new, ret, disc * self.discount, alive), None
+            ret = ret + jnp.where(active, disc * self.reward(new), 0.0)
+            live = jnp.where(active, ~self.terminal(new), live)
+            pose = jnp.where(active, new, pose)
+            disc = jnp.where(active, disc * self.discount, disc)
+            return (pose, ret, disc, live), None
 
-        init = (pose, jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32), ~self.terminal(pose))
+        init = (pose, jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32), live0)
         xs = (jax.random.split(key, self.rollout_depth), jnp.arange(self.rollout_depth))
-        (_, ret, _, _), _ = jax.lax.scan(body, init, xs, unroll=True)
+        (end, ret, disc, live), _ = jax.lax.scan(body, init, xs, unroll=True)
+        if use_leaf:  # where the rollout stopped short of a terminal pose: + gamma^pushes V(end)
+            ret = ret + jnp.where(live, disc * self.leaf(end), 0.0)
         return ret
 
 
@@ -346,9 +397,17 @@ def _pft_model(problem: PushProblem) -> ParticleModel:
             return problem.random_angles(key, (1,))
         angles = problem.random_angles(key, (problem.rollout_candidates,))
         mean = _sup_predict(sup, s[3:], angle_wrap(angles - s[2])).mean
-        return angles[jnp.argmax(problem.reward(compose(s[None, :3], mean)))][None]
+        ahead = compose(s[None, :3], mean)
+        score = problem.reward(ahead)
+        if problem.leaf_value != "none":  # as `PushProblem.rollout`: reward + gamma V
+            score = score + problem.discount * jnp.where(problem.terminal(ahead), 0.0, problem.leaf(ahead))
+        return angles[jnp.argmax(score)][None]
 
-    return ParticleModel(generate, log_likelihood, reward, sample_action, is_terminal, propagate, rollout_action)
+    def leaf_value(sup, s):
+        return problem.leaf(s[:3])
+
+    return ParticleModel(generate, log_likelihood, reward, sample_action, is_terminal, propagate, rollout_action,
+                         leaf_value if problem.leaf_value != "none" else None)
 
 
 def pft_belief_model(problem: PushProblem, filter_config: ParticleFilterConfig = ParticleFilterConfig()) -> ParticleBeliefModel:
@@ -666,7 +725,8 @@ def is_planner(name: str) -> bool:
 # Rollout settings of the pushing planners (`PushProblem` fields; `make_agent` keywords): greedy
 # rollouts to the depth limit, as Algorithm 1 (rollout_extra 0: a node at remaining depth d rolls
 # out d pushes, so every return spans the tree's 3 pushes; tuned, see DEFAULT_DPW).
-DEFAULT_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0)
+DEFAULT_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0,
+                       leaf_value="none", leaf_speed=0.1)
 
 
 def search_settings(settings: dict[str, Any] | None) -> tuple[DPWConfig, dict[str, Any]]:
@@ -691,8 +751,9 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                *, rollout_depth: int = DEFAULT_ROLLOUT["rollout_depth"],
                rollout_policy: str = DEFAULT_ROLLOUT["rollout_policy"],
                rollout_candidates: int = DEFAULT_ROLLOUT["rollout_candidates"],
-               rollout_extra: int | None = DEFAULT_ROLLOUT["rollout_extra"], max_history: int = 10,
-               filter_config: ParticleFilterConfig = ParticleFilterConfig()):
+               rollout_extra: int | None = DEFAULT_ROLLOUT["rollout_extra"],
+               leaf_value: str = DEFAULT_ROLLOUT["leaf_value"], leaf_speed: float = DEFAULT_ROLLOUT["leaf_speed"],
+               max_history: int = 10, filter_config: ParticleFilterConfig = ParticleFilterConfig()):
     """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
     ``oracle``, ``greedy`` or ``random``.
 
@@ -702,7 +763,7 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
     """
     discount = (dpw or DEFAULT_DPW).discount
     problem = PushProblem(table, models.sim.com_range, rollout_depth, rollout_policy, rollout_candidates,
-                          discount=discount, rollout_extra=rollout_extra)
+                          discount=discount, rollout_extra=rollout_extra, leaf_value=leaf_value, leaf_speed=leaf_speed)
 
     def need(model, what):
         if model is None:

@@ -26,6 +26,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from npdpw.experiment.config import parse_setting
+
 # Paper Table I: simulations at 1 / 5 / 10 s (PyBullet-era planner, their machine).
 PAPER = {
     "npt": {1.0: 325.3, 5.0: 2291.0, 10.0: 4807.0},
@@ -37,16 +39,18 @@ DEFAULT_PLANNERS = ("npt", "pft10", "pft30", "pft100")
 
 
 def measure(make, budgets, plans: int, seed: int = 0, progress=None) -> list[dict[str, Any]]:
-    """Rows {budget, sims_mean, sims_std, model_share, tree_us_per_sim, plans} for one planner.
+    """Rows {budget, sims_mean, sims_std, model_share, tree_us_per_sim, plans, tree} for one planner
+    (``tree``: what the searches built, means per plan of `tree_summary`).
 
     ``make(budget) -> (agent, belief)`` builds the agent for a budget (compiled, warmed up).
     """
     rows = []
     for budget in budgets:
         agent, belief = make(budget)
-        sims, model, elapsed = [], [], []
+        sims, model, elapsed, trees = [], [], [], []
         for i in range(plans):
             res = agent.act(jax.random.key(seed * 100_003 + i), belief).plan
+            trees.append(tree_summary(res.stats))
             sims.append(res.num_simulations)
             model.append(res.model_time)
             elapsed.append(res.elapsed)
@@ -58,8 +62,17 @@ def measure(make, budgets, plans: int, seed: int = 0, progress=None) -> list[dic
             "budget": float(budget), "sims_mean": float(sims_a.mean()), "sims_std": float(sims_a.std()),
             "elapsed_mean": float(el.mean()), "model_share": float(np.sum(model) / np.sum(el)),
             "tree_us_per_sim": float(1e6 * tree.mean()), "plans": plans,
+            "tree": {k: float(np.mean([t[k] for t in trees])) for k in trees[0]},
         })
     return rows
+
+
+def tree_summary(stats) -> dict[str, float]:
+    """The figures of a `npdpw.search.TreeStats` that say how deep a search looked: deepest node,
+    belief nodes below the root visited (a simulation went on from them) and revisited (two or
+    more did), root actions, outcome children per root action, encoder calls."""
+    return {"depth": stats.depth, "visited": sum(stats.visited[1:]), "revisited": sum(stats.revisited[1:]),
+            "root_actions": stats.root_actions, "outcomes": stats.outcomes_root, "prepared": stats.prepared}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -70,8 +83,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plans", type=int, default=10, help="plans averaged per cell (default: 10, as the paper)")
     p.add_argument("--table", default="open", help="table whose start pose is planned from (default: open)")
     p.add_argument("--seed", type=int, default=0, help="seed of the plans' keys and the particles")
-    p.add_argument("--rollout-policy", default="greedy", choices=("greedy", "random"), help="rollout policy at new nodes (default: greedy)")
-    p.add_argument("--rollout-depth", type=int, default=3, help="rollout pushes at new nodes (default: 3)")
+    p.add_argument("--rollout-policy", choices=("greedy", "random"), help="rollout policy at new nodes (default: the search settings')")
+    p.add_argument("--rollout-depth", type=int, help="rollout pushes at new nodes (default: the search settings')")
+    p.add_argument("--search", nargs="+", type=parse_setting, metavar="KEY=VALUE", default=[],
+                   help="search settings replacing the planners' defaults (as `evaluate.py run --search`), e.g. "
+                        "leaf_value=geodesic; the named settings of `npdpw.pushing.SEARCH_PRESETS` with preset=NAME")
     p.add_argument("--profile", action="store_true", help="instead: cProfile one plan per planner and batch at the first budget, top 20 by own time")
     p.add_argument("--out", help="also write the results JSON here (e.g. out/throughput.json, which `evaluate.py report` reads)")
     p.add_argument("--json", action="store_true", help="print the results as JSON on the last line")
@@ -82,7 +98,7 @@ def _check(args) -> None:
 
     if any(not (math.isfinite(b) and b > 0) for b in args.budgets):
         raise ValueError(f"--budgets must be > 0 seconds, got {args.budgets}")
-    if args.rollout_depth < 0:
+    if args.rollout_depth is not None and args.rollout_depth < 0:
         raise ValueError(f"--rollout-depth must be >= 0, got {args.rollout_depth}")
     if args.plans < 1:
         raise ValueError(f"--plans must be >= 1, got {args.plans}")
@@ -106,6 +122,15 @@ def format_table(results: dict[str, Any]) -> str:
         tree = np.mean([c["tree_us_per_sim"] for c in r["cells"]])
         ref = " / ".join(f"{paper[b]:g}" if b in paper else "-" for b in budgets)
         lines.append(f"| {r['planner']} | {r['batch']} | {cells} | {share:.0%} | {tree:.0f} | {ref} |")
+    lines += ["", "What the searches built, mean per plan (depth: deepest belief node, root 0; visited / revisited: "
+              "belief nodes below the root that one / two or more simulations went on from):", "",
+              "| planner | batch | budget | depth | visited | revisited | root actions | outcomes / root action "
+              "| encoder calls |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in results["rows"]:
+        for c in r["cells"]:
+            t = c["tree"]
+            lines.append(f"| {r['planner']} | {r['batch']} | {c['budget']:g} s | {t['depth']:.2f} | {t['visited']:.1f} "
+                         f"| {t['revisited']:.1f} | {t['root_actions']:.1f} | {t['outcomes']:.1f} | {t['prepared']:.1f} |")
     lines.append("")
     for name, ratios in results["batched_over_batch1"].items():
         lines.append(f"{name}: batched / batch 1 = " + ", ".join(f"{x:.1f}x at {b:g} s" for b, x in zip(budgets, ratios)))
@@ -124,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
     pushing.use_sync_dispatch()
     models = pushing.load_models(args.run)
     table = get_table(args.table)
-    batches = args.batch or sorted({1, pushing.DEFAULT_DPW.batch_size})
+    batches = args.batch or sorted({1, pushing.search_settings(dict(args.search))[0].batch_size})
     key = jax.random.key(args.seed)
     pose = np.asarray(table.start, np.float32)
     true_com = np.zeros(2, np.float32)
@@ -132,13 +157,15 @@ def run(args: argparse.Namespace) -> int:
     total = len(args.planners) * len(batches) * (1 if args.profile else len(args.budgets) * args.plans)
     bar = tqdm(total=total, desc="throughput", unit="plan", mininterval=1.0)
     t0 = time.perf_counter()
+    base_dpw, rollout = pushing.search_settings(dict(args.search))
+    rollout.update({k: v for k, v in (("rollout_depth", args.rollout_depth), ("rollout_policy", args.rollout_policy))
+                    if v is not None})
     for name in args.planners:
         for b in batches:
-            dpw = pushing.DEFAULT_DPW.replace(batch_size=b)
+            dpw = base_dpw.replace(batch_size=b)
 
             def make(budget, name=name, dpw=dpw):
-                agent = pushing.make_agent(name, table, models, budget=budget, dpw=dpw,
-                                           rollout_depth=args.rollout_depth, rollout_policy=args.rollout_policy)
+                agent = pushing.make_agent(name, table, models, budget=budget, dpw=dpw, **rollout)
                 belief = agent.reset(key, pose, true_com)  # compiles (once per planner and batch)
                 agent.act(jax.random.key(10**6), belief)  # one warm-up plan (caches, allocator)
                 return agent, belief
@@ -169,8 +196,8 @@ def run(args: argparse.Namespace) -> int:
     results = {
         "budgets": [float(b) for b in args.budgets], "rows": rows, "batched_over_batch1": ratios,
         "paper": {k: {str(b): v for b, v in d.items()} for k, d in PAPER.items()},
-        "table": table.name, "run": args.run, "rollout": {"policy": args.rollout_policy, "depth": args.rollout_depth}, "plans": args.plans, "seed": args.seed,
-        "dpw": pushing.DEFAULT_DPW.to_dict(), "wall_seconds": time.perf_counter() - t0,
+        "table": table.name, "run": args.run, "rollout": rollout, "plans": args.plans, "seed": args.seed,
+        "dpw": base_dpw.to_dict(), "wall_seconds": time.perf_counter() - t0,
         "device": str(jax.devices()[0]),
     }
     print(format_table(results))

@@ -18,6 +18,7 @@ Sizes: the default block is 10 cm wide and one push moves it about 11 cm, so the
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -98,6 +99,23 @@ class Table:
         """True where points [..., 2] are within the goal radius and on the table. numpy or jax."""
         return (self.goal_distance(xy) <= self.goal_radius) & self.on_table(xy)
 
+    def geodesic_distance(self, xy):
+        """Shortest distance [m] from block centres [..., 2] to the goal *within* the table (around
+        holes and bends), bilinear on a 1 cm grid computed once per table (`geodesic_grid`);
+        points off the table get the distance of the nearest table cell plus the way to it.
+        numpy or jax (jittable: the grid is a constant)."""
+        xp = array_module(xy)
+        (x0, y0), h, grid = geodesic_grid(self)
+        g = xp.asarray(grid, dtype=xy.dtype)
+        ny, nx = grid.shape
+        fx = xp.clip((xy[..., 0] - x0) / h, 0.0, nx - 1.0)
+        fy = xp.clip((xy[..., 1] - y0) / h, 0.0, ny - 1.0)
+        ix = xp.clip(xp.floor(fx).astype(np.int32), 0, nx - 2)
+        iy = xp.clip(xp.floor(fy).astype(np.int32), 0, ny - 2)
+        tx, ty = fx - ix, fy - iy
+        return ((1 - ty) * ((1 - tx) * g[iy, ix] + tx * g[iy, ix + 1])
+                + ty * ((1 - tx) * g[iy + 1, ix] + tx * g[iy + 1, ix + 1]))
+
     def progress(self, xy):
         """Fraction of the start-to-goal distance covered (1 at the goal, <0 if further away)."""
         d0 = math.dist(self.start[:2], self.goal)
@@ -143,6 +161,55 @@ class Table:
             raise TableError(f"{source}: {e}") from None
         except TypeError:
             raise TableError(f"{source}: field 'polygons'/'holes' must be lists of [x, y] lists") from None
+
+
+GEODESIC_RESOLUTION = 0.01  # m, grid step of `geodesic_grid`
+# 32-connected moves (every step of at most 3 cells whose direction is not a multiple of a shorter
+# one): path lengths within about 1% of the Euclidean distance in open space (8-connected: 8%).
+_MOVES = tuple((dx, dy) for dx in range(-3, 4) for dy in range(-3, 4)
+               if (dx, dy) != (0, 0) and math.gcd(abs(dx), abs(dy)) == 1)
+
+
+def _relax(dist: np.ndarray, free: np.ndarray, h: float) -> np.ndarray:
+    """Bellman-Ford sweeps over the grid until no distance changes: dist [ny, nx] (inf where
+    unknown) lowered through ``free`` cells only (cells outside ``free`` keep their value)."""
+    ny, nx = dist.shape
+    pad = 3
+    while True:
+        big = np.full((ny + 2 * pad, nx + 2 * pad), np.inf)
+        big[pad:pad + ny, pad:pad + nx] = dist
+        best = dist.copy()
+        for dx, dy in _MOVES:
+            nb = big[pad + dy:pad + dy + ny, pad + dx:pad + dx + nx]
+            np.minimum(best, nb + h * math.hypot(dx, dy), out=best, where=free)
+        if np.array_equal(best, dist):
+            return dist
+        dist = best
+
+
+@functools.lru_cache(maxsize=64)
+def geodesic_grid(table: Table, resolution: float = GEODESIC_RESOLUTION):
+    """((x0, y0), h, grid [ny, nx] float32): the geodesic distance [m] to the goal at cell centres
+    x0 + i h, y0 + j h over the table's bounds (plus a 2-cell margin), moving only over table
+    cells; off-table cells hold the nearest table cell's distance plus the way to it (so lookups
+    stay smooth at the edges; a block there has fallen and its value is not used).
+    About 0.1-0.5 s per table, once (cached)."""
+    xmin, ymin, xmax, ymax = table.bounds
+    h = float(resolution)
+    x0, y0 = xmin - 2 * h, ymin - 2 * h
+    nx, ny = int(math.ceil((xmax - x0) / h)) + 3, int(math.ceil((ymax - y0) / h)) + 3
+    xs, ys = x0 + h * np.arange(nx), y0 + h * np.arange(ny)
+    cx, cy = np.meshgrid(xs, ys)
+    on = np.asarray(table.on_table(np.stack([cx, cy], -1)))
+    goal = np.asarray(table.goal)
+    dist = np.full((ny, nx), np.inf)
+    near = on & (np.hypot(cx - goal[0], cy - goal[1]) <= 1.5 * h)  # seeds: the cells around the goal
+    dist[near] = np.hypot(cx - goal[0], cy - goal[1])[near]
+    dist = _relax(dist, on, h)
+    dist[~on] = np.inf  # table cells cut off from the goal stay inf until the fill below
+    dist = _relax(dist, ~on, h)
+    dist[~np.isfinite(dist)] = np.nanmax(np.where(np.isfinite(dist), dist, np.nan))
+    return (float(x0), float(y0)), h, dist.astype(np.float32)
 
 
 def _floats(v, n, field):

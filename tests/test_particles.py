@@ -6,6 +6,7 @@ Toy: a 1-D random walk s' = s + a + N(0, q^2) observed as o = s' + N(0, r^2); th
 
 from __future__ import annotations
 
+import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -342,3 +343,20 @@ def test_rollout_steps_helper():
     assert pf.rollout_steps(3, 2, jnp.array([0, 1, 2]), 3).tolist() == [2, 3, 3]
     assert pf.rollout_steps(3, 1, None, 2).tolist() == [1, 1]
     assert pf.rollout_steps(3, 5, None, 1).tolist() == [3]
+
+
+def test_rollout_adds_the_leaf_value_where_it_stops_on_a_non_terminal_state():
+    """With ``ParticleModel.leaf_value`` V, a rollout that uses up its steps on a non-terminal
+    state adds discount^steps V(end); one that reaches a terminal state adds nothing; with
+    rollout_depth 0 the value is V of the new state itself."""
+    leafy = dataclasses.replace(LINE, leaf_value=lambda p, s: 100.0 + s[0])
+    starts = np.array([0.0, 0.0, 2.0, 4.0], np.float32)  # new states 1, 1, 3, 5 (5 is terminal)
+    depths = np.array([0, 2, 2, 2], np.int32)
+    b = pf.batch_beliefs([pf.init(np.full((3, 1), s, np.float32)) for s in starts])
+    tr = jax.jit(ParticleBeliefModel(leafy, rollout_depth=3, rollout_discount=0.5, rollout_extra=0).step)(
+        None, jax.random.key(7), b, jnp.ones((4, 1)), jnp.asarray(depths))
+    # From 1, 0 steps: V(1) = 101. From 1, 2 steps: 2 + .5 * 3 + .25 V(3) = 3.5 + 25.75.
+    # From 3: 4, then 5 is terminal (counted, no V). From 5 (terminal): 0.
+    np.testing.assert_allclose(tr.value, [101.0, 3.5 + 0.25 * 103.0, 4.0 + 0.5 * 5.0, 0.0], rtol=1e-6)
+    flat = jax.jit(ParticleBeliefModel(leafy, rollout_depth=0).step)(None, jax.random.key(7), b, jnp.ones((4, 1)))
+    np.testing.assert_allclose(flat.value, [101.0, 101.0, 103.0, 0.0], rtol=1e-6)

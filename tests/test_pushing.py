@@ -319,6 +319,63 @@ def test_rollout_discounts_limits_steps_and_stops_at_terminal(policy):
     assert float(pushing.PushProblem(STRIP, rollout_depth=0).rollout(key, start, _forward)) == 0.0
 
 
+@pytest.mark.parametrize("leaf", ["euclidean", "geodesic"])
+def test_rollout_adds_the_leaf_value_where_it_stops_short_of_a_terminal_pose(leaf):
+    """gamma^pushes V(end pose) is added where the rollout ends on the table (steps used up) and
+    not where it ends terminal (fell, or reached the goal: the goal's reward is already in)."""
+    problem = pushing.PushProblem(STRIP, rollout_depth=3, discount=0.8, leaf_value=leaf, leaf_speed=0.1)
+    key = jax.random.key(0)
+    run = jax.jit(lambda pose, steps: problem.rollout(key, pose, _forward, steps))
+    v = lambda x, y: float(problem.leaf(jnp.array([x, y, 0.0], jnp.float32)))
+    start = jnp.array([-0.75, 0.0, 0.0], jnp.float32)
+    assert float(run(start, 0)) == pytest.approx(v(-0.75, 0.0), rel=1e-5)
+    assert float(run(start, 1)) == pytest.approx(-14.0 + 0.8 * v(-0.65, 0.0), rel=1e-4)
+    full = -14.0 + 0.8 * -13.0 + 0.64 * -12.0 + 0.512 * v(-0.45, 0.0)
+    assert float(run(start, 3)) == pytest.approx(full, rel=1e-4)
+    side = jnp.array([0.0, 0.02, math.pi / 2], jnp.float32)  # falls on the second push: no leaf value
+    assert float(run(side, 3)) == pytest.approx(_eq1(0.0, 0.12) + 0.8 * _eq1(0.0, 0.22), abs=1e-3)
+    near = jnp.array([0.5, 0.0, 0.0], jnp.float32)  # into the goal: +10000 once, no leaf value after it
+    assert float(run(near, 3)) == pytest.approx(10000.0 - 1.5, abs=1e-2)
+    assert float(run(jnp.array([0.0, 0.5, 0.0], jnp.float32), 3)) == 0.0  # from off the table
+    # V: the goal's reward, discounted by the pushes to reach it at 0.1 m each, less Eq. 1 on the way.
+    assert v(0.75 - 0.2, 0.0) == pytest.approx(10000.0, rel=1e-4)  # at the goal radius: n = 0
+    n = 0.5 / 0.1  # 0.7 m from the goal: 5 pushes to its radius
+    dist = sum(0.8 ** (k - 1) * (0.7 - 0.1 * k) for k in range(1, 6))
+    assert v(0.05, 0.0) == pytest.approx(10000.0 * 0.8 ** (n - 1) - 10.0 * dist, rel=1e-4)
+    xs = np.linspace(-0.75, 0.5, 6)
+    assert np.all(np.diff([v(x, 0.0) for x in xs]) > 0)  # nearer the goal is worth more
+    assert float(pushing.PushProblem(STRIP, rollout_depth=0, leaf_value=leaf).rollout(key, start, _forward)) == \
+        pytest.approx(v(-0.75, 0.0), rel=1e-5)
+
+
+def test_geodesic_leaf_value_sees_the_bend_and_the_planners_share_it(models):
+    """On the bend a pose across the table's missing corner is nearer the goal in a straight line but
+    worth less by the geodesic value; NPT-DPW's and PFT-DPW's rollouts both add it."""
+    bend = get_table("sim/tables_json/bend.json")
+    geo = pushing.PushProblem(bend, leaf_value="geodesic")
+    euc = pushing.PushProblem(bend, leaf_value="euclidean")
+    # across: nearer the goal in a straight line than along, but further from it along the corridor
+    along, across = jnp.array([-0.2, 0.0, 0.0]), jnp.array([-0.3, 0.12, 0.0])
+    assert float(bend.goal_distance(across[:2])) < float(bend.goal_distance(along[:2]))
+    assert float(euc.leaf(across)) > float(euc.leaf(along))
+    assert float(geo.leaf(across)) < float(geo.leaf(along))
+    for name in ("npt", "oracle"):
+        agent = pushing.make_agent(name, bend, models, dpw=DPW, leaf_value="geodesic")
+        assert agent.problem.leaf_value == "geodesic"
+    pft = pushing.make_agent("oracle", bend, models, dpw=DPW, leaf_value="geodesic")
+    assert pft.belief_model.model.leaf_value is not None
+    assert pushing.make_agent("oracle", bend, models, dpw=DPW).belief_model.model.leaf_value is None
+
+
+@pytest.mark.parametrize("field,value", [("leaf_value", "astar"), ("leaf_speed", 0.0), ("leaf_speed", "fast"),
+                                         ("leaf_speed", float("nan"))])
+def test_bad_leaf_settings_are_refused_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=f"PushProblem.{field}"):
+        pushing.search_settings({field: value})
+    with pytest.raises(ValueError, match=f"PushProblem.{field}"):
+        pushing.PushProblem(STRIP, **{field: value})
+
+
 # ----------------------------------------------------------------------------------------------
 # The shipped search settings (`DEFAULT_DPW`), not the small test config above.
 

@@ -452,3 +452,36 @@ def test_prepare_runs_once_before_a_nodes_first_expansion(batch):
     assert all(ready[h] == 1.0 for h in expanded)  # the stored belief is the prepared one
     leaves = [h for h in range(tree.num_belief_nodes) if tree.b_node[h] is None]
     assert leaves and all(ready[h] == 0.0 for h in leaves)  # leaves never paid for it
+
+
+def _stats_by_hand(res: PlanResult, max_depth: int) -> tuple[list[int], list[int], int]:
+    """(nodes visited per depth, revisited per depth, deepest node) recounted from the tree."""
+    tree = res.tree
+    depth = [max_depth - d for d in tree.b_depth]
+    visited = [sum(1 for h, dh in enumerate(depth) if dh == k and tree.b_visits[h] >= 1) for k in range(max_depth + 1)]
+    revisited = [sum(1 for h, dh in enumerate(depth) if dh == k and tree.b_visits[h] >= 2)
+                 for k in range(max_depth + 1)]
+    return visited, revisited, max(depth)
+
+
+@pytest.mark.parametrize("batch", [1, 8])
+def test_tree_stats_say_deep_when_deep_and_flat_when_flat(batch):
+    """A search built to be deep (one outcome per action node, few actions: every simulation goes
+    on below the root) reports visits at every depth; one built to be flat (an outcome per visit,
+    as the shipped k_observation 10 makes below about 100 visits) reports none below the root."""
+    toy = KalmanToy()
+    deep = make(toy, num_simulations=200, max_depth=4, batch_size=batch, k_action=1.0, alpha_action=0.25,
+                k_observation=1.0, alpha_observation=0.0).plan(None, jax.random.key(0), BELIEF)
+    flat = make(toy, num_simulations=200, max_depth=4, batch_size=batch, k_action=1.0, alpha_action=0.5,
+                k_observation=10.0, alpha_observation=0.5).plan(None, jax.random.key(0), BELIEF)
+    for res in (deep, flat):
+        visited, revisited, depth = _stats_by_hand(res, 4)
+        s = res.stats
+        assert (s.visited, s.revisited, s.depth) == (visited, revisited, depth)
+        assert sum(s.nodes) == res.num_belief_nodes and s.root_actions == len(res.root_n)
+        assert s.to_dict() == res.summary()["tree"]
+    assert deep.stats.depth == 4 and all(v > 0 for v in deep.stats.visited[:4])
+    assert deep.stats.revisited[3] > 0 and deep.stats.outcomes_root <= 2.0  # widen while |C(ha)| <= 1
+    assert flat.stats.depth == 1 and flat.stats.visited_below_root == 0 and sum(flat.stats.revisited[1:]) == 0
+    assert flat.stats.outcomes_root > 5  # every visit of a root action made a new outcome
+    assert flat.stats.nodes[1] == flat.num_belief_nodes - 1

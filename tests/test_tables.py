@@ -118,3 +118,26 @@ def test_maps_cli_draws_pngs_and_refuses_overwrite(tmp_path, capsys):
     assert maps.main(["--out", str(out)]) == 2
     assert "exists" in capsys.readouterr().err
     assert maps.main(["--out", str(out), "--table", "nope"]) == 2
+
+
+def test_geodesic_distance_goes_round_bends_and_holes():
+    """Within 3% of the true shortest path on the table (16-connected 1 cm grid), equal to the
+    straight line where it is clear, and longer than it where a hole or a bend is in the way."""
+    import jax
+    import jax.numpy as jnp
+
+    open_t, ring, bend = get_table("open"), get_table("ring"), get_table("sim/tables_json/bend.json")
+    pts = np.array([[-0.75, 0.0], [0.0, 0.3], [0.6, -0.5], [0.75, 0.0]])
+    assert np.allclose(open_t.geodesic_distance(pts), open_t.goal_distance(pts), rtol=0.03, atol=0.01)
+    # The bend: from the start the way runs past the inner corner (0.15, 0.15) to the goal.
+    start, corner, goal = np.array([-0.75, 0.0]), np.array([0.15, 0.15]), np.array(bend.goal)
+    true = np.linalg.norm(corner - start) + np.linalg.norm(goal - corner)
+    geo = float(bend.geodesic_distance(start))
+    assert true <= geo <= 1.03 * true and geo > 1.15 * float(bend.goal_distance(start))
+    # The ring: opposite the goal, round the hole (an arc of at least the inner radius), not across it.
+    across = np.array([-0.7 * np.cos(np.radians(60)), -0.7 * np.sin(np.radians(60))])
+    arc = 0.55 * np.pi  # half way round at the inner radius: a lower bound of the way round
+    assert float(ring.geodesic_distance(across)) >= arc > 1.2 * float(ring.goal_distance(across))
+    # Jittable, float32, and equal to numpy.
+    got = jax.jit(ring.geodesic_distance)(jnp.asarray(pts, jnp.float32))
+    assert got.dtype == jnp.float32 and np.allclose(got, ring.geodesic_distance(pts), atol=1e-5)

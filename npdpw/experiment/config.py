@@ -158,6 +158,21 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def parse_setting(s: str) -> tuple[str, Any]:
+    """A ``KEY=VALUE`` search setting from the command line: the value read as JSON (numbers,
+    true/false, null), else kept as text. argparse's ``type`` for ``--search``."""
+    import argparse
+    import json
+
+    key, sep, value = s.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {s!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
 def default_workers(preset_name: str) -> int:
     """The preset's worker processes on this machine: PRESET_WORKERS capped at the usable cores
     (0, in this process, when only one core is usable)."""

@@ -17,7 +17,14 @@ SUMMARY_MD, SUMMARY_CSV, PAIRED_CSV = "summary.md", "summary.csv", "paired.csv"
 SUMMARY_FIELDS = ("table", "planner", "budget", "budget_unit", "trials", "crashed", "progress_mean", "progress_se",
                   "progress_lo", "progress_hi",
                   "fall_rate", "goal_rate", "tipped_rate", "steps_mean", "sims_per_step", "plan_time_per_step",
-                  "wall_time_per_step")
+                  "wall_time_per_step", "us_per_sim", *(f"tree_{k}" for k in ("depth", "visited", "revisited",
+                                                                               "root_actions", "outcomes", "prepared")))
+# What the search built, per plan (records' ``tree``, `npdpw.search.TreeStats`): the mean deepest
+# node, belief nodes below the root that a simulation went on from (visited) and that two or more
+# did (revisited), root actions, outcome children per root action, and encoder calls (prepared).
+_TREE = {"depth": lambda t: t["depth"], "visited": lambda t: sum(t["visited"][1:]),
+         "revisited": lambda t: sum(t["revisited"][1:]), "root_actions": lambda t: t["root_actions"],
+         "outcomes": lambda t: t["outcomes_root"], "prepared": lambda t: t["prepared"]}
 
 
 def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None = None) -> list[dict[str, Any]]:
@@ -27,7 +34,9 @@ def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None
     Progress is in percent of the start-to-goal distance; ``progress_se`` is the standard error of
     the mean (sample std / sqrt(n), None for n < 2) and ``progress_lo`` / ``progress_hi`` its 95%
     percentile bootstrap interval (as `paired_differences`); rates are fractions of finished trials;
-    per-step figures are means over all pushes of the finished trials.
+    per-step figures are means over all pushes of the finished trials: ``us_per_sim`` is planning
+    time per simulation [us] (the cost a deeper look pays), ``tree_*`` what the search built per
+    plan (`_TREE`; None for planners without search or records from before they were kept).
     """
     latest = latest_by_trial(records)
     groups: dict[tuple, list[dict]] = {}
@@ -50,6 +59,9 @@ def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None
             return float(np.mean(vals)) if vals else None
 
         unit = rs[0].get("budget_unit") if rs else (config.budget_unit if config else None)
+        trees = [t for r in ok for t in r.get("tree", ())]
+        sims_total = sum(v for r in ok for v in r["simulations"])
+        plan_total = sum(v for r in ok for v in r["plan_time"])
         lo, hi = _bootstrap_mean(prog[:, None])
         rows.append({
             "table": t, "planner": p, "budget": b, "budget_unit": unit, "trials": n,
@@ -64,6 +76,8 @@ def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None
             "sims_per_step": per_step("simulations"),
             "plan_time_per_step": per_step("plan_time"),
             "wall_time_per_step": per_step("wall_time"),
+            "us_per_sim": 1e6 * plan_total / sims_total if sims_total else None,
+            **{f"tree_{k}": float(np.mean([f(t) for t in trees])) if trees else None for k, f in _TREE.items()},
         })
     return rows
 
@@ -87,6 +101,27 @@ def summary_markdown(rows: list[dict[str, Any]]) -> str:
         out.append(f"| {r['table']} | {r['planner']} | {r['budget']:g} {unit.get(r['budget_unit'], '')} | {r['trials']} "
                    f"| {prog} | {' | '.join(pct)} | {_fmt(r['steps_mean'], '.1f')} | {_fmt(r['sims_per_step'], '.0f')} "
                    f"| {_fmt(r['plan_time_per_step'], '.3f')} | {_fmt(r['wall_time_per_step'], '.2f')} | {r['crashed']} |")
+    out = "\n".join(out) + "\n"
+    if any(r.get("tree_depth") is not None for r in rows):
+        out += "\n" + tree_markdown(rows)
+    return out
+
+
+def tree_markdown(rows: list[dict[str, Any]]) -> str:
+    """What the searches built, per planner and budget (means per plan; `summarize`'s tree_*)."""
+    out = ["What the search built, mean per plan: the deepest belief node (root 0), belief nodes below the root "
+           "that a simulation went on from (visited) and that two or more did (revisited), root actions, "
+           "outcome children per root action, encoder calls (NPT-DPW's `prepare`), and planning time per "
+           "simulation.", "",
+           "| table | planner | budget | depth | visited below root | revisited | root actions | outcomes / root action "
+           "| encoder calls | µs / simulation |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r.get("tree_depth") is None:
+            continue
+        out.append(f"| {r['table']} | {r['planner']} | {r['budget']:g} {_UNIT.get(r['budget_unit'], '')} "
+                   f"| {r['tree_depth']:.2f} | {r['tree_visited']:.1f} | {r['tree_revisited']:.1f} "
+                   f"| {r['tree_root_actions']:.1f} | {r['tree_outcomes']:.1f} | {r['tree_prepared']:.1f} "
+                   f"| {_fmt(r['us_per_sim'], '.0f')} |")
     return "\n".join(out) + "\n"
 
 

@@ -78,8 +78,9 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
 
     Per step: the pose before and after (``poses`` [steps + 1, 3], the true pose), the observation
     (``observed``), the world push angle (``actions``), Eq. 1 reward at the new pose, planning time
-    (the planner's own clock), wall time of the step (planning, simulation and belief update) and
-    search simulations. Per trial: progress, fell, goal, tipped, steps.
+    (the planner's own clock), wall time of the step (planning, simulation and belief update),
+    search simulations and what the search built (``tree``: `npdpw.search.TreeStats` as a dict per
+    push; empty for greedy and random). Per trial: progress, fell, goal, tipped, steps.
     """
     import jax
 
@@ -102,6 +103,7 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
     state = agent.reset(k_reset, pose, truth)
     reset_s = time.perf_counter() - t0
     poses, observed, actions, rewards, plan_t, wall_t, sims = [_floats(pose)], [], [], [], [], [], []
+    trees = []  # per push, what the search built (`TreeStats`); empty for planners without search
     fell = goal = tipped = False
     for step in range(config.max_steps):
         t0 = time.perf_counter()
@@ -110,6 +112,8 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
         actions.append(round(float(d.action), 6))
         plan_t.append(round(float(d.elapsed), 6))
         sims.append(int(d.num_simulations))
+        if d.plan is not None and d.plan.stats is not None:
+            trees.append(d.plan.stats.to_dict())
         if not valid:  # tipped or the physics failed: the trial ends, the block stays where it was
             tipped = True
             wall_t.append(round(time.perf_counter() - t0, 6))
@@ -131,7 +135,7 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
         "steps": len(actions),
         "progress": round(float(table.progress(np.asarray(pose[:2]))), 6), "fell": fell, "goal": goal,
         "tipped": tipped, "final_pose": _floats(pose), "poses": poses, "observed": observed, "actions": actions,
-        "rewards": rewards, "plan_time": plan_t, "wall_time": wall_t, "simulations": sims,
+        "rewards": rewards, "plan_time": plan_t, "wall_time": wall_t, "simulations": sims, "tree": trees,
         "reset_s": round(reset_s, 4), "trial_s": round(time.perf_counter() - t_start, 4),
     }
 

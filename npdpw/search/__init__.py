@@ -11,6 +11,7 @@ A problem implements `BeliefModel` (two batched, jittable functions: ``step`` an
 Public API:
   BeliefModel, Transition       the protocol a problem implements (`base.py`, shapes there)
   DPWConfig, DPWPlanner, PlanResult, Tree
+  TreeStats, tree_stats          what a search built: depth reached, revisited nodes per depth, outcomes
   BeliefStore                   host store of beliefs, one row per tree node
   particles                     generic weighted-particle belief: `init`, `update`, `reweight`,
                                 `resample`, `sample`, `mean`, `weights`, `compact`, ...
@@ -18,8 +19,8 @@ Public API:
 """
 
 from npdpw.search import particles
-from npdpw.search.base import BeliefModel, DPWConfig, PlanResult, Transition
-from npdpw.search.dpw import DPWPlanner, Tree
+from npdpw.search.base import BeliefModel, DPWConfig, PlanResult, Transition, TreeStats
+from npdpw.search.dpw import DPWPlanner, Tree, tree_stats
 from npdpw.search.particles import (
     ParticleBelief,
     ParticleBeliefModel,
@@ -40,5 +41,7 @@ __all__ = (
     "PlanResult",
     "Transition",
     "Tree",
+    "TreeStats",
     "particles",
+    "tree_stats",
 )

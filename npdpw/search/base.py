@@ -223,6 +223,7 @@ class PlanResult:
     model_time: float = 0.0  # seconds of `elapsed` spent in model calls (the rest is the tree)
     num_prepared: int = 0  # beliefs passed through the model's optional `prepare` (root included)
     tree: Any = None  # the `Tree` for inspection
+    stats: "TreeStats | None" = None  # what the search built (`npdpw.search.dpw.tree_stats`)
 
     @property
     def q(self) -> float:
@@ -240,4 +241,35 @@ class PlanResult:
             "model_time": self.model_time,
             "num_prepared": self.num_prepared,
             "q": self.q,
+            **({} if self.stats is None else {"tree": self.stats.to_dict()}),
         }
+
+
+class TreeStats(NamedTuple):
+    """What a search built: how deep it looked and whether its nodes were ever revisited.
+
+    Per-depth lists have ``max_depth + 1`` entries (depth 0 is the root). A belief node is
+    *visited* when a simulation went on from it (chose an action there), *revisited* when at least
+    two did; a tree whose action nodes make a new outcome on every visit has no visited node
+    below the root (a one-level Monte Carlo), however many simulations it ran.
+    """
+
+    depth: int  # deepest belief node (root 0)
+    nodes: list  # [max_depth + 1] belief nodes per depth
+    visited: list  # [max_depth + 1] belief nodes with N(h) >= 1 per depth (the root: 1 once searched)
+    revisited: list  # [max_depth + 1] belief nodes with N(h) >= 2 per depth
+    root_actions: int  # |C(b0)|
+    outcomes_root: float  # mean distinct outcome children per root action (0 with no root action)
+    outcomes: float  # mean distinct outcome children over all action nodes with a child
+    prepared: int  # beliefs passed through the model's `prepare` (NPT-DPW: encoder calls), root included
+
+    @property
+    def visited_below_root(self) -> int:
+        """Belief nodes below the root that a simulation went on from."""
+        return int(sum(self.visited[1:]))
+
+    def to_dict(self) -> dict:
+        d = self._asdict()
+        d["outcomes_root"] = round(float(d["outcomes_root"]), 3)
+        d["outcomes"] = round(float(d["outcomes"]), 3)
+        return d

@@ -65,7 +65,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from npdpw.search.base import BeliefModel, DPWConfig, Params, PlanResult, PRNGKey
+from npdpw.search.base import BeliefModel, DPWConfig, Params, PlanResult, PRNGKey, TreeStats
 from npdpw.search.store import BeliefStore, RowStore
 
 _INF = math.inf
@@ -206,6 +206,26 @@ class Tree:
 
     def belief(self, h: int) -> Any:
         return self.beliefs.get(h)
+
+
+def tree_stats(tree: Tree, max_depth: int, prepared: int = 0) -> TreeStats:
+    """`TreeStats` of a search tree built with tree depth ``max_depth`` (``prepared``: the plan's
+    `PlanResult.num_prepared`). O(nodes) on the host, a few ms for a 20,000-node tree."""
+    depth = max_depth - np.fromiter((i[1] for i in tree.b_info), np.int64, len(tree.b_info))
+    visits = np.asarray(tree.b_visits, np.int64)
+    n = max_depth + 1
+
+    def per_depth(sel):
+        return np.bincount(depth[sel], minlength=n)[:n].tolist()
+
+    root = [] if tree.b_node[0] is None else tree.b_node[0][0]
+    counts = np.fromiter((len(c) for c in tree.a_children), np.int64, len(tree.a_children))
+    with_child = counts[counts > 0]
+    return TreeStats(
+        depth=int(depth.max()), nodes=per_depth(slice(None)), visited=per_depth(visits >= 1),
+        revisited=per_depth(visits >= 2), root_actions=len(root),
+        outcomes_root=float(counts[root].mean()) if root else 0.0,
+        outcomes=float(with_child.mean()) if with_child.size else 0.0, prepared=int(prepared))
 
 
 class DPWPlanner:
@@ -754,6 +774,7 @@ class _Search:
         if tree.observations is None:
             tree.observations = RowStore((0,), np.float32, 1)
             tree.observations.append(np.zeros((1, 0), np.float32))
+        prepared = sum(self.prepared) if self.prepare_fn is not None else 0
         return PlanResult(
             action=np.array(root_actions[best]) if root else np.array(self.root_pool[0]),
             action_index=best,
@@ -766,7 +787,8 @@ class _Search:
             num_action_nodes=len(tree.a_visits),
             num_expansions=self.num_expansions,
             num_model_calls=self.counter,
-            num_prepared=sum(self.prepared) if self.prepare_fn is not None else 0,
+            num_prepared=prepared,
             model_time=self.model_time + self.propose_time,
             tree=tree,
+            stats=tree_stats(tree, self.max_depth, prepared),  # after the clock: not in `elapsed`
         )

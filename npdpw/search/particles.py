@@ -68,6 +68,8 @@ PropagateFn = Callable[[Any, Array, Array, Array, Array], Array]
 """(params, key, state [S], action [A], observation [O]) -> next_state [S]."""
 RolloutActionFn = Callable[[Any, Array, Array], Array]
 """(params, key, state [S]) -> [A] rollout policy action."""
+LeafValueFn = Callable[[Any, Array], Array]
+"""(params, state [S]) -> [] heuristic value of a non-terminal state where a rollout stops."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +87,8 @@ class ParticleModel:
         the state (e.g. a measured pose next to a hidden parameter).
       rollout_action: optional state-based rollout policy (default: ``sample_action`` at the
         belief the rollout starts from).
+      leaf_value: optional cost-to-go heuristic V(s) added, discounted, where a rollout stops at a
+        non-terminal state (default: none, the rollout's return alone, as PFT-DPW).
     """
 
     generate: GenerateFn
@@ -94,6 +98,7 @@ class ParticleModel:
     is_terminal: TerminalFn | None = None
     propagate: PropagateFn | None = None
     rollout_action: RolloutActionFn | None = None
+    leaf_value: LeafValueFn | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -362,18 +367,22 @@ class ParticleBeliefModel:
         return Transition(jnp.reshape(obs, (-1,)), reward, new, terminal, value)
 
     def _rollout(self, params, key, belief: ParticleBelief, steps):
-        """Discounted return of ``steps`` (<= ``rollout_depth``) steps from a state drawn from the belief."""
-        if self.rollout_depth == 0:
-            return jnp.zeros((), belief.particles.dtype)
+        """Discounted return of ``steps`` (<= ``rollout_depth``) steps from a state drawn from the
+        belief, plus gamma^steps ``model.leaf_value`` where it stops at a non-terminal state."""
         m = self.model
         k0, key = jax.random.split(key)
         s = sample(k0, belief)
         dtype = belief.particles.dtype
+        live0 = jnp.ones((), bool) if m.is_terminal is None else ~m.is_terminal(params, s).astype(bool)
+        if self.rollout_depth == 0:
+            if m.leaf_value is None:
+                return jnp.zeros((), dtype)
+            return jnp.where(live0, m.leaf_value(params, s), 0.0).astype(dtype)
 
         def body(carry, xs):
-            s, ret, disc, alive = carry
+            s, ret, disc, live = carry
             k, i = xs
-            alive = alive & (i < steps)
+            active = live & (i < steps)
             k_a, k_g = jax.random.split(k)
             if m.rollout_action is not None:
                 a = m.rollout_action(params, k_a, s)
@@ -381,16 +390,18 @@ class ParticleBeliefModel:
                 a = m.sample_action(params, k_a, belief)
             s2, _ = m.generate(params, k_g, s, a)
             r = m.reward(params, s, a, s2)
-            ret = ret + jnp.where(alive, disc * r, 0.0)
+            ret = ret + jnp.where(active, disc * r, 0.0)
             if m.is_terminal is not None:
-                alive = alive & ~m.is_terminal(params, s2).astype(bool)
-            return (s2, ret, disc * self.rollout_discount, alive), None
+                live = jnp.where(active, ~m.is_terminal(params, s2).astype(bool), live)
+            s = jnp.where(active, s2, s)
+            disc = jnp.where(active, disc * self.rollout_discount, disc)
+            return (s, ret, disc, live), None
 
-        init_carry = (s, jnp.zeros((), dtype), jnp.ones((), dtype), jnp.ones((), bool))
-        if m.is_terminal is not None:
-            init_carry = init_carry[:3] + (~m.is_terminal(params, s).astype(bool),)
-        (_, ret, _, _), _ = jax.lax.scan(body, init_carry, (jax.random.split(key, self.rollout_depth),
-                                                            jnp.arange(self.rollout_depth)))
+        init_carry = (s, jnp.zeros((), dtype), jnp.ones((), dtype), live0)
+        (s, ret, disc, live), _ = jax.lax.scan(body, init_carry, (jax.random.split(key, self.rollout_depth),
+                                                                  jnp.arange(self.rollout_depth)))
+        if m.leaf_value is not None:
+            ret = ret + jnp.where(live, disc * m.leaf_value(params, s), 0.0)
         return ret.astype(dtype)
 
 
