@@ -174,7 +174,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "10 trials, about 8 min on a 2-core CPU; paper: open, strip, ring, paper budgets "
                         "0.5 1 2 3 5 10 s, 15 trials, about 45 min; family: the object family's checkpoints "
                         "(checkpoints/box_family), strip and ring, npt pft10 pft30 pft100 oracle greedy, paper budgets "
-                        "1 and 5 s, 30 trials, about 25 min); the flags below override it")
+                        "1 and 5 s, 30 trials, about 25 min; all three plan with the paper's Algorithm 1, search "
+                        "preset alg1; lookahead: the default planners, search preset lookahead, on strip, ring and "
+                        "sim/tables_json/bend.json, npt pft30 oracle greedy, 1000 simulations per push in the "
+                        "MuJoCo C world, 16 trials, about 10 min); the flags below override it")
     p.add_argument("--maps", nargs="+", metavar="TABLE", help=f"tables ({', '.join(TABLE_NAMES)} or a JSON file)")
     p.add_argument("--planners", nargs="+", metavar="NAME",
                    help="planners: npt, pft<N> (e.g. pft10 pft30 pft100; pft<N>rs resamples), oracle, greedy, random")
@@ -192,7 +195,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="the world: auto (default: MJX on an accelerator, MuJoCo C on a CPU), mjx, or mujoco "
                         "(MuJoCo C; the same physics, about 10x faster on a CPU)")
     p.add_argument("--search", nargs="+", type=parse_setting, metavar="KEY=VALUE",
-                   help="search settings replacing the planners' defaults, e.g. k_action=1 final_action=visits "
+                   help="search settings on top of the preset's, e.g. preset=alg1 (the paper's Algorithm 1) or "
+                        "preset=lookahead (the default's named set), k_action=1 final_action=visits "
                         "rollout_extra=0 leaf_value=geodesic (DPWConfig fields and rollout_depth / rollout_policy / "
                         "rollout_candidates / rollout_extra / leaf_value / leaf_speed; values are JSON: numbers, "
                         "true/false, null, or text)")

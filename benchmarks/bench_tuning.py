@@ -84,6 +84,16 @@ CANDIDATES.update({
     # ... and a deeper tree (5 pushes; the rollout still spans the tree's depth)
     "geo_deep": {**ALG1, "leaf_value": "geodesic", "value_at_depth_limit": True, "k_observation": 2.0,
                  "alpha_observation": 0.25, "max_depth": 5, "rollout_depth": 5},
+    # round 2, around geo / geo_deep: the UCB scale (Q now spans the goal's discounted 10,000),
+    # depth without fewer outcomes, the speed the leaf value assumes
+    "geo_c100": {**ALG1, "leaf_value": "geodesic", "value_at_depth_limit": True, "exploration": 100.0},
+    "geo_norm": {**ALG1, "leaf_value": "geodesic", "value_at_depth_limit": True, "normalize_q": True,
+                 "exploration": 1.0},
+    "geo_d5": {**ALG1, "leaf_value": "geodesic", "value_at_depth_limit": True, "max_depth": 5, "rollout_depth": 5},
+    "geo_deep_c100": {**ALG1, "leaf_value": "geodesic", "value_at_depth_limit": True, "k_observation": 2.0,
+                      "alpha_observation": 0.25, "max_depth": 5, "rollout_depth": 5, "exploration": 100.0},
+    "geo_deep_v05": {**ALG1, "leaf_value": "geodesic", "value_at_depth_limit": True, "k_observation": 2.0,
+                     "alpha_observation": 0.25, "max_depth": 5, "rollout_depth": 5, "leaf_speed": 0.05},
 })
 BENT = os.path.join("sim", "tables_json", "bend.json")
 

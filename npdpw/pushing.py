@@ -348,6 +348,15 @@ class NPTBeliefModel:
         return self.problem.rollout(key, pose, predict, steps)
 
 
+@dataclasses.dataclass(frozen=True)
+class NPTRootBeliefModel(NPTBeliefModel):
+    """NPT-DPW without the in-tree belief update: every node keeps the root's q(z | history) (no
+    ``prepare``, so the encoder never runs in the tree), while the history still grows. The
+    ablation of what q(z | h + simulated outcomes) is worth (planner ``nptroot``)."""
+
+    prepare = None
+
+
 # ----------------------------------------------------------------------------------------------
 # PFT-DPW and the oracle: particles over (pose, COM), supervised model.
 
@@ -501,18 +510,36 @@ def _planner_config(dpw: DPWConfig | None, budget: float | None) -> DPWConfig:
     return dpw
 
 
-# Search settings of the pushing planners: the paper's depth 3 and gamma 0.8; the rest tuned in
-# closed loop on seed 1 (`benchmarks/bench_tuning.py`, README "Search settings, tuned"): few
-# root actions with many outcomes each (k_action 1, k_observation 10, alpha_observation 0.5)
-# and the final action by visit count, against the winner's curse of an argmax over hundreds of
-# 8-sample means; UCB c 10 on raw Eq. 1 values (a step's reward is about -10 x distance).
+# Search settings of the pushing planners, two named sets (`SEARCH_PRESETS`), each a `DPWConfig`
+# and the rollout keywords of `make_agent` (`PushProblem` fields).
+#
+# "alg1": the paper's Algorithm 1 (depth 3, gamma 0.8, a rollout to the depth limit and nothing
+# after it) with the rest tuned in closed loop on seed 1 (issue 10; README "Search settings,
+# tuned"): few root actions with many outcomes each (k_action 1, k_observation 10,
+# alpha_observation 0.5) and the final action by visit count, against the winner's curse of an
+# argmax over hundreds of 8-sample means; UCB c 10 on raw Eq. 1 values. At the paper's budgets
+# it builds a one-level tree (`TreeStats`): an action node makes a new outcome on every visit
+# until about 100 visits. The paper preset keeps it, so the reproduction stays a reproduction.
 # Batch 64: on the 2-core CPU a 1 s NPT-DPW plan runs about 8,000-10,000 simulations at 64 and
 # 3,700-4,800 at 16 (`evaluate.py throughput`); a call's cost grows slowly with its batch.
-DEFAULT_DPW = DPWConfig(
+ALG1_DPW = DPWConfig(
     num_simulations=None, time_budget=1.0, max_depth=3, discount=0.8, exploration=10.0,
     k_action=1.0, alpha_action=0.5, k_observation=10.0, alpha_observation=0.5,
     final_action="visits", batch_size=64, pad_to_batch_size=True,
 )
+ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0,
+                    leaf_value="none", leaf_speed=0.1)
+# "lookahead" (issue 17; tuned on seed 1, judged on seeds 0 and 2, README "A planner that looks
+# further"): the same search with a table-aware cost-to-go where a rollout stops (the geodesic
+# leaf value, `PushProblem.leaf`), which the search also returns at its depth limit; a 5-push
+# tree with 2 N^0.25 outcomes per action node, so that belief nodes are revisited and NPT-DPW's
+# in-tree belief q(z | h + simulated pushes) is used; the rollout spans the tree's depth.
+LOOKAHEAD_DPW = ALG1_DPW.replace(max_depth=5, k_observation=2.0, alpha_observation=0.25, value_at_depth_limit=True)
+LOOKAHEAD_ROLLOUT = {**ALG1_ROLLOUT, "rollout_depth": 5, "leaf_value": "geodesic"}
+SEARCH_PRESETS: dict[str, tuple[DPWConfig, dict[str, Any]]] = {
+    "alg1": (ALG1_DPW, ALG1_ROLLOUT), "lookahead": (LOOKAHEAD_DPW, LOOKAHEAD_ROLLOUT)}
+DEFAULT_SEARCH = "lookahead"  # what `make_agent` and `search_settings` give without a preset
+DEFAULT_DPW, DEFAULT_ROLLOUT = SEARCH_PRESETS[DEFAULT_SEARCH]
 
 
 def use_sync_dispatch() -> None:
@@ -531,7 +558,8 @@ class NPTAgent:
     name = "npt"
 
     def __init__(self, problem: PushProblem, pnp: pnp_lib.PNPInference, dpw: DPWConfig | None = None,
-                 budget: float | None = None, max_history: int = 10, sim: SimConfig | None = None):
+                 budget: float | None = None, max_history: int = 10, sim: SimConfig | None = None,
+                 update_in_tree: bool = True):
         if max_history < 1:
             raise ValueError(f"max_history must be >= 1, got {max_history}")
         self.problem, self.pnp, self.max_history = problem, pnp, int(max_history)
@@ -539,7 +567,10 @@ class NPTAgent:
         self.params = pnp  # Conditioned on the trial's object for a family (reset)
         self.config = _planner_config(dpw, budget)
         self.capacity = self.max_history + self.config.max_depth  # real pushes + the tree's own
-        self.planner = DPWPlanner(NPTBeliefModel(problem), self.config)
+        model = NPTBeliefModel(problem) if update_in_tree else NPTRootBeliefModel(problem)
+        self.planner = DPWPlanner(model, self.config)
+        if not update_in_tree:
+            self.name = "nptroot"
         self._compiled = False
 
     def reset(self, key, pose, true_com=None) -> NPTBelief:
@@ -700,7 +731,7 @@ def _greedy(problem: PushProblem, pnp, key, belief: NPTBelief, candidates: int, 
     return angles[jnp.argmax(jnp.mean(problem.reward(poses), axis=0))]
 
 
-PLANNERS = ("npt", "pft10", "pft30", "pft100", "oracle", "greedy", "random")
+PLANNERS = ("npt", "pft10", "pft30", "pft100", "oracle", "greedy", "random", "nptroot")
 # `pft<N>rs`: PFT-DPW whose filter resamples (ESS < P/2) with 3 mm COM jitter, in the tree and on
 # real pushes. Held-out filter accuracy (benchmarks/bench_resampling.py): after 10 pushes the
 # posterior-mean COM error falls from 22 to 10 mm with 10 particles, 12 to 5 mm with 30 and 6 to
@@ -722,46 +753,56 @@ def is_planner(name: str) -> bool:
     return name in PLANNERS or parse_pft(name) is not None
 
 
-# Rollout settings of the pushing planners (`PushProblem` fields; `make_agent` keywords): greedy
-# rollouts to the depth limit, as Algorithm 1 (rollout_extra 0: a node at remaining depth d rolls
-# out d pushes, so every return spans the tree's 3 pushes; tuned, see DEFAULT_DPW).
-DEFAULT_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0,
-                       leaf_value="none", leaf_speed=0.1)
-
-
 def search_settings(settings: dict[str, Any] | None) -> tuple[DPWConfig, dict[str, Any]]:
-    """`DEFAULT_DPW` with the `DPWConfig` fields of ``settings`` replaced, and the `make_agent`
-    rollout keywords (`DEFAULT_ROLLOUT` with the rest replaced). ValueError names a bad key or value.
+    """The `DPWConfig` and `make_agent` rollout keywords of ``settings``: the named set
+    ``settings["preset"]`` (`SEARCH_PRESETS`; default `DEFAULT_SEARCH`) with the other fields
+    replaced. ValueError names a bad key or value.
 
-    Example: ``search_settings({"k_action": 1.0, "rollout_extra": 0})``.
+    Example: ``search_settings({"preset": "alg1", "k_action": 2.0})``.
     """
     settings = dict(settings or {})
+    name = settings.pop("preset", DEFAULT_SEARCH)
+    if name not in SEARCH_PRESETS:
+        raise ValueError(f"unknown search preset {name!r}; choose from {', '.join(SEARCH_PRESETS)}")
+    base_dpw, base_rollout = SEARCH_PRESETS[name]
     dpw_fields = {f.name for f in dataclasses.fields(DPWConfig)} - {"num_simulations", "time_budget"}
-    unknown = set(settings) - dpw_fields - set(DEFAULT_ROLLOUT)
+    unknown = set(settings) - dpw_fields - set(base_rollout)
     if unknown:
         raise ValueError(f"unknown search setting(s) {sorted(unknown)}; choose from "
-                         f"{sorted(dpw_fields | set(DEFAULT_ROLLOUT))}")
-    dpw = DEFAULT_DPW.replace(**{k: v for k, v in settings.items() if k in dpw_fields})
-    rollout = {**DEFAULT_ROLLOUT, **{k: v for k, v in settings.items() if k in DEFAULT_ROLLOUT}}
+                         f"{sorted(dpw_fields | set(base_rollout) | {'preset'})}")
+    dpw = base_dpw.replace(**{k: v for k, v in settings.items() if k in dpw_fields})
+    rollout = {**base_rollout, **{k: v for k, v in settings.items() if k in base_rollout}}
     PushProblem.check_rollout(**rollout)
     return dpw, rollout
 
 
-def make_agent(name: str, table: Table, models: Models, budget: float | None = None, dpw: DPWConfig | None = None,
-               *, rollout_depth: int = DEFAULT_ROLLOUT["rollout_depth"],
-               rollout_policy: str = DEFAULT_ROLLOUT["rollout_policy"],
-               rollout_candidates: int = DEFAULT_ROLLOUT["rollout_candidates"],
-               rollout_extra: int | None = DEFAULT_ROLLOUT["rollout_extra"],
-               leaf_value: str = DEFAULT_ROLLOUT["leaf_value"], leaf_speed: float = DEFAULT_ROLLOUT["leaf_speed"],
-               max_history: int = 10, filter_config: ParticleFilterConfig = ParticleFilterConfig()):
-    """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
-    ``oracle``, ``greedy`` or ``random``.
+_UNSET = object()  # a `make_agent` rollout keyword not given: the search preset's value
 
-    ``budget`` is the planning time per push [s] (overrides ``dpw``'s budget); ``dpw`` defaults to
-    `DEFAULT_DPW`; the rollout keywords are `PushProblem`'s. Raises ValueError for an unknown
-    name or a model the planner needs but lacks.
+
+def make_agent(name: str, table: Table, models: Models, budget: float | None = None, dpw: DPWConfig | None = None,
+               *, search: str | None = None, rollout_depth: int = _UNSET, rollout_policy: str = _UNSET,
+               rollout_candidates: int = _UNSET, rollout_extra: int | None = _UNSET, leaf_value: str = _UNSET,
+               leaf_speed: float = _UNSET, max_history: int = 10,
+               filter_config: ParticleFilterConfig = ParticleFilterConfig()):
+    """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
+    ``oracle``, ``greedy``, ``random``, or ``nptroot`` (NPT-DPW with the root's q(z | h) at every
+    depth: the ablation of the in-tree belief update).
+
+    ``search`` names the search settings (`SEARCH_PRESETS`: "lookahead", the default, or "alg1",
+    the paper's Algorithm 1); ``dpw`` replaces its `DPWConfig` and the rollout keywords
+    (`PushProblem`'s fields) its rollout. ``budget`` is the planning time per push [s] (overrides
+    the budget of ``dpw``). Raises ValueError for an unknown name or a model the planner needs but lacks.
     """
-    discount = (dpw or DEFAULT_DPW).discount
+    if search is not None and search not in SEARCH_PRESETS:
+        raise ValueError(f"unknown search preset {search!r}; choose from {', '.join(SEARCH_PRESETS)}")
+    base_dpw, base_rollout = SEARCH_PRESETS[search or DEFAULT_SEARCH]
+    dpw = base_dpw if dpw is None else dpw
+    given = dict(rollout_depth=rollout_depth, rollout_policy=rollout_policy, rollout_candidates=rollout_candidates,
+                 rollout_extra=rollout_extra, leaf_value=leaf_value, leaf_speed=leaf_speed)
+    r = {k: (base_rollout[k] if v is _UNSET else v) for k, v in given.items()}
+    rollout_depth, rollout_policy, rollout_candidates = r["rollout_depth"], r["rollout_policy"], r["rollout_candidates"]
+    rollout_extra, leaf_value, leaf_speed = r["rollout_extra"], r["leaf_value"], r["leaf_speed"]
+    discount = dpw.discount
     problem = PushProblem(table, models.sim.com_range, rollout_depth, rollout_policy, rollout_candidates,
                           discount=discount, rollout_extra=rollout_extra, leaf_value=leaf_value, leaf_speed=leaf_speed)
 
@@ -771,8 +812,9 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
         return model
 
     sim = models.sim
-    if name == "npt":
-        return NPTAgent(problem, need(models.pnp, "PNP"), dpw, budget, max_history, sim=sim)
+    if name in ("npt", "nptroot"):
+        return NPTAgent(problem, need(models.pnp, "PNP"), dpw, budget, max_history, sim=sim,
+                        update_in_tree=name == "npt")
     if name == "oracle":
         return PFTAgent(problem, need(models.sup, "supervised"), 1, dpw, budget, filter_config, oracle=True, sim=sim)
     n = parse_pft(name)

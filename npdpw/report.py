@@ -25,7 +25,8 @@ import numpy as np
 
 from npdpw import experiment as ex
 
-PLANNER_LABELS = {"npt": "NPT-DPW", "oracle": "oracle (true COM)", "greedy": "greedy (PNP)", "random": "random"}
+PLANNER_LABELS = {"npt": "NPT-DPW", "oracle": "oracle (true COM)", "greedy": "greedy (PNP)", "random": "random",
+                  "nptroot": "NPT-DPW, root belief"}
 BLOCK = (0.10, 0.10)
 
 

@@ -107,6 +107,26 @@ def test_cli_refuses_another_experiment_on_the_folder(cli_run, capsys):
     assert snapshot(out) == before
 
 
+def test_a_folder_resumes_on_the_search_that_ran_not_on_its_name(tmp_path):
+    """A folder written with ``search: {}`` when the default was Algorithm 1 resumes under
+    ``{"preset": "alg1"}`` (the same settings), and is refused under today's {} (lookahead),
+    naming the setting that differs; so a committed sweep is never continued with another planner."""
+    out = str(tmp_path / "old")
+    cfg = small(search={"preset": "alg1"})
+    ex.run_sweep(cfg, out, workers=0, progress=False)
+    doc = json.load(open(os.path.join(out, "config.json")))
+    doc["experiment"]["search"] = {}  # as a folder from before the default changed records it
+    json.dump(doc, open(os.path.join(out, "config.json"), "w"))
+    assert len(ex.ResultsFolder(out).check(ex.config_document(cfg))) == cfg.trials * 2
+    with pytest.raises(ex.FolderError, match="another experiment.*(alpha_observation|max_depth|leaf_value)"):
+        ex.ResultsFolder(out).check(ex.config_document(small()))
+    with pytest.raises(ex.FolderError, match="k_action"):
+        ex.ResultsFolder(out).check(ex.config_document(small(search={"preset": "alg1", "k_action": 2.0})))
+    legacy = {k: v for k, v in doc["rollout"].items() if k not in ("leaf_value", "leaf_speed")}
+    json.dump({**doc, "rollout": legacy}, open(os.path.join(out, "config.json"), "w"))  # before leaf values
+    assert len(ex.ResultsFolder(out).check(ex.config_document(cfg))) == cfg.trials * 2
+
+
 class ScriptedAgent:
     """An agent that always pushes along 0.5 rad and remembers what it observed."""
 

@@ -364,7 +364,9 @@ def test_geodesic_leaf_value_sees_the_bend_and_the_planners_share_it(models):
         assert agent.problem.leaf_value == "geodesic"
     pft = pushing.make_agent("oracle", bend, models, dpw=DPW, leaf_value="geodesic")
     assert pft.belief_model.model.leaf_value is not None
-    assert pushing.make_agent("oracle", bend, models, dpw=DPW).belief_model.model.leaf_value is None
+    assert pushing.make_agent("oracle", bend, models, dpw=DPW, search="alg1").belief_model.model.leaf_value is None
+    assert pushing.make_agent("oracle", bend, models, search="alg1").problem.leaf_value == "none"
+    assert pushing.make_agent("npt", bend, models).problem.leaf_value == "geodesic"  # the default: lookahead
 
 
 @pytest.mark.parametrize("field,value", [("leaf_value", "astar"), ("leaf_speed", 0.0), ("leaf_speed", "fast"),
@@ -430,3 +432,42 @@ def test_search_settings_replace_only_the_given_fields():
     with pytest.raises(ValueError, match="rollout_policy"):
         pushing.search_settings({"rollout_policy": "smart"})
     assert pushing.DEFAULT_ROLLOUT == before  # the defaults were not modified in place
+
+
+def test_nptroot_keeps_the_roots_belief_in_the_tree(models, table):
+    """`nptroot` (the in-tree belief update's ablation) never runs the encoder in the tree: every
+    node's q is the root's, while NPT-DPW's expanded nodes have their own."""
+    deep = DPW.replace(k_observation=1.0, alpha_observation=0.0, num_simulations=64)
+    beliefs = {}
+    for name in ("npt", "nptroot"):
+        agent = pushing.make_agent(name, table, models, dpw=deep)
+        assert agent.name == name
+        belief = agent.reset(None, np.array(table.start, np.float32))
+        res = agent.act(jax.random.key(0), belief).plan
+        z = np.stack([np.asarray(res.tree.belief(h).z_mean) for h in range(res.num_belief_nodes)])
+        beliefs[name] = (res, z)
+    res, z = beliefs["nptroot"]
+    assert res.num_prepared == 0 and res.stats.visited_below_root > 0
+    np.testing.assert_array_equal(z, np.broadcast_to(z[0], z.shape))
+    res, z = beliefs["npt"]
+    assert res.num_prepared > 1 and not np.allclose(z, z[0])
+
+
+def test_search_presets_name_the_papers_algorithm_and_the_default():
+    """"alg1" is the paper's Algorithm 1 as shipped before issue 17 (depth 3, no leaf value: the
+    paper preset's planner), "lookahead" the default; a preset's fields can be replaced."""
+    alg1_dpw, alg1_rollout = pushing.search_settings({"preset": "alg1"})
+    assert (alg1_dpw.max_depth, alg1_dpw.k_observation, alg1_dpw.value_at_depth_limit) == (3, 10.0, False)
+    assert alg1_rollout["leaf_value"] == "none" and alg1_rollout["rollout_depth"] == 3
+    assert pushing.search_settings({}) == pushing.SEARCH_PRESETS["lookahead"] == pushing.search_settings(
+        {"preset": "lookahead"})
+    dpw, rollout = pushing.search_settings({"preset": "alg1", "k_action": 2.0, "leaf_value": "euclidean"})
+    assert dpw == alg1_dpw.replace(k_action=2.0) and rollout == {**alg1_rollout, "leaf_value": "euclidean"}
+    with pytest.raises(ValueError, match="unknown search preset 'alg2'"):
+        pushing.search_settings({"preset": "alg2"})
+    from npdpw import experiment
+
+    for name in ("quick", "paper", "family"):  # the paper's experiment keeps the paper's algorithm
+        assert experiment.preset(name).search == {"preset": "alg1"}
+        assert experiment.preset(name, search={"k_action": 2.0}).search == {"preset": "alg1", "k_action": 2.0}
+    assert experiment.preset("lookahead").search == {}

@@ -37,7 +37,8 @@ class ExperimentConfig:
         config is made, so config.json records the world that ran.
       checkpoint: training run folder with the PNP and supervised models.
       search: search settings that replace the planners' defaults (`npdpw.pushing.search_settings`:
-        `DPWConfig` fields and rollout keywords), e.g. ``{"k_action": 1.0}``; {} for the defaults.
+        a named set ``"preset"``, `DPWConfig` fields and rollout keywords), e.g.
+        ``{"preset": "alg1", "k_action": 2.0}``; {} for the defaults (search "lookahead").
     """
 
     tables: tuple[str, ...]
@@ -138,7 +139,11 @@ class ExperimentConfig:
                 for i in range(self.trials)]
 
 
-# Presets. quick: the README's main job, about 10 minutes on the 2-core CPU from a cold cache
+# Presets. The paper's experiment and its smaller versions (quick, paper, family) plan with the
+# paper's Algorithm 1 (`npdpw.pushing.SEARCH_PRESETS` "alg1"), so the reproduction stays one;
+# lookahead runs the default planners (search "lookahead", issue 17) at 1,000 simulations per push
+# in the MuJoCo C world on strip, ring and the bend, 16 blocks per table (about 10 minutes on 2 cores).
+# quick: the README's main job, about 10 minutes on the 2-core CPU from a cold cache
 # (measured; see the README): paper-equivalent budgets in the C world, so the paired intervals
 # mean something. paper: the paper's tables, planners (and the oracle and greedy as ceiling and
 # floor), budgets and trial count, in paper-equivalent budgets; `--budget-unit seconds` for
@@ -146,15 +151,20 @@ class ExperimentConfig:
 # trained by `train.py --preset box_family`): every trial a new box with hidden COM, friction and
 # mass; NPT-DPW against PFT-DPW(10 / 30 / 100) at paper budgets 1 and 5 s.
 # Worker processes a preset runs on by default (capped at the usable cores; 0: in this process).
-PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2}
+PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2, "lookahead": 2}
 FAMILY_CHECKPOINT = "checkpoints/box_family"
+BEND_TABLE = "sim/tables_json/bend.json"
+ALG1 = {"preset": "alg1"}
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": dict(tables=("strip", "ring"), planners=("npt", "pft30", "pft100", "oracle", "greedy"),
-                  budgets=(1.0, 5.0), budget_unit="paper", trials=10, max_steps=30),
+                  budgets=(1.0, 5.0), budget_unit="paper", trials=10, max_steps=30, search=ALG1),
     "paper": dict(tables=TABLE_NAMES, planners=("npt", "pft10", "pft30", "pft100", "oracle", "greedy"),
-                  budgets=(0.5, 1.0, 2.0, 3.0, 5.0, 10.0), budget_unit="paper", trials=15, max_steps=30),
+                  budgets=(0.5, 1.0, 2.0, 3.0, 5.0, 10.0), budget_unit="paper", trials=15, max_steps=30, search=ALG1),
     "family": dict(tables=("strip", "ring"), planners=("npt", "pft10", "pft30", "pft100", "oracle", "greedy"),
-                   budgets=(1.0, 5.0), budget_unit="paper", trials=30, max_steps=30, checkpoint=FAMILY_CHECKPOINT),
+                   budgets=(1.0, 5.0), budget_unit="paper", trials=30, max_steps=30, checkpoint=FAMILY_CHECKPOINT,
+                   search=ALG1),
+    "lookahead": dict(tables=("strip", "ring", BEND_TABLE), planners=("npt", "pft30", "oracle", "greedy"),
+                      budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco"),
 }
 
 
@@ -185,7 +195,10 @@ def preset(name: str, **overrides) -> ExperimentConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
     d = dict(PRESETS[name])
+    search = overrides.pop("search", None)
     d.update({k: v for k, v in overrides.items() if v is not None})
+    if search is not None:  # settings given on top of the preset's own (its named search set stays)
+        d["search"] = {**d.get("search", {}), **search}
     return ExperimentConfig(**d)
 
 
@@ -241,7 +254,7 @@ PAPER_TABLE_I = {
 }
 # Planners the paper did not run: the oracle gets NPT-DPW's count (the most any planner got, so the
 # oracle stays the ceiling at equal compute); greedy and random do not search.
-PAPER_SAME_AS = {"oracle": "npt"}
+PAPER_SAME_AS = {"oracle": "npt", "nptroot": "npt"}
 PAPER_NO_SEARCH = ("greedy", "random")
 
 

@@ -19,6 +19,10 @@ class FolderError(ValueError):
 
 
 
+# Rollout keywords added after folders were written, at the values that reproduce those folders.
+LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1}
+
+
 def _first_difference(a: dict, b: dict) -> str | None:
     for k in sorted(set(a) | set(b)):
         if a.get(k) != b.get(k):
@@ -48,7 +52,16 @@ class ResultsFolder:
             return []
         theirs = read_config(self.path)
         theirs_exp = {"search": {}, **theirs.get("experiment", {})}  # folders from before `search`
-        diff = _first_difference(theirs_exp, config_doc["experiment"])
+        mine_exp = config_doc["experiment"]
+        if "dpw" in theirs and "rollout" in theirs:
+            # The search settings that ran, not how they were named: {} in a folder from before the
+            # defaults changed means that day's defaults, which its config.json resolved.
+            diff = _first_difference({k: v for k, v in theirs_exp.items() if k != "search"},
+                                     {k: v for k, v in mine_exp.items() if k != "search"})
+            diff = diff or _first_difference(theirs["dpw"], config_doc["dpw"])
+            diff = diff or _first_difference({**LEGACY_ROLLOUT, **theirs["rollout"]}, config_doc["rollout"])
+        else:
+            diff = _first_difference(theirs_exp, mine_exp)
         if diff is None and theirs.get("checkpoint_fingerprint") != config_doc["checkpoint_fingerprint"]:
             diff = "the checkpoint files differ from the ones its results were planned with"
         if diff is not None:
