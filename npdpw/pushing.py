@@ -750,7 +750,9 @@ def parse_pft(name: str) -> int | None:
 
 def is_planner(name: str) -> bool:
     """Whether `make_agent` accepts ``name`` (checked without building an agent)."""
-    return name in PLANNERS or parse_pft(name) is not None
+    from npdpw.shooting import base_name
+
+    return name in PLANNERS or parse_pft(name) is not None or base_name(name) is not None
 
 
 def search_settings(settings: dict[str, Any] | None) -> tuple[DPWConfig, dict[str, Any]]:
@@ -785,14 +787,24 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                leaf_speed: float = _UNSET, max_history: int = 10,
                filter_config: ParticleFilterConfig = ParticleFilterConfig()):
     """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
-    ``oracle``, ``greedy``, ``random``, or ``nptroot`` (NPT-DPW with the root's q(z | h) at every
-    depth: the ablation of the in-tree belief update).
+    ``oracle``, ``greedy``, ``random``, ``nptroot`` (NPT-DPW with the root's q(z | h) at every
+    depth: the ablation of the in-tree belief update), or ``<npt|oracle|pft<N>>cem``: that
+    planner's belief with open-loop CEM over push sequences instead of the tree (`npdpw.shooting`).
 
     ``search`` names the search settings (`SEARCH_PRESETS`: "lookahead", the default, or "alg1",
     the paper's Algorithm 1); ``dpw`` replaces its `DPWConfig` and the rollout keywords
     (`PushProblem`'s fields) its rollout. ``budget`` is the planning time per push [s] (overrides
     the budget of ``dpw``). Raises ValueError for an unknown name or a model the planner needs but lacks.
     """
+    from npdpw import shooting
+
+    base = shooting.base_name(name)
+    if base is not None:  # <tree planner>cem: the same belief, CEM over push sequences instead of the tree
+        return shooting.CEMAgent(make_agent(base, table, models, budget, dpw, search=search, **{
+            k: v for k, v in dict(rollout_depth=rollout_depth, rollout_policy=rollout_policy,
+                                  rollout_candidates=rollout_candidates, rollout_extra=rollout_extra,
+                                  leaf_value=leaf_value, leaf_speed=leaf_speed).items() if v is not _UNSET},
+            max_history=max_history, filter_config=filter_config))
     if search is not None and search not in SEARCH_PRESETS:
         raise ValueError(f"unknown search preset {search!r}; choose from {', '.join(SEARCH_PRESETS)}")
     base_dpw, base_rollout = SEARCH_PRESETS[search or DEFAULT_SEARCH]

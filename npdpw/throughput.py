@@ -107,6 +107,9 @@ def _check(args) -> None:
     for name in args.planners:
         if name in ("greedy", "random"):
             raise ValueError(f"planner {name!r} has no search to measure")
+        if name.endswith("cem"):
+            raise ValueError(f"planner {name!r} has no tree to measure (its simulations per push and time per "
+                             "simulation are in a sweep's summary.md)")
         if not pushing.is_planner(name):
             raise ValueError(f"unknown planner {name!r}; choose from npt, pft<N>, pft<N>rs, oracle")
 
