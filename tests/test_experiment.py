@@ -338,6 +338,22 @@ def test_summary_numbers_from_known_records(tmp_path):
 
     got = list(csv.DictReader(open(tmp_path / "summary.csv")))
     assert [g["planner"] for g in got] == ["npt", "oracle"] and float(got[0]["progress_mean"]) == pytest.approx(56.6667, 1e-4)
+    # planning time per simulation, pooled over pushes: (0.1 + 0.3) * 2 + 0.2 s over 90 simulations
+    assert npt["us_per_sim"] == pytest.approx(1e6 * 1.0 / 90)
+    assert npt["tree_depth"] is None  # these records have no tree statistics
+
+
+def test_summary_reports_what_the_search_built():
+    """The tree columns are per-plan means of the records' `TreeStats` (visited / revisited below the root)."""
+    tree = lambda d, v, rv, outc: {"depth": d, "nodes": [1, 9, 3, 0], "visited": [1, *v], "revisited": [1, *rv],
+                                   "root_actions": 4, "outcomes_root": outc, "outcomes": 2.0, "prepared": 1 + sum(v)}
+    a = {**_rec("npt", 0, 0.5), "tree": [tree(1, [0, 0, 0], [0, 0, 0], 9.0), tree(2, [3, 0, 0], [1, 0, 0], 7.0)]}
+    b = {**_rec("npt", 1, 0.5), "tree": [tree(3, [4, 2, 0], [2, 1, 0], 2.0)]}
+    row, = ex.summarize([a, b])
+    assert row["tree_depth"] == pytest.approx(2.0) and row["tree_visited"] == pytest.approx(3.0)
+    assert row["tree_revisited"] == pytest.approx(4 / 3) and row["tree_outcomes"] == pytest.approx(6.0)
+    assert row["tree_prepared"] == pytest.approx(4.0) and row["tree_root_actions"] == 4
+    assert "| open | npt | 1 s | 2.00 | 3.0 | 1.3 | 4.0 | 6.0 | 4.0 |" in ex.summary_markdown([row])
 
 
 def test_paired_differences_from_known_records(tmp_path):

@@ -102,7 +102,7 @@ def summary_markdown(rows: list[dict[str, Any]]) -> str:
                    f"| {prog} | {' | '.join(pct)} | {_fmt(r['steps_mean'], '.1f')} | {_fmt(r['sims_per_step'], '.0f')} "
                    f"| {_fmt(r['plan_time_per_step'], '.3f')} | {_fmt(r['wall_time_per_step'], '.2f')} | {r['crashed']} |")
     out = "\n".join(out) + "\n"
-    if any(r.get("tree_depth") is not None for r in rows):
+    if any(r.get("tree_depth") is not None or r.get("us_per_sim") is not None for r in rows):
         out += "\n" + tree_markdown(rows)
     return out
 
@@ -116,11 +116,12 @@ def tree_markdown(rows: list[dict[str, Any]]) -> str:
            "| table | planner | budget | depth | visited below root | revisited | root actions | outcomes / root action "
            "| encoder calls | µs / simulation |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        if r.get("tree_depth") is None:
-            continue
+        if r.get("tree_depth") is None and r.get("us_per_sim") is None:
+            continue  # no search (greedy, random)
         out.append(f"| {r['table']} | {r['planner']} | {r['budget']:g} {_UNIT.get(r['budget_unit'], '')} "
-                   f"| {r['tree_depth']:.2f} | {r['tree_visited']:.1f} | {r['tree_revisited']:.1f} "
-                   f"| {r['tree_root_actions']:.1f} | {r['tree_outcomes']:.1f} | {r['tree_prepared']:.1f} "
+                   f"| {_fmt(r['tree_depth'], '.2f')} | {_fmt(r['tree_visited'], '.1f')} "
+                   f"| {_fmt(r['tree_revisited'], '.1f')} | {_fmt(r['tree_root_actions'], '.1f')} "
+                   f"| {_fmt(r['tree_outcomes'], '.1f')} | {_fmt(r['tree_prepared'], '.1f')} "
                    f"| {_fmt(r['us_per_sim'], '.0f')} |")
     return "\n".join(out) + "\n"
 
