@@ -218,11 +218,18 @@ def folder_tables(path: str) -> dict[str, Any]:
 def plot_example(record: dict[str, Any], path: str, table=None) -> None:
     """The block's trajectory on its table (``table``, else the built-in of the record's table
     name) and each push at the pose it was made from."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    _draw_trajectory(ax, record, _table(record, table))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _draw_trajectory(ax, record: dict[str, Any], table, title: str | None = None) -> None:
+    """One trial on axes ``ax``: the table, the block at every pose, each push as an arrow."""
     from sim.maps import draw_table
 
-    plt = _plt()
-    table = _table(record, table)
-    fig, ax = plt.subplots(figsize=(6.4, 5.2))
     draw_table(ax, table, BLOCK)
     poses = np.asarray(record["poses"])
     ax.plot(poses[:, 0], poses[:, 1], "-", color="#b03030", lw=1.2, label="block centre")
@@ -232,10 +239,19 @@ def plot_example(record: dict[str, Any], path: str, table=None) -> None:
     for p, a in zip(poses, record["actions"]):
         _push_arrow(ax, p, a, color="k")
     com = record.get("com")
-    ax.set_title(_title(record) + (f"\nCOM ({1000 * com[0]:.0f}, {1000 * com[1]:.0f}) mm" if com else ""), fontsize=9)
+    ax.set_title((title or _title(record)) + (f"\nCOM ({1000 * com[0]:.0f}, {1000 * com[1]:.0f}) mm" if com else ""),
+                 fontsize=9)
     ax.legend(loc="upper right", fontsize=8)
+
+
+def plot_trajectories(records: list[dict[str, Any]], titles: list[str], path: str, table=None) -> None:
+    """Trials side by side (e.g. one block under two planners): ``titles`` one per record."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(records), figsize=(5.2 * len(records), 4.6), squeeze=False)
+    for ax, r, t in zip(axes[0], records, titles):
+        _draw_trajectory(ax, r, _table(r, table), t)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 

@@ -514,7 +514,10 @@ def test_a_paper_budget_sweep_records_the_paper_count(tmp_path):
     assert "0.05 paper-s" in open(tmp_path / "paper" / "summary.md").read()
     doc = json.load(open(tmp_path / "paper" / "config.json"))
     assert doc["paper_budgets"] == {"oracle": {"0.05": {"num_simulations": 16, "batch_size": 1}}}
-    assert doc["rollout"]["rollout_depth"] == 3 and doc["dpw"]["max_depth"] == 3
+    from npdpw import pushing  # config.json records the resolved settings: here the default search
+
+    assert doc["rollout"] == pushing.DEFAULT_ROLLOUT and doc["dpw"]["max_depth"] == pushing.DEFAULT_DPW.max_depth
+    assert doc["dpw"]["num_simulations"] == pushing.DEFAULT_DPW.num_simulations  # budgets are set per planner
 
 
 def test_engine_auto_is_the_c_world_on_a_cpu():
