@@ -74,13 +74,20 @@ def scripted_record(spec) -> dict:
             "simulations": [1], "plan_time": [0.0], "wall_time": [0.0], "pid": os.getpid()}
 
 
+# Trials whose index ends in these digits meet that failure on every attempt, on purpose, so each
+# kind occurs in every round however loaded the machine (a round-count-based test once missed one);
+# the other trials draw a fresh coin per call.
+SCRIPTED = {0: 0.0, 1: 0.15, 2: 0.24, 3: 0.4}  # trial % 10 -> the coin: exit, raise, hang, kill after send
+
+
 def chaos_trial(spec, config):
-    """Runs in a pool worker (pickled by name). A fresh coin per call decides what happens:
-    the worker exits at once (12%), the trial raises (10%), hangs past any timeout (4%), the
-    worker is SIGKILLed by a timer 0-4 ms after the trial returns a record of 10 B to 400 KB, so
-    before, while or right after the result is sent (29%), or it simply returns (45%)."""
+    """Runs in a pool worker (pickled by name). A coin decides what happens (scripted for the
+    trials of `SCRIPTED`, else fresh per call): the worker exits at once (12%), the trial raises
+    (10%), hangs past any timeout (4%), the worker is SIGKILLed by a timer 0-4 ms after the trial
+    returns a record of 10 B to 400 KB, so before, while or right after the result is sent (29%),
+    or it simply returns (45%)."""
     rng = random.Random(os.urandom(16))
-    u = rng.random()
+    u = SCRIPTED.get(spec["trial"] % 10, rng.random())
     if u < 0.12:
         os._exit(3)
     if u < 0.22:
@@ -121,7 +128,8 @@ def test_pool_ends_every_trial_exactly_once_while_workers_die_at_random():
         assert sorted(seen) == sorted(s.key for s in specs) and set(seen.values()) == {1}
         assert all(not w.proc.is_alive() for w in pool.workers)
         rounds += 1
-    assert ok_total > 0 and {"WorkerDied", "RuntimeError: scripted failure"} <= kinds
+        assert set(EXPECTED_ERRORS) <= kinds  # the scripted trials fail in every round, on purpose
+    assert ok_total > 0 and set(EXPECTED_ERRORS) <= kinds
 
 
 def test_sweep_on_a_chaotic_pool_records_each_trial_once(tmp_path):
