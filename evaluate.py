@@ -182,8 +182,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--planners", nargs="+", metavar="NAME",
                    help="planners: npt, pft<N> (e.g. pft10 pft30 pft100; pft<N>rs resamples), oracle, greedy, random")
     p.add_argument("--budgets", nargs="+", type=_positive_float, metavar="B",
-                   help="planning budgets per push (seconds; simulations with --budget-unit simulations; "
-                        "the paper's seconds with --budget-unit paper)")
+                   help="planning budgets per push, in --budget-unit, which must be given with them (the presets "
+                        "count in paper-s: quick, paper, family, or simulations: lookahead)")
     p.add_argument("--budget-unit", choices=BUDGET_UNITS,
                    help="unit of --budgets: seconds of planning on this machine, simulations per push, or paper: "
                         "the simulations the paper's planner ran in that many seconds (Table I, interpolated; "
@@ -215,12 +215,38 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the summary rows as JSON on the last line")
 
 
+def _budget_line(cfg) -> str:
+    """What the budgets are, resolved: seconds of planning, simulations, or each planner's paper count."""
+    from npdpw.experiment import paper_simulations
+
+    budgets = " ".join(f"{b:g}" for b in cfg.budgets)
+    if cfg.budget_unit == "seconds":
+        return f"budgets {budgets} s of planning per push"
+    if cfg.budget_unit == "simulations":
+        return f"budgets {budgets} simulations per push"
+    def count(p, b):
+        try:
+            return str(paper_simulations(p, b))
+        except ValueError:  # a planner the paper has no count for (refused when its trials run)
+            return "?"
+
+    counts = ", ".join(f"{p} {'/'.join(count(p, b) for b in cfg.budgets)}" for p in cfg.planners)
+    return f"budgets {budgets} paper-s per push: simulations {counts}"
+
+
 def run_run(args: argparse.Namespace) -> int:
     from npdpw import experiment, report
     from sim.cache import enable_compilation_cache
 
     if args.workers and args.ray:
         raise UsageError("--workers and --ray exclude each other")
+    preset_unit = experiment.PRESETS.get(args.preset, {}).get("budget_unit", "seconds")
+    if args.budgets and args.budget_unit is None and preset_unit != "seconds":
+        # a bare number reads as seconds to a new user; the preset's unit is something else
+        raise UsageError(f"--budgets {' '.join(f'{b:g}' for b in args.budgets)} needs --budget-unit: the "
+                         f"{args.preset} preset counts budgets in {preset_unit} "
+                         f"({'the paper Table I simulations of that many seconds' if preset_unit == 'paper' else 'search simulations per push'}); "
+                         "say --budget-unit seconds, simulations or paper")
     cfg = experiment.preset(args.preset, tables=args.maps, planners=args.planners, budgets=args.budgets,
                             budget_unit=args.budget_unit, trials=args.trials, seed=args.seed,
                             max_steps=args.max_steps, engine=args.engine, checkpoint=args.checkpoint,
@@ -232,7 +258,8 @@ def run_run(args: argparse.Namespace) -> int:
     n = len(cfg.specs())
     print(f"{n} trials ({len(cfg.tables)} tables x {len(cfg.planners)} planners x {len(cfg.budgets)} budgets x "
           f"{cfg.trials}), {len(prepared[2])} already in {out}; "
-          f"{f'{workers} worker processes' if workers else 'Ray' if args.ray else 'in this process'}", file=sys.stderr)
+          f"{f'{workers} worker processes' if workers else 'Ray' if args.ray else 'in this process'}; "
+          f"{_budget_line(cfg)}", file=sys.stderr)
     outcome = experiment.run_sweep(cfg, out, workers=workers, ray_address=args.ray,
                                    progress=not args.no_progress, retry_failed=args.retry_failed, prepared=prepared,
                                    trial_timeout=args.trial_timeout)

@@ -551,6 +551,8 @@ def test_results_folder_rejects_corrupt_lines(tmp_path):
     (["--preset", "huge"], "unknown preset"),
     (["--budgets", "0"], "--budgets"),
     (["--budgets", "1", "-2"], "--budgets"),
+    (["--budgets", "1"], "needs --budget-unit: the quick preset counts budgets in paper"),  # not silently paper-s
+    (["--preset", "lookahead", "--budgets", "1"], "needs --budget-unit"),
     (["--run", "/nonexistent/run"], "not a training run"),
     (["--trials", "0"], "--trials"),
     (["--workers", "1", "--ray", "auto"], "exclude"),
