@@ -631,3 +631,34 @@ def test_report_assembles_figures_context_and_throughput(cli_run, capsys):
 def test_report_of_a_non_results_folder_is_exit_2(tmp_path, capsys):
     assert evaluate.main(["report", str(tmp_path)]) == 2
     assert "not a results folder" in capsys.readouterr().err
+
+
+def test_world_close_releases_the_c_engine_and_contexts_are_closed_when_replaced(monkeypatch):
+    import jax
+
+    from npdpw import pushing
+    from npdpw.experiment import trial
+
+    world = ex.World(pushing.load_models(CKPT).sim, "mujoco")
+    pose, _, valid = world.push(jax.random.key(0), np.zeros(3), 0.0, np.zeros(2))
+    assert valid and pose[0] > 0.05  # pushed along +x
+    engine = world._engine
+    world.close()
+    world.close()  # idempotent
+    assert world._engine is None and engine._rollout is None
+    # `execute` for another experiment closes the context it replaces.
+    closed = []
+    old = trial.TrialContext.__new__(trial.TrialContext)
+    monkeypatch.setattr(trial.TrialContext, "close", lambda self: closed.append(self))
+    monkeypatch.setattr(trial, "_CONTEXTS", {"another experiment": old})
+
+    class FakeContext:
+        def __init__(self, cfg):
+            pass
+
+        def run(self, spec):
+            return {"ran": spec.trial}
+
+    monkeypatch.setattr(trial, "TrialContext", FakeContext)
+    assert trial.execute(ex.TrialSpec("ring", "random", 8.0, 0).to_dict(), small().to_dict()) == {"ran": 0}
+    assert closed == [old] and "another experiment" not in trial._CONTEXTS

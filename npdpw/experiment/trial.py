@@ -49,10 +49,19 @@ class World:
         if engine not in ENGINES:
             raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
         self.cfg, self.engine = sim_cfg, engine
+        self._engine = None  # the MuJoCo C engine (its native rollout threads), closed by `close`
         if engine == "mjx":
             self._push = lambda *a: push.push_batch(sim_cfg, *a[:3], noise=a[3])
         else:
-            self._push = push.CEngine(sim_cfg, nthread=1).push
+            self._engine = push.CEngine(sim_cfg, nthread=1)
+            self._push = self._engine.push
+
+    def close(self) -> None:
+        """Release the C engine (idempotent); the world cannot push after it."""
+        if self._engine is not None:
+            self._engine.close()
+            self._engine = None
+            self._push = None
 
     def push(self, key, pose: np.ndarray, angle: float, com: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
         """(true pose [3], observed pose [3], valid) after pushing the block at ``pose`` along ``angle``;
@@ -192,6 +201,11 @@ class TrialContext:
     def run(self, spec: TrialSpec) -> dict[str, Any]:
         return run_trial(spec, self.agent(spec), self.world, self.tables[spec.table], self.config, self.models.sim)
 
+    def close(self) -> None:
+        """Release the world's engine and drop the agents."""
+        self.world.close()
+        self._agents.clear()
+
 
 _CONTEXTS: dict[str, TrialContext] = {}
 
@@ -204,6 +218,8 @@ def execute(spec: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
         from sim.cache import enable_compilation_cache
 
         enable_compilation_cache()
+        for ctx in _CONTEXTS.values():  # another sweep's context in this process: release it first
+            ctx.close()
         _CONTEXTS.clear()
         _CONTEXTS[k] = TrialContext(cfg)
     return _CONTEXTS[k].run(TrialSpec(**spec))
