@@ -177,7 +177,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "1 and 5 s, 30 trials, about 25 min; all three plan with the paper's Algorithm 1, search "
                         "preset alg1; lookahead: the default planners, search preset lookahead, on strip, ring and "
                         "sim/tables_json/bend.json, npt pft30 oracle greedy, 1000 simulations per push in the "
-                        "MuJoCo C world, 16 trials, about 10 min); the flags below override it")
+                        "MuJoCo C world, 16 trials, about 3 min); the flags below override it")
     p.add_argument("--maps", nargs="+", metavar="TABLE", help=f"tables ({', '.join(TABLE_NAMES)} or a JSON file)")
     p.add_argument("--planners", nargs="+", metavar="NAME",
                    help="planners: npt, pft<N> (e.g. pft10 pft30 pft100; pft<N>rs resamples), oracle, greedy, random")

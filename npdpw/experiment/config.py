@@ -142,7 +142,7 @@ class ExperimentConfig:
 # Presets. The paper's experiment and its smaller versions (quick, paper, family) plan with the
 # paper's Algorithm 1 (`npdpw.pushing.SEARCH_PRESETS` "alg1"), so the reproduction stays one;
 # lookahead runs the default planners (search "lookahead", issue 17) at 1,000 simulations per push
-# in the MuJoCo C world on strip, ring and the bend, 16 blocks per table (about 10 minutes on 2 cores).
+# in the MuJoCo C world on strip, ring and the bend, 16 blocks per table (about 3 minutes on 2 cores).
 # quick: the README's main job, about 10 minutes on the 2-core CPU from a cold cache
 # (measured; see the README): paper-equivalent budgets in the C world, so the paired intervals
 # mean something. paper: the paper's tables, planners (and the oracle and greedy as ceiling and
