@@ -165,6 +165,14 @@ class PushProblem:
         goal = GOAL_REWARD * gamma ** jnp.maximum(n - 1.0, 0.0)
         return (goal - DISTANCE_WEIGHT * (g * s0 - v * s1)).astype(jnp.float32)
 
+    def greedy_score(self, ahead: jax.Array) -> jax.Array:
+        """What the greedy rollout policy maximises over candidate poses [..., 3] -> [...]: the
+        Eq. 1 reward there, plus gamma `leaf` where the pose is not terminal (with a leaf value)."""
+        score = self.reward(ahead)
+        if self.leaf_value != "none":
+            score = score + self.discount * jnp.where(self.terminal(ahead), 0.0, self.leaf(ahead))
+        return score
+
     def rollout(self, key: jax.Array, pose: jax.Array, predict, steps=None) -> jax.Array:
         """Discounted return of ``steps`` (scalar int <= ``rollout_depth``; None: all) pushes from
         ``pose`` [3] (one belief, no batch); it stops at a terminal pose, and where it stops short
@@ -188,9 +196,7 @@ class PushProblem:
             k_a, k_o = jax.random.split(key)
             g = predict(pose, self.random_angles(k_a, (k,)))
             if k > 1:  # one-hot select (cheaper than a gather under vmap on CPU)
-                ahead = compose(pose[None], g.mean)
-                score = self.reward(ahead) + (self.discount * jnp.where(self.terminal(ahead), 0.0, self.leaf(ahead))
-                                              if use_leaf else 0.0)
+                score = self.greedy_score(compose(pose[None], g.mean))
                 pick = jax.nn.one_hot(jnp.argmax(score), k, dtype=g.mean.dtype)
                 mean, std = pick @ g.mean, pick @ g.std
             else:
@@ -406,11 +412,7 @@ def _pft_model(problem: PushProblem) -> ParticleModel:
             return problem.random_angles(key, (1,))
         angles = problem.random_angles(key, (problem.rollout_candidates,))
         mean = _sup_predict(sup, s[3:], angle_wrap(angles - s[2])).mean
-        ahead = compose(s[None, :3], mean)
-        score = problem.reward(ahead)
-        if problem.leaf_value != "none":  # as `PushProblem.rollout`: reward + gamma V
-            score = score + problem.discount * jnp.where(problem.terminal(ahead), 0.0, problem.leaf(ahead))
-        return angles[jnp.argmax(score)][None]
+        return angles[jnp.argmax(problem.greedy_score(compose(s[None, :3], mean)))][None]
 
     def leaf_value(sup, s):
         return problem.leaf(s[:3])
@@ -798,25 +800,16 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
     """
     from npdpw import shooting
 
+    given = {k: v for k, v in dict(rollout_depth=rollout_depth, rollout_policy=rollout_policy,
+                                   rollout_candidates=rollout_candidates, rollout_extra=rollout_extra,
+                                   leaf_value=leaf_value, leaf_speed=leaf_speed).items() if v is not _UNSET}
     base = shooting.base_name(name)
     if base is not None:  # <tree planner>cem: the same belief, CEM over push sequences instead of the tree
-        return shooting.CEMAgent(make_agent(base, table, models, budget, dpw, search=search, **{
-            k: v for k, v in dict(rollout_depth=rollout_depth, rollout_policy=rollout_policy,
-                                  rollout_candidates=rollout_candidates, rollout_extra=rollout_extra,
-                                  leaf_value=leaf_value, leaf_speed=leaf_speed).items() if v is not _UNSET},
-            max_history=max_history, filter_config=filter_config))
-    if search is not None and search not in SEARCH_PRESETS:
-        raise ValueError(f"unknown search preset {search!r}; choose from {', '.join(SEARCH_PRESETS)}")
-    base_dpw, base_rollout = SEARCH_PRESETS[search or DEFAULT_SEARCH]
+        return shooting.CEMAgent(make_agent(base, table, models, budget, dpw, search=search, **given,
+                                            max_history=max_history, filter_config=filter_config))
+    base_dpw, base_rollout = search_settings(None if search is None else {"preset": search})
     dpw = base_dpw if dpw is None else dpw
-    given = dict(rollout_depth=rollout_depth, rollout_policy=rollout_policy, rollout_candidates=rollout_candidates,
-                 rollout_extra=rollout_extra, leaf_value=leaf_value, leaf_speed=leaf_speed)
-    r = {k: (base_rollout[k] if v is _UNSET else v) for k, v in given.items()}
-    rollout_depth, rollout_policy, rollout_candidates = r["rollout_depth"], r["rollout_policy"], r["rollout_candidates"]
-    rollout_extra, leaf_value, leaf_speed = r["rollout_extra"], r["leaf_value"], r["leaf_speed"]
-    discount = dpw.discount
-    problem = PushProblem(table, models.sim.com_range, rollout_depth, rollout_policy, rollout_candidates,
-                          discount=discount, rollout_extra=rollout_extra, leaf_value=leaf_value, leaf_speed=leaf_speed)
+    problem = PushProblem(table, models.sim.com_range, discount=dpw.discount, **{**base_rollout, **given})
 
     def need(model, what):
         if model is None:

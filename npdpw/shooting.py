@@ -137,8 +137,10 @@ class CEMAgent:
     def __init__(self, base, config: CEMConfig = CEMConfig()):
         if not isinstance(config, CEMConfig):
             raise TypeError(f"config must be a CEMConfig, got {type(config).__name__}")
+        from npdpw.pushing import NPTAgent
+
         self.base, self.cem = base, config
-        self.kind = "npt" if base.__class__.__name__ == "NPTAgent" else "pft"
+        self.kind = "npt" if isinstance(base, NPTAgent) else "pft"
         self.name = f"{base.name}cem"
         self.problem = base.problem
         dpw = base.config

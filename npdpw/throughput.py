@@ -152,7 +152,8 @@ def run(args: argparse.Namespace) -> int:
     pushing.use_sync_dispatch()
     models = pushing.load_models(args.run)
     table = get_table(args.table)
-    batches = args.batch or sorted({1, pushing.search_settings(dict(args.search))[0].batch_size})
+    base_dpw, rollout = pushing.search_settings(dict(args.search))
+    batches = args.batch or sorted({1, base_dpw.batch_size})
     key = jax.random.key(args.seed)
     pose = np.asarray(table.start, np.float32)
     true_com = np.zeros(2, np.float32)
@@ -160,7 +161,6 @@ def run(args: argparse.Namespace) -> int:
     total = len(args.planners) * len(batches) * (1 if args.profile else len(args.budgets) * args.plans)
     bar = tqdm(total=total, desc="throughput", unit="plan", mininterval=1.0)
     t0 = time.perf_counter()
-    base_dpw, rollout = pushing.search_settings(dict(args.search))
     rollout.update({k: v for k, v in (("rollout_depth", args.rollout_depth), ("rollout_policy", args.rollout_policy))
                     if v is not None})
     for name in args.planners:
