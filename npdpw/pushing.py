@@ -835,4 +835,4 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
         return GreedyAgent(problem, need(models.pnp, "PNP"), max_history=max_history, sim=sim)
     if name == "random":
         return RandomAgent(problem)
-    raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)} (or pft<N>, pft<N>rs for N particles)")
+    raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)} (or pft<N>, pft<N>rs for N particles; npt, oracle or pft<N> + cem for open-loop CEM)")

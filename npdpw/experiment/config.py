@@ -78,7 +78,7 @@ class ExperimentConfig:
         for p in self.planners:
             if not is_planner(p):
                 raise ValueError(f"unknown planner {p!r}; choose from {', '.join(PLANNERS)} "
-                                 "(or pft<N>, pft<N>rs for N particles)")
+                                 "(or pft<N>, pft<N>rs for N particles; npt, oracle or pft<N> + cem for open-loop CEM)")
         if self.budget_unit not in BUDGET_UNITS:
             raise ValueError(f"budget_unit must be one of {BUDGET_UNITS}, got {self.budget_unit!r}")
         if self.budget_unit == "paper":
