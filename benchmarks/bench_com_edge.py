@@ -4,7 +4,9 @@ A block's COM is drawn uniformly in its 10 x 10 cm footprint, so about half the 
 have their COM within 15 mm of an edge. This script prints, by that distance:
 
   1. closed loop, from results folders of `evaluate.py run` (``--results``): each planner's goal,
-     fall and mean progress rates per bin (the same blocks for every planner);
+     fall and mean progress rates per bin (the same blocks for every planner). The distance is to
+     the edge of each trial's own footprint: a family record's `object` row (half extents hx, hy),
+     else the block of the sweep's simulator config (config.json `sim`);
   2. the physics, in the MuJoCo C world: for COMs in each bin and random push angles, the same push
      repeated with independent world noise (2 mm contact jitter, 5% friction jitter), and
      * the push's mean displacement and turn,
@@ -32,8 +34,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from npdpw import pushing  # noqa: E402
 from npdpw import supervised as sup_lib  # noqa: E402
-from npdpw.experiment import read_records  # noqa: E402
+from npdpw.experiment import FolderError, read_config, read_records  # noqa: E402
 from sim import push as push_lib  # noqa: E402
+from sim.config import SimConfig  # noqa: E402
 
 BINS_MM = ((0.0, 5.0), (5.0, 15.0), (15.0, 30.0), (30.0, 50.0))  # COM distance to the nearest footprint edge
 
@@ -47,14 +50,41 @@ def _bin(d_mm: float) -> int:
     return next(i for i, (lo, hi) in enumerate(BINS_MM) if lo <= d_mm < hi or (i == len(BINS_MM) - 1 and d_mm >= lo))
 
 
+def sweep_half(path: str) -> tuple[float, float]:
+    """(hx, hy) [m] of the block of a results folder's simulator config (config.json `sim`); the
+    default block's, with a note on stderr, when the folder has no readable one."""
+    try:
+        return tuple(SimConfig.from_dict(read_config(path)["sim"]).block.half[:2])
+    except (FolderError, KeyError, TypeError, ValueError) as e:
+        half = SimConfig().block.half[:2]
+        print(f"note: {path}: no simulator config ({e}); edge distances against the default "
+              f"{200 * half[0]:g} x {200 * half[1]:g} cm footprint", file=sys.stderr)
+        return tuple(half)
+
+
+def record_edge_distance(record: dict, fallback_half) -> float:
+    """[m] from a record's COM to the nearest edge of its own footprint: the half extents of its
+    `object` row (`sim.objects`: hx, hy, hz, com_x, com_y, friction, mass) when it has one, else
+    `fallback_half` (the sweep's block)."""
+    obj = record.get("object")
+    half = (obj[0], obj[1]) if obj is not None else fallback_half
+    d = edge_distance(record["com"], half)
+    if d < -2e-6:  # records are rounded to 1 um; more is a COM outside the footprint measured against
+        raise ValueError(f"{record.get('table')}/{record.get('planner')}/trial {record.get('trial')}: COM "
+                         f"{record['com']} lies {-1e3 * d:.1f} mm outside the footprint (half extents {half})")
+    return max(d, 0.0)
+
+
 def closed_loop(paths: list[str]) -> list[dict]:
     """Goal / fall / progress per results folder, planner and edge bin."""
     rows = []
     for path in paths:
         records = [r for r in read_records(path) if not r.get("failed")]
+        half = sweep_half(path)
+        bins = {id(r): _bin(1000 * record_edge_distance(r, half)) for r in records}
         for planner in dict.fromkeys(r["planner"] for r in records):
             for i, (lo, hi) in enumerate(BINS_MM):
-                rs = [r for r in records if r["planner"] == planner and _bin(1000 * edge_distance(r["com"])) == i]
+                rs = [r for r in records if r["planner"] == planner and bins[id(r)] == i]
                 if rs:
                     rows.append({"results": path, "planner": planner, "edge_mm": [lo, hi], "trials": len(rs),
                                  "goal": float(np.mean([r["goal"] for r in rs])),

@@ -83,9 +83,12 @@ def model_for(cfg: SimConfig, com, friction_scale=(1.0, 1.0)) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(mjcf(cfg, com, friction_scale))
 
 
-# Fields of the compiled model that depend on an object's extents, COM, mass or friction (found by
-# compiling objects that differ in each and comparing every field), including the constants the
-# compiler derives from them (invweights, dof_M0, bounding volumes); pair_friction is set per push.
+# Fields of the compiled model that depend on an object's extents, COM, mass or friction, including
+# the constants the compiler derives from them (invweights, dof_M0, bounding volumes).
+# tests/test_object_fields.py compiles objects that differ in each value, diffs every array field of
+# the MjModel and its `stat`, and checks the differing ones are exactly these plus an ignore-list:
+# pair_friction (set per push), dof_length (sleeping only; not in MJX's JAX model), stat (unused by
+# MJX's solver). body_iquat is constant today (diagonal inertia) but kept for a full inertia.
 OBJECT_MODEL_FIELDS = ("body_pos", "body_mass", "body_inertia", "body_invweight0", "body_subtreemass", "body_ipos",
                        "body_iquat", "dof_M0", "dof_invweight0", "geom_size", "geom_rbound", "geom_aabb", "qpos0",
                        "qpos_spring")

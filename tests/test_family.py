@@ -164,11 +164,26 @@ def test_mjx_and_mujoco_c_agree_at_the_extremes(fam):
     assert np.rad2deg(np.abs(pose[stable, 2] - a.pose[stable, 2])).mean() < 1.5
 
 
-def test_convergence_covers_the_extremes(capsys):
-    assert convergence.main(["--preset", "box_family", "--pushes", "3", "--json"]) in (0, 1)
-    rows = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rows"]
+def test_convergence_study_meets_the_bar_on_every_extreme(capsys):
+    """The README's claim, run as it states it (`python -m sim.convergence --preset box_family`: 32
+    pushes, seed 0, MuJoCo C; 5-11 s on 2 shared cores): at the default settings each of the 6 extreme
+    objects meets the bar, mean xy error <= 5% of the mean displacement and mean yaw error <= 2 deg
+    against the reference (dt/4, 10x iterations). Measured: xy 1.3-3.4%, yaw 0.54-1.64 deg (the
+    tightest: highest_friction's yaw, 0.36 deg under the bar); seeds 1-4 pass with more room. The
+    pushes must be the README's 32: at 8 pushes one chaotic push lifts the mean yaw error of
+    smallest (2.16 deg) and lowest_friction (2.06 deg) over the bar, and the study exits 1."""
+    rc = convergence.main(["--preset", "box_family", "--json"])
+    out = capsys.readouterr().out.strip().splitlines()
+    rows = json.loads(out[-1])["rows"]
     assert [r["object"] for r in rows] == list(extremes(preset("box_family")))
-    assert all(r["valid"] >= 2 and r["displacement_mm"] > 40 for r in rows)
+    for r in rows:
+        name = r["object"]
+        assert r["valid"] == 32 and r["displacement_mm"] > 40, (name, r["valid"], r["displacement_mm"])
+        assert r["xy_mean_mm"] <= convergence.XY_BAR * r["displacement_mm"], (name, f"{100 * r['xy_rel']:.2f}%")
+        assert r["yaw_mean_deg"] <= convergence.YAW_BAR_DEG, (name, r["yaw_mean_deg"])
+        assert r["ok"], name
+    assert "default settings: 6 of 6 extreme objects meet the bar" in out
+    assert rc == 0
 
 
 def test_family_datagen_stores_properties_and_hidden_values(tmp_path, capsys):
