@@ -5,7 +5,7 @@ fields and rollout keywords) run as one resumable sweep (`npdpw.experiment.run_s
 ``OUT/<candidate>``, all with the same seed, tables and trials, so trial i of a table is the
 same block (COM, world noise) under every candidate: the comparison is paired. It prints, per
 table and planner, each candidate's mean progress, goal and fall rates, and its paired
-difference in progress from the first candidate with a bootstrap 95% interval.
+difference in progress from the first candidate with a 95% interval (`mean_interval`).
 
 Tune on one seed, judge on another (the defaults must not be fitted to the blocks they are
 judged on):
@@ -141,7 +141,7 @@ def main(argv=None) -> int:
     cells = {(r["table"], r["planner"]): r for r in ex.summarize(records)}
     paired = {(r["table"], r["planner_a"], r["planner_b"]): r for r in ex.paired_differences(records)}
     print(f"\nseed {args.seed}, {args.budget} simulations per push, MuJoCo C world, {args.trials} trials per table; "
-          f"paired differences from '{base}' in progress points (bootstrap 95% interval)\n")
+          f"paired differences from '{base}' in progress points (95% interval, bootstrap-t and Student t, the wider)\n")
     print(f"| table | planner | candidate | progress % | goal % | fell % | minus {base} |")
     print("|---|---|---|---|---|---|---|")
     rows = []

@@ -7,7 +7,7 @@ and prints, pooled over tables and per table:
   * per planner: progress, goal and fall rates, goal rate on blocks whose COM is within 15 mm of
     the footprint's edge, pushes, simulations per push, planning time per simulation, and what
     the search built (depth, visited nodes below the root, outcomes per root action);
-  * paired differences (A minus B, per trial, 95% bootstrap interval) for each ``--pairs A:B``.
+  * paired differences (A minus B, per trial, 95% interval as in the summaries) for each ``--pairs A:B``.
 
   python benchmarks/report_lookahead.py docs/tuning17/seed0/alg1 docs/tuning17/seed0/geo_deep \\
       --pairs npt@geo_deep:greedy@geo_deep npt@geo_deep:npt@alg1

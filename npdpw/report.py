@@ -1,9 +1,9 @@
 """Figures and the markdown report of a results folder (`npdpw.experiment`).
 
   results.png       the paper's "results" figure: mean progress vs budget per push, one panel
-                    per table, one line per planner, 95% bootstrap intervals
+                    per table, one line per planner, 95% intervals (bootstrap-t and Student t, the wider)
   paired.png        NPT-DPW minus each PFT-DPW per table vs budget: the paired difference of
-                    progress over the same blocks, with its 95% bootstrap interval
+                    progress over the same blocks, with its 95% interval
   example_plan.png  the paper's "example plan": one NPT-DPW trial on the ring table, the block's
                     trajectory and each push drawn at the pose it was made from
   episode.gif       the same episode, one frame per push
@@ -85,7 +85,7 @@ def _yerr(mean, lo, hi):
 
 def plot_results(rows: list[dict[str, Any]], path: str) -> None:
     """Mean progress [%] vs budget per push, per table (panels) and planner (lines), with the 95%
-    bootstrap interval of each mean (the paper's Fig. results)."""
+    95% interval of each mean (`mean_interval`; the paper's Fig. results)."""
     plt = _plt()
     tables = list(dict.fromkeys(r["table"] for r in rows))
     planners = list(dict.fromkeys(r["planner"] for r in rows))
@@ -116,7 +116,7 @@ def plot_results(rows: list[dict[str, Any]], path: str) -> None:
 
 def plot_paired(paired: list[dict[str, Any]], path: str, treatment: str = "npt") -> bool:
     """``treatment`` minus each PFT-DPW per table (panels) vs budget, the mean paired difference of
-    progress with its 95% bootstrap interval; False (nothing drawn) without such pairs."""
+    progress with its 95% interval; False (nothing drawn) without such pairs."""
     rows = []
     for r in paired:
         if treatment not in (r["planner_a"], r["planner_b"]):

@@ -368,8 +368,9 @@ def test_paired_differences_from_known_records(tmp_path):
     on = rows[0]  # oracle minus npt over trials 0-2: progress +20 0 -40, fell 0 0 -100 pp, goal 0 0 -100 pp
     assert on["progress_diff"] == pytest.approx(-20 / 3) and on["fall_diff"] == pytest.approx(-100 / 3)
     assert on["goal_diff"] == pytest.approx(-100 / 3) and on["budget_unit"] == "seconds"
-    assert -40 <= on["progress_lo"] < on["progress_diff"] < on["progress_hi"] <= 20 and on["verdict"] == "undecided"
-    assert on["fall_lo"] == pytest.approx(-100) and on["fall_hi"] == 0  # resamples of (0, 0, -100)
+    # bootstrap-t (`mean_interval`): at 3 pairs the interval may reach past the data, but holds the mean
+    assert on["progress_lo"] < -40 < on["progress_diff"] < on["progress_hi"] and on["verdict"] == "undecided"
+    assert on["fall_lo"] <= on["fall_diff"] <= on["fall_hi"] and 0.5 < on["progress_p"] <= 1
     assert ex.paired_differences(records, cfg) == rows  # a fixed seed: the same intervals every time
     assert rows[1]["progress_diff"] == pytest.approx(30) and rows[1]["progress_lo"] is None  # one pair: no interval
     assert rows[1]["verdict"] == "undecided"
@@ -446,7 +447,7 @@ def test_claim_verdicts_hold_fail_or_stay_undecided():
     assert by["all"]["pairs"] == 18 and by["all"]["cells"] == 6
     assert by["all"]["progress_diff"] == pytest.approx((12.5 - 7.5 + 0) / 3)
     md = ex.claim_markdown(rows)
-    assert "npt >= PFT-DPW(N) at >= 1 s per push" in md and "| open | pft30 | 6 | +12.5 [" in md and "**fails**" in md
+    assert "npt >= PFT-DPW(N) at >= 1 s per push" in md and "| per table | open | pft30 | 6 | +12.5 [" in md and md.index("| primary | all |") < md.index("| per table | open |") and "**fails**" in md
     # simulation budgets: every budget counts
     sims = ex.claim_verdicts(_claim_records({"open": lambda i: 10}, unit="simulations"))
     assert sims[0]["budgets"] == [0.5, 1.0, 5.0] and sims[0]["progress_diff"] == pytest.approx((10 + 10 - 50) / 3)
@@ -472,7 +473,7 @@ def test_sweep_and_report_carry_the_claim_and_its_figure(tmp_path):
     assert "## The paper's claim: npt >= PFT-DPW(N) at >= 1 s per push" in open(os.path.join(out, "summary.md")).read()
     report.write_report(out)
     md = open(os.path.join(out, "report.md")).read()
-    assert "| open | pft30 | 3 | +10.0 [+10.0, +10.0]* | 2 / 0 of 2 | **holds** |" in md and "![paired differences](paired.png)" in md
+    assert "| per table | open | pft30 | 3 | +10.0 [+10.0, +10.0]* n=3 | <0.001 | <0.001 | 2 / 0 of 2 | **holds** |" in md and "![paired differences](paired.png)" in md
     assert os.path.getsize(os.path.join(out, "paired.png")) > 0 and os.path.getsize(os.path.join(out, "results.png")) > 0
 
 

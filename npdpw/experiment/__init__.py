@@ -23,7 +23,7 @@ output folder (`ResultsFolder`):
   summary.md/.csv  mean progress +- standard error, fall / goal / tipped rates, simulations and
                    planning time per step, per table x planner x budget (`summarize`); then, in
                    summary.md and paired.csv, the paired differences of every two planners per
-                   table x budget with bootstrap intervals (`paired_differences`)
+                   table x budget with 95% intervals (`paired_differences`, `mean_interval`)
 
 Re-running the same sweep on the folder skips the finished trials (a killed sweep resumes; a
 partial last line from a kill is dropped); another experiment on it is refused (`FolderError`).
@@ -47,9 +47,9 @@ from npdpw.experiment.config import (BUDGET_UNITS, DEFAULT_CHECKPOINT, ENGINES, 
 from npdpw.experiment.folder import (CONFIG, RESULTS, VERSION, FolderError, ResultsFolder, config_document,
                                      latest_by_trial, read_config, read_records)
 from npdpw.experiment.summary import (BOOTSTRAP_RESAMPLES, CLAIM_FIELDS, PAIRED_CSV, PAIRED_FIELDS, SUMMARY_CSV,
-                                      SUMMARY_FIELDS, SUMMARY_MD, claim_markdown, claim_verdicts, oriented_progress,
-                                      paired_differences, paired_markdown, summarize, summary_markdown,
-                                      write_summary)
+                                      SUMMARY_FIELDS, SUMMARY_MD, claim_markdown, claim_verdicts, holm, mean_interval,
+                                      oriented_progress, paired_differences, paired_markdown, summarize,
+                                      summary_markdown, write_summary)
 from npdpw.experiment.sweep import SweepOutcome, prepare_sweep, run_sweep
 from npdpw.experiment.trial import (TrialContext, World, execute, failed_record, run_trial, trial_com, trial_key,
                                     trial_object)

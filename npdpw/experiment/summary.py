@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 import os
 from typing import Any, Iterable
 
@@ -33,7 +34,8 @@ def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None
     ``trials`` counts finished trials (crashed ones are in ``crashed`` and excluded from the rest).
     Progress is in percent of the start-to-goal distance; ``progress_se`` is the standard error of
     the mean (sample std / sqrt(n), None for n < 2) and ``progress_lo`` / ``progress_hi`` its 95%
-    percentile bootstrap interval (as `paired_differences`); rates are fractions of finished trials;
+    interval (`mean_interval`: bootstrap-t and Student's t, the wider; as `paired_differences`);
+    rates are fractions of finished trials;
     per-step figures are means over all pushes of the finished trials: ``us_per_sim`` is planning
     time per simulation [us] (the cost a deeper look pays), ``tree_*`` what the search built per
     plan (`_TREE`; None for planners without search or records from before they were kept).
@@ -62,7 +64,7 @@ def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None
         trees = [t for r in ok for t in r.get("tree", ())]
         sims_total = sum(v for r in ok for v in r["simulations"])
         plan_total = sum(v for r in ok for v in r["plan_time"])
-        lo, hi = _bootstrap_mean(prog[:, None])
+        lo, hi, _ = mean_interval(prog[:, None])
         rows.append({
             "table": t, "planner": p, "budget": b, "budget_unit": unit, "trials": n,
             "crashed": len(rs) - n,
@@ -127,7 +129,7 @@ def tree_markdown(rows: list[dict[str, Any]]) -> str:
 
 
 PAIRED_FIELDS = ("table", "budget", "budget_unit", "planner_a", "planner_b", "pairs", "progress_diff",
-                 "progress_lo", "progress_hi", "fall_diff", "fall_lo", "fall_hi", "goal_diff", "goal_lo", "goal_hi",
+                 "progress_lo", "progress_hi", "progress_p", "fall_diff", "fall_lo", "fall_hi", "goal_diff", "goal_lo", "goal_hi",
                  "verdict")
 BOOTSTRAP_RESAMPLES = 2000
 
@@ -140,11 +142,13 @@ def paired_differences(records: Iterable[dict[str, Any]], config: ExperimentConf
     order if given, else first-seen order), over the trials both finished (``pairs``; crashed
     trials are left out): the mean per-trial difference of progress (``progress_diff``,
     percentage points of the start-to-goal distance), of fell and of goal (``fall_diff``,
-    ``goal_diff``: differences of rates in percentage points), each with a 95% percentile
-    bootstrap interval (``*_lo``, ``*_hi``; ``resamples`` resamples of the pairs, the same for
-    the three, from ``numpy.random.default_rng(0)`` per row, so reproducible; None for fewer than
-    2 pairs). ``verdict`` reads the progress interval: "<A> better" when it lies above 0,
-    "<B> better" below 0, else "undecided".
+    ``goal_diff``: differences of rates in percentage points), each with a 95% interval
+    (``*_lo``, ``*_hi``; `mean_interval`, bootstrap-t and Student's t, the wider: ``resamples``
+    resamples of the pairs, the same for the three, from ``numpy.random.default_rng(0)`` per row,
+    so reproducible; None for fewer than 2 pairs), and the progress difference's two-sided p-value (``progress_p``). ``verdict``
+    reads the progress interval: "<A> better" when it lies above 0, "<B> better" below 0, else
+    "undecided". These are descriptive, one budget at a time and not corrected for their number:
+    `claim_verdicts` is the test.
     """
     latest = list(latest_by_trial(records).values())
     cells: dict[tuple, list[dict]] = {}
@@ -175,7 +179,7 @@ def _paired_row(table, budget, a, b, records_a, records_b, resamples) -> dict[st
                             for i in common], np.float64).reshape(-1, 3)  # [pairs, 3] percentage points
     n = len(common)
     mean = d.mean(axis=0).tolist() if n else [None] * 3
-    lo, hi = _bootstrap_mean(d, resamples)
+    lo, hi, p = mean_interval(d, resamples)
     verdict = "undecided"
     if lo[0] is not None and lo[0] > 0:
         verdict = f"{a} better"
@@ -185,41 +189,101 @@ def _paired_row(table, budget, a, b, records_a, records_b, resamples) -> dict[st
     row = {"table": table, "budget": budget, "budget_unit": unit, "planner_a": a, "planner_b": b, "pairs": n}
     for k, name in enumerate(("progress", "fall", "goal")):
         row.update({f"{name}_diff": mean[k], f"{name}_lo": lo[k], f"{name}_hi": hi[k]})
+    row["progress_p"] = p[0]
     return {**row, "verdict": verdict}
 
 
-def _bootstrap_mean(d: np.ndarray, resamples: int = BOOTSTRAP_RESAMPLES) -> tuple[list, list]:
-    """95% percentile bootstrap interval of the column means of ``d`` [n, k] (resampling rows with
-    ``numpy.random.default_rng(0)``, so reproducible): (lo [k], hi [k]); Nones for n < 2."""
+def mean_interval(d: np.ndarray, resamples: int = BOOTSTRAP_RESAMPLES, level: float = 0.95
+                  ) -> tuple[list, list, list]:
+    """A 95% interval and two-sided p-value of the column means of ``d`` [n, k]: (lo [k], hi [k],
+    p [k]); Nones for n < 2.
+
+    The interval is the union of two: the studentized bootstrap (bootstrap-t) one and Student's t
+    one, and p is the larger of their p-values, so a difference counts only where both exclude 0.
+    Bootstrap-t: each resample (rows drawn with ``numpy.random.default_rng(0)``, so reproducible)
+    gives t* = (mean* - mean) / se*, se the standard error (sample sd / sqrt n); the interval is
+    [mean - t*_(1-a/2) se, mean - t*_(a/2) se] and p = 2 min(P(t* >= t), P(t* <= t)) with
+    t = mean / se. Why both (`tests/test_intervals.py`; at n = 15, 600-1,000 repeats each):
+      * the percentile bootstrap we used before covers the mean 88% of the time for exponential
+        differences and 91% for normal ones;
+      * bootstrap-t covers 92-96% on normal, exponential and 60%-zero differences, where Student's
+        t covers only 86-90% of the skewed ones;
+      * but on populations made of our own sweeps' per-block differences (heavy tails: kurtosis
+        up to 12) bootstrap-t covers as little as 84% where Student's t covers 95%;
+      * their union covers 92.5-98.5% on all of these (median width 7% above bootstrap-t's).
+    A column whose values are all equal has the point interval [mean, mean] and p 0 (1 when the
+    mean is 0); resamples whose values are all equal have no t* (se* = 0) and are left out (at
+    n = 15 that is rare: 0.05% of them even when 60% of the differences are 0; at n = 3 it is 1 in
+    9, and the interval is rough, as any is there).
+    """
+    from scipy import stats
+
     n, k = d.shape
     if n < 2:
-        return [None] * k, [None] * k
+        return [None] * k, [None] * k, [None] * k
     idx = np.random.default_rng(0).integers(0, n, size=(resamples, n))
-    lo, hi = np.percentile(d[idx].mean(axis=1), [2.5, 97.5], axis=0)
-    return lo.tolist(), hi.tolist()
+    mean, se = d.mean(axis=0), d.std(axis=0, ddof=1) / math.sqrt(n)
+    boot = d[idx]  # [resamples, n, k]
+    mb, seb = boot.mean(axis=1), boot.std(axis=1, ddof=1) / math.sqrt(n)
+    a = 1.0 - level
+    with np.errstate(divide="ignore", invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns are the flat ones
+        t = np.where(seb > 0, (mb - mean) / seb, np.nan)  # a resample with one value: no t, left out
+        q_lo, q_hi = np.nanquantile(t, [a / 2, 1 - a / 2], axis=0)
+        t_obs = np.where(se > 0, mean / se, 0.0)
+    valid = np.isfinite(t).sum(axis=0)
+    tail = np.minimum((t >= t_obs).sum(axis=0), (t <= t_obs).sum(axis=0))
+    p_boot = np.minimum(1.0, 2 * (tail + 1) / (valid + 1))
+    q = stats.t.ppf(1 - a / 2, n - 1)
+    lo = np.minimum(mean - q_hi * se, mean - q * se)
+    hi = np.maximum(mean - q_lo * se, mean + q * se)
+    p = np.maximum(p_boot, 2 * stats.t.sf(np.abs(t_obs), n - 1))
+    flat = se == 0  # every value the same: the mean is known
+    lo, hi = np.where(flat, mean, lo), np.where(flat, mean, hi)
+    p = np.where(flat, np.where(mean == 0, 1.0, 0.0), p)
+    return lo.tolist(), hi.tolist(), p.tolist()
 
 
-def _interval(row: dict[str, Any], name: str) -> str:
-    """"+12.3 [+3.1, +20.5]*": the mean difference, its interval, * when the interval excludes 0."""
+def holm(p: list[float | None]) -> list[float | None]:
+    """Holm's step-down adjusted p-values (family-wise error of the whole list; Nones stay None):
+    the i-th smallest of m becomes max over j <= i of min(1, (m - j + 1) p_(j))."""
+    known = sorted((v, i) for i, v in enumerate(p) if v is not None)
+    m, out, running = len(known), list(p), 0.0
+    for j, (v, i) in enumerate(known):
+        running = max(running, min(1.0, (m - j) * v))
+        out[i] = running
+    return out
+
+
+def _interval(row: dict[str, Any], name: str, with_n: bool = True) -> str:
+    """"+12.3 [+3.1, +20.5]* n=15": the mean difference, its interval, * when the interval excludes
+    0, and (``with_n``; tables with an n column just before leave it out) the number of pairs
+    (``row["pairs"]``) it is over."""
     m, lo, hi = row[f"{name}_diff"], row[f"{name}_lo"], row[f"{name}_hi"]
+    n = f" n={row['pairs']}" if with_n and "pairs" in row else ""
     if lo is None:
-        return _fmt(m, "+.1f")
+        return _fmt(m, "+.1f") + n
     def bound(v):  # a bound that is not 0 but rounds to it keeps its sign in two decimals
         return f"{v:+.2f}" if v != 0 and abs(v) < 0.05 else f"{v:+.1f}"
 
-    return f"{m:+.1f} [{bound(lo)}, {bound(hi)}]" + ("*" if lo > 0 or hi < 0 else "")
+    return f"{m:+.1f} [{bound(lo)}, {bound(hi)}]" + ("*" if lo > 0 or hi < 0 else "") + n
+
+
+def _p(v: float | None) -> str:
+    return "-" if v is None else "<0.001" if v < 0.001 else f"{v:.3f}"
 
 
 def paired_markdown(rows: list[dict[str, Any]]) -> str:
     """The paired differences (`paired_differences`) as a markdown section."""
     out = ["## Paired differences (A minus B)", "",
-           "Per trial, A minus B over the trials both finished, in percentage points: mean [95% bootstrap "
-           "interval]; * marks an interval that excludes 0.", "",
-           "| table | budget | A | B | pairs | progress pp | fell pp | goal pp |", "|---|---|---|---|---|---|---|---|"]
+           "Per trial, A minus B over the n trials both finished, in percentage points: mean [95% interval: "
+           "bootstrap-t and Student's t, the wider]; * marks an interval that excludes 0. One budget at a time "
+           "and not corrected for how many there are: descriptive (the claim's section above is the test).", "",
+           "| table | budget | A | B | n (pairs) | progress pp | fell pp | goal pp |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         out.append(f"| {r['table']} | {r['budget']:g} {_UNIT.get(r['budget_unit'], '')} | {r['planner_a']} "
-                   f"| {r['planner_b']} | {r['pairs']} | {_interval(r, 'progress')} | {_interval(r, 'fall')} "
-                   f"| {_interval(r, 'goal')} |")
+                   f"| {r['planner_b']} | {r['pairs']} | {_interval(r, 'progress', False)} "
+                   f"| {_interval(r, 'fall', False)} | {_interval(r, 'goal', False)} |")
     return "\n".join(out) + "\n"
 
 
@@ -255,7 +319,8 @@ def write_summary(path: str, rows: list[dict[str, Any]], paired: list[dict[str, 
 # The paper's claim: NPT-DPW makes more progress than PFT-DPW(N) once it has >= 1 s per push.
 
 CLAIM_FIELDS = ("table", "treatment", "baseline", "budgets", "budget_unit", "pairs", "progress_diff", "progress_lo",
-                "progress_hi", "cells", "better_at", "worse_at", "verdict")
+                "progress_hi", "progress_p", "progress_p_holm", "test", "cells", "better_at", "worse_at", "verdict")
+CLAIM_LEVEL = 0.95  # the intervals' level; 1 - it is the family-wise error of the per-table verdicts
 
 
 def oriented_progress(row: dict[str, Any], planner: str) -> tuple[str, float | None, float | None, float | None]:
@@ -277,9 +342,16 @@ def claim_verdicts(records: Iterable[dict[str, Any]], config: ExperimentConfig |
     pooled over all tables (table "all"). The budgets are those >= ``min_budget`` for seconds and
     paper budgets, all of them for simulation budgets. A unit is one block (table, trial) that both
     planners finished at every one of those budgets; its difference is the mean over the budgets of
-    treatment minus baseline progress (percentage points), and the interval is the 95% percentile
-    bootstrap over blocks. ``verdict``: "holds" when the interval lies above 0, "fails" when it
-    lies below 0, else "undecided". ``better_at`` / ``worse_at`` count the budgets whose own paired
+    treatment minus baseline progress (percentage points), and the interval is the 95% interval over
+    blocks (`mean_interval`: bootstrap-t and Student's t, the wider), with its two-sided p-value
+    ``progress_p``.
+
+    The pooled rows are the primary tests (``test`` "primary"): ``verdict`` "holds" when the
+    interval lies above 0, "fails" when it lies below 0, else "undecided". The per-table rows are
+    secondary: their ``progress_p_holm`` is Holm-adjusted over every per-table row (all tables and
+    baselines), and their verdict holds or fails (by the sign of the mean) only where that is
+    below 5%, so the family of per-table verdicts has at most a 5% chance of one false verdict.
+    ``better_at`` / ``worse_at`` count the budgets whose own paired
     interval (`paired_differences`; pass its rows as ``paired`` when already computed) lies above /
     below 0. Empty when the treatment is absent.
     """
@@ -321,7 +393,7 @@ def claim_verdicts(records: Iterable[dict[str, Any]], config: ExperimentConfig |
                     better += pr["verdict"] == f"{treatment} better"
                     worse += pr["verdict"] == f"{base} better"
             d = np.asarray(diffs, np.float64)[:, None]
-            lo, hi = _bootstrap_mean(d, resamples)
+            lo, hi, p = mean_interval(d, resamples)
             verdict = "undecided"
             if lo[0] is not None and lo[0] > 0:
                 verdict = "holds"
@@ -330,8 +402,18 @@ def claim_verdicts(records: Iterable[dict[str, Any]], config: ExperimentConfig |
             rows.append({"table": t, "treatment": treatment, "baseline": base, "budgets": budgets,
                          "budget_unit": unit, "pairs": len(diffs),
                          "progress_diff": float(d.mean()) if len(diffs) else None,
-                         "progress_lo": lo[0], "progress_hi": hi[0], "cells": int(cells), "better_at": int(better),
-                         "worse_at": int(worse), "verdict": verdict})
+                         "progress_lo": lo[0], "progress_hi": hi[0], "progress_p": p[0], "progress_p_holm": None,
+                         "test": "primary" if t == "all" else "per table (Holm)",
+                         "cells": int(cells), "better_at": int(better), "worse_at": int(worse), "verdict": verdict})
+    # The pooled rows are the primary tests, each read from its 95% interval: the claim "beats every
+    # PFT-DPW(N)" holds only if every one of them holds (an intersection-union test, which needs no
+    # correction). The per-table rows are secondary: their verdicts come from Holm-adjusted p-values
+    # over all per-table rows of the sweep (family-wise error 5%), so 9 of them are not 9 chances.
+    secondary = [r for r in rows if r["table"] != "all"]
+    for r, adj in zip(secondary, holm([r["progress_p"] for r in secondary])):
+        r["progress_p_holm"] = adj
+        r["verdict"] = ("undecided" if adj is None or adj >= 1.0 - CLAIM_LEVEL or r["progress_diff"] == 0
+                        else "holds" if r["progress_diff"] > 0 else "fails")
     return rows
 
 
@@ -345,11 +427,16 @@ def claim_markdown(rows: list[dict[str, Any]]) -> str:
     at = "at >= 1 s per push" if r0["budget_unit"] in ("seconds", "paper") else "over the budgets"
     out = [f"## The paper's claim: {r0['treatment']} >= PFT-DPW(N) {at}", "",
            f"Per block, {r0['treatment']} minus the baseline's progress averaged over the budgets {budgets} {unit}, "
-           "in percentage points: mean [95% bootstrap interval over blocks]. holds: the interval lies above 0; "
-           "fails: below 0; undecided: it contains 0. Budgets won / lost: budgets whose own paired interval lies "
-           "above / below 0.", "",
-           "| table | baseline | blocks | progress pp | budgets won / lost | verdict |", "|---|---|---|---|---|---|"]
-    for r in rows:
-        out.append(f"| {r['table']} | {r['baseline']} | {r['pairs']} | {_interval(r, 'progress')} "
+           "in percentage points: mean [95% interval over the n blocks: bootstrap-t and Student's t, the wider] "
+           "and its two-sided p. The pooled rows (all tables) are the primary tests: holds where the interval lies above 0, fails where below, else "
+           "undecided; the claim against every baseline holds only if each of them does. The per-table rows are "
+           "secondary: Holm-adjusted over all of them (p Holm), they hold or fail only where that is below 0.05. "
+           "Budgets won / lost: budgets whose own paired interval lies above / below 0 (uncorrected).", "",
+           "| test | table | baseline | blocks | progress pp | p | p Holm | budgets won / lost | verdict |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: r["table"] != "all"):  # primary rows first, else in order
+        test = "primary" if r["table"] == "all" else "per table"
+        out.append(f"| {test} | {r['table']} | {r['baseline']} | {r['pairs']} | {_interval(r, 'progress')} "
+                   f"| {_p(r.get('progress_p'))} | {_p(r.get('progress_p_holm'))} "
                    f"| {r['better_at']} / {r['worse_at']} of {r['cells']} | **{r['verdict']}** |")
     return "\n".join(out) + "\n"
