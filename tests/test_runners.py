@@ -165,3 +165,46 @@ def test_trial_timeout_needs_workers(tmp_path):
     with pytest.raises(ValueError, match="trial timeout needs worker processes"):
         ex.run_sweep(small(), str(tmp_path / "x"), workers=0, progress=False, trial_timeout=1.0)
     assert not os.path.exists(tmp_path / "x")
+
+
+def record_where_and_when(spec, config):
+    """Runs in a pool worker: which worker ran the trial, and when (no physics)."""
+    t0 = time.time()
+    time.sleep(0.02)
+    return {"spec": spec, "pid": os.getpid(), "start": t0, "end": time.time()}
+
+
+def test_block_order_rotates_planners_and_keeps_blocks_together():
+    planners = ("npt", "pft10", "oracle")
+    specs = small(tables=("ring", "open"), planners=planners, budgets=(1.0,), trials=3).specs()
+    order = runners.block_order(specs, planners)
+    assert [(s.table, s.trial, s.planner) for s in order[:6]] == [
+        ("open", 0, "npt"), ("open", 0, "pft10"), ("open", 0, "oracle"),
+        ("open", 1, "pft10"), ("open", 1, "oracle"), ("open", 1, "npt")]
+    assert sorted(order, key=lambda s: s.key) == sorted(specs, key=lambda s: s.key)
+
+
+def test_time_budget_pool_runs_each_blocks_planners_back_to_back_on_one_worker():
+    """keep_blocks: every planner of a block runs on the worker that started it, one after another,
+    whatever the other worker does, and no trial is lost or run twice. Only the last block may be
+    shared: with no block left to start, the idle worker helps with its planners (at the same moment)."""
+    cfg = small(tables=("ring",), planners=("npt", "pft10", "oracle"), budgets=(1.0,), trials=6, budget_unit="seconds")
+    specs = runners.block_order(cfg.specs(), cfg.planners)
+    pool = runners.PoolRunner(cfg.to_dict(), 2, record_where_and_when, keep_blocks=True, poll_s=0.05)
+    try:
+        out = [rec for _, ok, rec in pool.run(specs) if ok]
+    finally:
+        pool.close()
+    assert sorted((r["spec"]["trial"], r["spec"]["planner"]) for r in out) == sorted((s.trial, s.planner) for s in specs)
+    by_block: dict = {}
+    for r in out:
+        by_block.setdefault(r["spec"]["trial"], []).append(r)
+    for trial, rs in by_block.items():
+        if trial == max(by_block):
+            continue
+        assert len({r["pid"] for r in rs}) == 1, f"block {trial} ran on two workers"
+        rs.sort(key=lambda r: r["start"])
+        others = [r for r in out if r["pid"] == rs[0]["pid"] and r["spec"]["trial"] != trial]
+        first, last = rs[0]["start"], rs[-1]["end"]
+        assert not any(first < o["start"] < last for o in others), f"block {trial} was interleaved"
+    assert len({r["pid"] for r in out}) == 2  # both workers took blocks

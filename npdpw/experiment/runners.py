@@ -113,18 +113,44 @@ def _pick(pending: list, seen: list[set], i: int) -> int:
     return next((k for k, s in enumerate(pending) if (s.table, s.planner) not in others), 0)
 
 
+def block_of(spec) -> tuple:
+    """The block a trial plans on and the time it is given: (table, budget, trial index)."""
+    return (spec.table, float(spec.budget), int(spec.trial))
+
+
+def _pick_block(pending: list, current: tuple | None, started: set) -> int:
+    """Index of the next trial for a worker on block ``current``: the next of that block's planners,
+    else the first trial of a block no worker has started, else the first (with no block left to
+    start, an idle worker helps with the last one's planners: they run at the same moment)."""
+    if current is not None:
+        k = next((k for k, s in enumerate(pending) if block_of(s) == current), None)
+        if k is not None:
+            return k
+    return next((k for k, s in enumerate(pending) if block_of(s) not in started), 0)
+
+
+def block_order(specs: list, planners: list[str] | tuple[str, ...]) -> list:
+    """``specs`` block by block (table, budget, trial), the planners of block i in ``planners``
+    order rotated by i: so at time budgets each block's planners run back to back on one worker,
+    under the same load, and no planner is always first or last of its block."""
+    rank = {p: j for j, p in enumerate(planners)}
+    n = max(1, len(planners))
+    return sorted(specs, key=lambda s: (*block_of(s), (rank.get(s.planner, n) - int(s.trial)) % n))
+
+
 STARTUP_GRACE_S = 120.0  # the longest a worker may take to start a trial it was sent
 
 
 class _Worker:
     """One pool worker: its process, the parent's end of its pipe, and its trial in flight."""
 
-    __slots__ = ("proc", "conn", "task", "seen")
+    __slots__ = ("proc", "conn", "task", "seen", "block")
 
-    def __init__(self, proc, conn):
+    def __init__(self, proc, conn, block=None):
         self.proc, self.conn = proc, conn
         self.task: list | None = None  # [task id, spec, deadline of the trial timeout]
         self.seen: set = set()  # (table, planner) pairs it has compiled
+        self.block = block  # the block (`block_of`) of its last trial, with ``keep_blocks``
 
     def stop(self, grace_s: float) -> None:
         """Give the process ``grace_s`` seconds to exit, then kill it; close the pipe."""
@@ -152,11 +178,15 @@ class PoolRunner:
       * the trial runs longer than ``trial_timeout`` seconds (None: no limit): the worker is
         killed and replaced, and the trial fails with ``TrialTimeout``. Count the first trial's
         compilation (tens of seconds per planner) in the limit.
+    ``keep_blocks`` (for time budgets): a worker runs every planner of a block (`block_of`) back
+    to back before it starts another block, taking blocks in the order given (`block_order`), so
+    the planners of one block share one core at one moment and whatever else loads the machine
+    falls on all of them alike; otherwise trials go by what a worker has compiled (`_pick`).
     ``poll_s`` bounds how long the parent sleeps between checks.
     """
 
     def __init__(self, config: dict[str, Any], workers: int, execute_fn: Callable,
-                 trial_timeout: float | None = None, poll_s: float = 0.5):
+                 trial_timeout: float | None = None, poll_s: float = 0.5, keep_blocks: bool = False):
         import multiprocessing as mp
 
         if workers < 1:
@@ -164,7 +194,7 @@ class PoolRunner:
         if trial_timeout is not None and not trial_timeout > 0:
             raise ValueError(f"trial_timeout must be > 0 seconds, got {trial_timeout!r}")
         self.config, self.execute_fn = config, execute_fn
-        self.trial_timeout, self.poll_s = trial_timeout, poll_s
+        self.trial_timeout, self.poll_s, self.keep_blocks = trial_timeout, poll_s, keep_blocks
         self.ctx = mp.get_context("spawn")  # never fork a process that has started XLA
         self.shares = core_shares(workers)
         self.workers: list[_Worker | None] = [None] * workers
@@ -191,7 +221,8 @@ class PoolRunner:
                 else:
                     os.environ[k] = v
         child_end.close()  # only the child holds it now: its death is EOF on parent_end
-        self.workers[i] = _Worker(p, parent_end)
+        old = self.workers[i]
+        self.workers[i] = _Worker(p, parent_end, None if old is None else old.block)  # a block outlives its worker
 
     def _replace(self, i: int) -> None:
         """Kill worker i (if still running), drop its pipe and start a fresh one."""
@@ -211,11 +242,17 @@ class PoolRunner:
 
         pending = list(specs)
         next_id = 0
+        started: set = set()  # blocks a worker has begun (``keep_blocks``)
         while pending or any(w.task is not None for w in self.workers):
             for i, w in enumerate(self.workers):  # hand a trial to every idle worker
                 if w.task is not None or not pending:
                     continue
-                s = pending.pop(_pick(pending, [x.seen for x in self.workers], i))
+                if self.keep_blocks:
+                    s = pending.pop(_pick_block(pending, w.block, started))
+                    w.block = block_of(s)
+                    started.add(w.block)
+                else:
+                    s = pending.pop(_pick(pending, [x.seen for x in self.workers], i))
                 w.seen.add((s.table, s.planner))
                 # until the worker says it started the trial (a new worker first starts Python and
                 # imports), the limit is generous; from then on it is ``trial_timeout``

@@ -45,12 +45,18 @@ def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_addre
     ``retry_failed`` also re-runs trials the folder has as failed. ``execute_fn(spec, config)``
     replaces `execute` (tests; for workers it must be importable by name). ``trial_timeout``
     (seconds, workers only) kills a worker whose trial runs longer and fails that trial.
+    At time budgets (``budget_unit`` "seconds") the trials run block by block, each block's
+    planners back to back on one worker (`runners.block_order`, ``keep_blocks``), so that load
+    falls on all planners alike; other budgets do not depend on load and go by compilation.
     """
     if trial_timeout is not None and (workers <= 0 or ray_address):
         raise ValueError("a trial timeout needs worker processes (--workers N with N >= 1, not --ray)")
     folder, doc, records = prepared or prepare_sweep(config, out)
     latest = latest_by_trial(records)
     todo = [s for s in config.specs() if s.key not in latest or (retry_failed and latest[s.key].get("failed"))]
+    fair = config.budget_unit == "seconds"  # time budgets: each block's planners back to back (`block_order`)
+    if fair:
+        todo = runners.block_order(todo, config.planners)
     skipped = len(config.specs()) - len(todo)
     runner = None
     if todo:  # before anything is written: a Ray that cannot start is bad input
@@ -58,7 +64,7 @@ def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_addre
         if ray_address:
             runner = runners.RayRunner(config.to_dict(), ray_address, fn)
         elif workers > 0:
-            runner = runners.PoolRunner(config.to_dict(), workers, fn, trial_timeout)
+            runner = runners.PoolRunner(config.to_dict(), workers, fn, trial_timeout, keep_blocks=fair)
         else:
             runner = runners.InProcessRunner(config.to_dict(), fn)
     failed = ran = 0
