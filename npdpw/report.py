@@ -154,6 +154,48 @@ def plot_paired(paired: list[dict[str, Any]], path: str, treatment: str = "npt")
     return True
 
 
+def plot_sims(records: list[dict[str, Any]], path: str) -> bool:
+    """At time budgets, what each planner got: simulations per push over all pushes (left, per
+    planner and budget), and each trial's first-push simulations over its planner's median,
+    block by block (right: the first push plans from the same start in every trial, so the lines
+    show load; under `npdpw.experiment.runners.block_order` they rise and fall together). False
+    (nothing drawn) without time-budget records with a search."""
+    ok = [r for r in records if not r.get("failed") and r.get("budget_unit") == "seconds"
+          and r.get("simulations") and max(r["simulations"]) > 0]
+    if not ok:
+        return False
+    plt = _plt()
+    cells = list(dict.fromkeys((r["planner"], float(r["budget"])) for r in ok))
+    blocks = sorted({(r["table"], float(r["budget"]), int(r["trial"])) for r in ok})
+    pos = {b: i for i, b in enumerate(blocks)}
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 3.8), gridspec_kw={"width_ratios": [1, 1.6]})
+    data = [[v for r in ok if (r["planner"], float(r["budget"])) == c for v in r["simulations"]] for c in cells]
+    left.boxplot(data, whis=(10, 90), showfliers=False)
+    left.set_xticks(range(1, len(cells) + 1), [f"{planner_label(p)}\n{b:g} s" for p, b in cells], fontsize=7)
+    left.set_yscale("log")
+    left.set_ylabel("simulations per push\n(box: quartiles; whiskers 10-90%)")
+    left.grid(alpha=0.3, axis="y")
+    for p, b in cells:
+        rs = sorted((r for r in ok if (r["planner"], float(r["budget"])) == (p, b)),
+                    key=lambda r: pos[(r["table"], float(r["budget"]), int(r["trial"]))])
+        first = np.asarray([r["simulations"][0] for r in rs], np.float64)
+        right.plot([pos[(r["table"], float(r["budget"]), int(r["trial"]))] for r in rs], first / np.median(first),
+                   marker="o", ms=2.5, lw=0.8, label=f"{planner_label(p)} {b:g} s")
+    right.axhline(1.0, color="k", lw=0.6)
+    for lim in (0.85, 1.15):
+        right.axhline(lim, color="k", lw=0.5, ls=":")
+    starts = [i for i, b in enumerate(blocks) if i == 0 or b[0] != blocks[i - 1][0]]
+    right.set_xticks(starts, [blocks[i][0] for i in starts], fontsize=7)
+    right.set_xlabel("block (table, trial), in run order within each table")
+    right.set_ylabel("first push simulations\nover the planner's median")
+    right.grid(alpha=0.3)
+    right.legend(fontsize=6, ncol=2, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
 def pick_example(records: list[dict[str, Any]], table: str = "ring", planner: str = "npt") -> dict[str, Any] | None:
     """The trial to draw: on ``table`` by ``planner`` at its largest budget, the best progress;
     falling back to any planner on the table, then to any trial."""
@@ -291,7 +333,7 @@ def animate_episode(record: dict[str, Any], path: str, fps: float = 2.0, table=N
 
 def write_figures(path: str, rows: list[dict[str, Any]], records: list[dict[str, Any]],
                   tables: dict[str, Any] | None = None, paired: list[dict[str, Any]] | None = None) -> list[str]:
-    """results.png, paired.png, example_plan.png and episode.gif in folder ``path``; returns the
+    """results.png, paired.png, sims.png (time budgets), example_plan.png and episode.gif in folder ``path``; returns the
     files written. ``tables`` maps the records' table names to tables (default: the folder's
     `folder_tables`); ``paired`` is the records' `paired_differences` (computed when None)."""
     written = []
@@ -300,6 +342,8 @@ def write_figures(path: str, rows: list[dict[str, Any]], records: list[dict[str,
         written.append("results.png")
     if plot_paired(ex.paired_differences(records) if paired is None else paired, os.path.join(path, "paired.png")):
         written.append("paired.png")
+    if plot_sims(records, os.path.join(path, "sims.png")):
+        written.append("sims.png")
     example = pick_example(records)
     if example is not None:
         table = (folder_tables(path) if tables is None else tables).get(example["table"])

@@ -18,7 +18,8 @@ SUMMARY_MD, SUMMARY_CSV, PAIRED_CSV = "summary.md", "summary.csv", "paired.csv"
 SUMMARY_FIELDS = ("table", "planner", "budget", "budget_unit", "trials", "crashed", "progress_mean", "progress_se",
                   "progress_lo", "progress_hi",
                   "fall_rate", "goal_rate", "tipped_rate", "steps_mean", "sims_per_step", "plan_time_per_step",
-                  "wall_time_per_step", "us_per_sim", *(f"tree_{k}" for k in ("depth", "visited", "revisited",
+                  "wall_time_per_step", "us_per_sim", "sims_p10", "sims_p90", "sims_first_median", "sims_first_cv",
+                  *(f"tree_{k}" for k in ("depth", "visited", "revisited",
                                                                                "root_actions", "outcomes", "prepared")))
 # What the search built, per plan (records' ``tree``, `npdpw.search.TreeStats`): the mean deepest
 # node, belief nodes below the root that a simulation went on from (visited) and that two or more
@@ -39,6 +40,10 @@ def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None
     per-step figures are means over all pushes of the finished trials: ``us_per_sim`` is planning
     time per simulation [us] (the cost a deeper look pays), ``tree_*`` what the search built per
     plan (`_TREE`; None for planners without search or records from before they were kept).
+    ``sims_p10`` / ``sims_p90``: percentiles of the simulations per push over all pushes;
+    ``sims_first_median`` / ``sims_first_cv``: the median and coefficient of variation (sd / mean)
+    over trials of the first push's simulations. Every trial's first push plans from the same start
+    on a fresh belief, so at a time budget its spread is the load's doing (`budget_markdown`).
     """
     latest = latest_by_trial(records)
     groups: dict[tuple, list[dict]] = {}
@@ -65,6 +70,9 @@ def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None
         sims_total = sum(v for r in ok for v in r["simulations"])
         plan_total = sum(v for r in ok for v in r["plan_time"])
         lo, hi, _ = mean_interval(prog[:, None])
+        all_sims = np.asarray([v for r in ok for v in r["simulations"]], np.float64)
+        first = np.asarray([r["simulations"][0] for r in ok if r["simulations"]], np.float64)
+        searched = all_sims.size and all_sims.max() > 0
         rows.append({
             "table": t, "planner": p, "budget": b, "budget_unit": unit, "trials": n,
             "crashed": len(rs) - n,
@@ -79,6 +87,10 @@ def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None
             "plan_time_per_step": per_step("plan_time"),
             "wall_time_per_step": per_step("wall_time"),
             "us_per_sim": 1e6 * plan_total / sims_total if sims_total else None,
+            "sims_p10": float(np.percentile(all_sims, 10)) if searched else None,
+            "sims_p90": float(np.percentile(all_sims, 90)) if searched else None,
+            "sims_first_median": float(np.median(first)) if searched and first.size else None,
+            "sims_first_cv": float(first.std(ddof=1) / first.mean()) if searched and first.size >= 2 else None,
             **{f"tree_{k}": float(np.mean([f(t) for t in trees])) if trees else None for k, f in _TREE.items()},
         })
     return rows
@@ -106,7 +118,30 @@ def summary_markdown(rows: list[dict[str, Any]]) -> str:
     out = "\n".join(out) + "\n"
     if any(r.get("tree_depth") is not None or r.get("us_per_sim") is not None for r in rows):
         out += "\n" + tree_markdown(rows)
+    if any(r["budget_unit"] == "seconds" and r.get("sims_first_cv") is not None for r in rows):
+        out += "\n" + budget_markdown(rows)
     return out
+
+
+FAIR_CV = 0.15  # issue 18: at a time budget a planner's simulations per push should vary by <= 15%
+
+
+def budget_markdown(rows: list[dict[str, Any]]) -> str:
+    """What a time budget bought each planner (`summarize`'s sims_*): the spread of simulations on the
+    first push, which every trial plans from the same start (so the spread is load), and over all
+    pushes (which also follow the belief: PFT-DPW's particle count shrinks, trees differ)."""
+    out = [f"Simulations per push at the time budget. First push: the same start and a fresh belief in every trial, "
+           f"so its spread (cv = sd / mean over trials) is what load did; marked ! above {FAIR_CV:.0%}. All pushes: "
+           "10th-90th percentile (they also follow the belief).", "",
+           "| table | planner | budget | first push: median | first push: cv | all pushes: p10-p90 |",
+           "|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["budget_unit"] != "seconds" or r.get("sims_first_cv") is None:
+            continue
+        cv = r["sims_first_cv"]
+        out.append(f"| {r['table']} | {r['planner']} | {r['budget']:g} s | {r['sims_first_median']:.0f} "
+                   f"| {100 * cv:.0f}%{' !' if cv > FAIR_CV else ''} | {r['sims_p10']:.0f}-{r['sims_p90']:.0f} |")
+    return "\n".join(out) + "\n"
 
 
 def tree_markdown(rows: list[dict[str, Any]]) -> str:
