@@ -88,6 +88,11 @@ class PushProblem:
         rollout policy also scores a candidate by reward + gamma * leaf value.
       leaf_speed: progress per push [m] the leaf heuristic assumes (> 0; the default block moves
         about 0.11 m per push).
+      observed_start: PFT-DPW's filter update on a real push (`PFTAgent.observe`) widens the
+        supervised likelihood by the observation noise of the pose the push started from
+        (`start_noise_variance`): the models were trained on pushes from an exact start, but a
+        closed-loop transition runs from one noisy observation to the next. False: the
+        likelihood as trained (every sweep before issue 18).
     """
 
     table: Table
@@ -99,12 +104,13 @@ class PushProblem:
     rollout_extra: int | None = None
     leaf_value: str = "none"
     leaf_speed: float = 0.1
+    observed_start: bool = False
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
             raise TypeError(f"PushProblem.table must be a sim.tables.Table, got {type(self.table).__name__}")
         self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra,
-                           self.leaf_value, self.leaf_speed)
+                           self.leaf_value, self.leaf_speed, self.observed_start)
         object.__setattr__(self, "leaf_speed", float(self.leaf_speed))
         if not (0.0 < self.discount <= 1.0):
             raise ValueError(f"PushProblem.discount must be in (0, 1], got {self.discount!r}")
@@ -112,7 +118,7 @@ class PushProblem:
 
     @staticmethod
     def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
-                      leaf_speed=0.1) -> None:
+                      leaf_speed=0.1, observed_start=False) -> None:
         """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
         if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
             raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
@@ -127,6 +133,8 @@ class PushProblem:
         if not (isinstance(leaf_speed, (int, float)) and not isinstance(leaf_speed, bool)
                 and math.isfinite(leaf_speed) and leaf_speed > 0):
             raise ValueError(f"PushProblem.leaf_speed must be a number of metres per push > 0, got {leaf_speed!r}")
+        if not isinstance(observed_start, bool):
+            raise ValueError(f"PushProblem.observed_start must be true or false, got {observed_start!r}")
 
     def reward(self, pose: jax.Array) -> jax.Array:
         """Eq. 1 at poses [..., 3] -> [...]."""
@@ -421,6 +429,47 @@ def _pft_model(problem: PushProblem) -> ParticleModel:
                          leaf_value if problem.leaf_value != "none" else None)
 
 
+def start_noise_variance(mean: jax.Array, dmean: jax.Array, obs_xy_std: float, obs_yaw_std: float) -> jax.Array:
+    """The outcome variance [..., 3] a noisy *start* observation adds, to first order.
+
+    A closed-loop transition is scored as o' = block_frame_outcome(start + (e, eta), end) at the
+    relative angle r' = r - eta, where (e [2], eta) ~ N(0, diag(sx^2, sx^2, sy^2)) is the start
+    pose's observation noise, while the models learnt o = block_frame_outcome(start, end) from an
+    exact start. With R(-eta) ~ I + eta [[0, 1], [-1, 0]] and mu(r - eta) ~ mu(r) - eta mu'(r):
+
+        o' - mu(r')  ~  (o - mu(r)) - (R(-yaw) e, 0) + eta g,   g = (mu_dy + mu'_dx, -mu_dx + mu'_dy, -1 + mu'_dyaw)
+
+    so the variance gains sx^2 in dx and dy and sy^2 g^2 per component. ``mean`` [..., 3] is the
+    predicted mean at the observed angle, ``dmean`` [..., 3] its derivative in the relative angle
+    (numpy arrays give a numpy result, in their precision). Dropped: the covariances (a diagonal Gaussian cannot hold them), second-order terms, and the
+    change of the predicted sd with the angle. Checked against a Monte Carlo of the noisy start in
+    `tests/test_calibration.py`; on 38,704 closed-loop transitions of committed sweeps it brings
+    the supervised model at the true COM from 66.9 / 65.0 / 68.1% of outcomes within 1 sd (dx, dy,
+    dyaw) to 69.1 / 67.2 / 68.6%, and within 2 sd from 94.1-95.0% to 95.2-95.3%
+    (`benchmarks/bench_calibration.py`).
+    """
+    xp = np if isinstance(mean, np.ndarray) and isinstance(dmean, np.ndarray) else jnp  # numpy in, numpy out
+    g = xp.stack([mean[..., 1] + dmean[..., 0], -mean[..., 0] + dmean[..., 1], -1.0 + dmean[..., 2]], axis=-1)
+    return xp.asarray([obs_xy_std ** 2, obs_xy_std ** 2, 0.0], mean.dtype) + obs_yaw_std ** 2 * g * g
+
+
+@functools.lru_cache(maxsize=None)
+def pft_observation_model(problem: PushProblem, obs_xy_std: float, obs_yaw_std: float) -> ParticleModel:
+    """`pft_model` whose likelihood is that of a real, closed-loop transition: the supervised
+    Gaussian widened by the start pose's observation noise (`start_noise_variance`). PFT-DPW's
+    update on a real push uses it (``PushProblem.observed_start``); the tree keeps `pft_model`,
+    whose simulated pushes start from the particle's exact pose."""
+
+    def log_likelihood(sup, s, a, s2, o):
+        rel = angle_wrap(a[0] - s[2])
+        mean, dmean = jax.jvp(lambda r: _sup_predict(sup, s[3:], r[None]).mean[0], (rel,), (jnp.ones_like(rel),))
+        std = _sup_predict(sup, s[3:], rel[None]).std[0]
+        var = std * std + start_noise_variance(mean, dmean, obs_xy_std, obs_yaw_std)
+        return pnp_lib.Gaussian(mean, jnp.sqrt(var)).log_prob(block_frame_outcome(s[:3], o))
+
+    return dataclasses.replace(pft_model(problem), log_likelihood=log_likelihood)
+
+
 def pft_belief_model(problem: PushProblem, filter_config: ParticleFilterConfig = ParticleFilterConfig()) -> ParticleBeliefModel:
     """`ParticleBeliefModel` for PFT-DPW and the oracle (hashable: one compilation per problem)."""
     return ParticleBeliefModel(pft_model(problem), filter_config, problem.rollout_depth, problem.discount,
@@ -530,7 +579,9 @@ ALG1_DPW = DPWConfig(
     final_action="visits", batch_size=64, pad_to_batch_size=True,
 )
 ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0,
-                    leaf_value="none", leaf_speed=0.1)
+                    leaf_value="none", leaf_speed=0.1, observed_start=True)
+# observed_start (issue 18): both presets widen PFT-DPW's closed-loop likelihood by the start
+# pose's observation noise; sweeps before issue 18 ran without (``--search observed_start=false``).
 # "lookahead" (issue 17; tuned on seed 1, judged on seeds 0 and 2, README "A planner that looks
 # further"): the same search with a table-aware cost-to-go where a rollout stops (the geodesic
 # leaf value, `PushProblem.leaf`), which the search also returns at its depth limit; a 5-push
@@ -630,6 +681,9 @@ class PFTAgent:
         self.filter_config = filter_config
         self.config = _planner_config(dpw, budget)
         self.belief_model = pft_belief_model(problem, filter_config)
+        noise = self.sim.noise
+        self.observation_model = (pft_observation_model(problem, float(noise.obs_xy_std), float(noise.obs_yaw_std))
+                                  if problem.observed_start else self.belief_model.model)  # the real push's likelihood
         self.planner = DPWPlanner(self.belief_model, self.config)
         self.name = "oracle" if oracle else f"pft{self.num_particles}"
         self._compiled: set[int] = set()
@@ -667,7 +721,7 @@ class PFTAgent:
     def observe(self, key, belief: pf.ParticleBelief, action: float, pose) -> pf.ParticleBelief:
         """The filter update on the real push: every particle moves to the observed pose, reweighted."""
         new = pf.update(self.params, key, belief, jnp.asarray([action], jnp.float32), jnp.asarray(pose, jnp.float32),
-                        model=self.belief_model.model, config=self.filter_config)
+                        model=self.observation_model, config=self.filter_config)
         return self._ready(new)
 
 
@@ -786,7 +840,7 @@ _UNSET = object()  # a `make_agent` rollout keyword not given: the search preset
 def make_agent(name: str, table: Table, models: Models, budget: float | None = None, dpw: DPWConfig | None = None,
                *, search: str | None = None, rollout_depth: int = _UNSET, rollout_policy: str = _UNSET,
                rollout_candidates: int = _UNSET, rollout_extra: int | None = _UNSET, leaf_value: str = _UNSET,
-               leaf_speed: float = _UNSET, max_history: int = 10,
+               leaf_speed: float = _UNSET, observed_start: bool = _UNSET, max_history: int = 10,
                filter_config: ParticleFilterConfig = ParticleFilterConfig()):
     """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
     ``oracle``, ``greedy``, ``random``, ``nptroot`` (NPT-DPW with the root's q(z | h) at every
@@ -802,7 +856,8 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
 
     given = {k: v for k, v in dict(rollout_depth=rollout_depth, rollout_policy=rollout_policy,
                                    rollout_candidates=rollout_candidates, rollout_extra=rollout_extra,
-                                   leaf_value=leaf_value, leaf_speed=leaf_speed).items() if v is not _UNSET}
+                                   leaf_value=leaf_value, leaf_speed=leaf_speed,
+                                   observed_start=observed_start).items() if v is not _UNSET}
     base = shooting.base_name(name)
     if base is not None:  # <tree planner>cem: the same belief, CEM over push sequences instead of the tree
         return shooting.CEMAgent(make_agent(base, table, models, budget, dpw, search=search, **given,

@@ -125,6 +125,14 @@ def test_a_folder_resumes_on_the_search_that_ran_not_on_its_name(tmp_path):
     legacy = {k: v for k, v in doc["rollout"].items() if k not in ("leaf_value", "leaf_speed")}
     json.dump({**doc, "rollout": legacy}, open(os.path.join(out, "config.json"), "w"))  # before leaf values
     assert len(ex.ResultsFolder(out).check(ex.config_document(cfg))) == cfg.trials * 2
+    # before issue 18 PFT-DPW's likelihood ignored the start pose's noise: such a folder is refused
+    # by today's presets and resumes with observed_start=false
+    legacy = {k: v for k, v in doc["rollout"].items() if k != "observed_start"}
+    json.dump({**doc, "rollout": legacy}, open(os.path.join(out, "config.json"), "w"))
+    with pytest.raises(ex.FolderError, match="observed_start: True here, False in the folder"):
+        ex.ResultsFolder(out).check(ex.config_document(cfg))
+    old = small(search={"preset": "alg1", "observed_start": False})
+    assert len(ex.ResultsFolder(out).check(ex.config_document(old))) == cfg.trials * 2
 
 
 class ScriptedAgent:

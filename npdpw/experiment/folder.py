@@ -20,7 +20,7 @@ class FolderError(ValueError):
 
 
 # Rollout keywords added after folders were written, at the values that reproduce those folders.
-LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1}
+LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": False}
 
 
 def _first_difference(a: dict, b: dict) -> str | None:
