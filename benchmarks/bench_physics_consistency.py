@@ -1,0 +1,1006 @@
+"""Issue 18, item 4: do the two physics inconsistencies change any result?
+
+1. The inertia. A trial's COM is drawn uniformly in the block's footprint (`trial_com`), but the
+   MJCF always gives the block a uniform box's inertia about that COM (`sim.model.block_inertia`).
+   The inertia tensor about the COM fixes the mass distribution's covariance exactly:
+   Sigma = (tr(I) / 2 - I) / m, so Var_x = (I_yy + I_zz - I_xx) / 2m = hx^2 / 3 for the uniform box
+   (three diagonal terms, three variances: no axis can compensate another). Bhatia-Davis bounds a
+   variable in [-h, h] with mean c: Var <= (h - c)(h + c). So a mass distribution inside the box
+   with the uniform box's inertia about a COM c exists iff hi^2 / 3 <= hi^2 - ci^2 on every axis:
+   |ci| <= hi sqrt(2/3) (40.8 mm of the default block's 50 mm half-width, along an axis and at a
+   corner alike; sufficient too: take independent per-axis marginals). Part (a) derives it, checks
+   it by a linear program over point masses on a grid in the box, and counts the COMs beyond it.
+   Part (b) pushes blocks with COMs beyond it (and one inside, as a control) with physically
+   possible inertias and compares the outcomes with the uniform-inertia block's.
+2. The fall test. A trial ends as fallen when the block's geometric centre leaves the table polygon
+   (`run_trial`, `Table.on_table`), but the table is an infinite plane, so nothing tips at an edge.
+   Part (c) re-judges every committed trial (`docs/**/results.jsonl`) with the test applied to the
+   COM's world position instead, and recomputes the paper claim's verdicts with the re-judged records.
+
+  .venv/bin/python benchmarks/bench_physics_consistency.py                  # all three parts
+  .venv/bin/python benchmarks/bench_physics_consistency.py --parts a c      # no simulation
+  .venv/bin/python benchmarks/bench_physics_consistency.py --angles 32 --repeats 16 --json out.json
+
+Part (b) runs MuJoCo C through the project's own engine (`sim.push.CEngine.push`, the "mujoco"
+world of `npdpw.experiment.trial.World`): a subclass compiles, for the test only, the MJCF of
+`sim.model.mjcf` with its `<inertial diaginertia=...>` replaced by another inertia (`fullinertia`
+where the construction has products of inertia); nothing in `sim/` is edited.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import glob
+import json
+import math
+import os
+import re
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from sim import model as sim_model  # noqa: E402
+from sim.config import SimConfig  # noqa: E402
+
+CLAIM_FOLDERS = ("docs/paper_1s_seed0", "docs/paper_equiv_seed0", "docs/lookahead_paper_seed0")
+SQRT_2_3 = math.sqrt(2.0 / 3.0)
+
+
+def _progress(it, total: int, label: str):
+    """A one-line progress bar on stderr (only when it is a terminal)."""
+    tty = sys.stderr.isatty()
+    t0 = time.perf_counter()
+    for i, x in enumerate(it, 1):
+        yield x
+        if tty:
+            frac = i / max(total, 1)
+            bar = "#" * int(30 * frac)
+            sys.stderr.write(f"\r{label} [{bar:<30}] {i}/{total} {time.perf_counter() - t0:.0f} s")
+            sys.stderr.flush()
+    if tty:
+        sys.stderr.write("\n")
+
+
+# ---------------------------------------------------------------------------------- (a) the bound
+
+
+def uniform_variances(half) -> np.ndarray:
+    """[3] per-axis variances of a uniform box with half extents `half` [3]: h^2 / 3."""
+    return np.asarray(half, np.float64) ** 2 / 3.0
+
+
+def variances_from_inertia(inertia, mass: float) -> np.ndarray:
+    """[3, 3] covariance of the mass distribution from its inertia tensor [3, 3] (or diagonal [3])
+    about the COM: Sigma = (tr(I) / 2 - I) / m (the second-moment identity, exact)."""
+    i = np.asarray(inertia, np.float64)
+    if i.ndim == 1:
+        i = np.diag(i)
+    return (0.5 * np.trace(i) * np.eye(3) - i) / mass
+
+
+def bd_margin(inertia, mass: float, half, com3) -> np.ndarray:
+    """[3] Bhatia-Davis margins (h - c)(h + c) - Var per axis [m^2]: all >= 0 iff some mass
+    distribution inside the box with this COM has this inertia (given zero products of inertia in
+    the box frame or not: the bound is on the diagonal of the covariance, necessary either way)."""
+    var = np.diag(variances_from_inertia(inertia, mass))
+    h, c = np.asarray(half, np.float64), np.asarray(com3, np.float64)
+    return (h - c) * (h + c) - var
+
+
+def exact_bound(half) -> float:
+    """Largest |c_i| on axis i (any other components within their own bounds) with the uniform box's
+    inertia: hi^2 / 3 <= hi^2 - ci^2, i.e. hi sqrt(2/3)."""
+    return float(half) * SQRT_2_3
+
+
+def relaxed_bounds(half) -> dict[str, float]:
+    """The bounds one gets by checking each diagonal inertia term alone (each a sum of two
+    variances, each variance only capped by Bhatia-Davis), i.e. letting the z variance (or the
+    other in-plane one) "compensate": along x, I_yy = m(Var_x + Var_z) gives
+    hx^2 - c^2 + hz^2 >= (hx^2 + hz^2) / 3 and I_zz none; at a corner c_x = c_y = c, I_zz gives
+    2 (h^2 - c^2) >= 2 h^2 / 3. Not a valid test (the three terms fix the three variances jointly);
+    printed because it reproduces the issue's "about 45 mm"."""
+    hx, hy, hz = (float(v) for v in half)
+    axis_iyy = math.sqrt(2.0 * (hx * hx + hz * hz) / 3.0)
+    axis_izz = math.sqrt(2.0 * (hx * hx + hy * hy) / 3.0)  # with c_y = 0: Var_y <= hy^2 compensates
+    corner_izz = math.sqrt((hx * hx + hy * hy) / 3.0)  # 2 h^2 - 2 c^2 >= 2 h^2 / 3 (square footprint)
+    corner_ixx = math.sqrt(2.0 * (hy * hy + hz * hz) / 3.0)
+    return {"axis": min(hx, axis_iyy, axis_izz), "corner": min(hx, corner_izz, corner_ixx)}
+
+
+def lp_feasible(half, com3, variances, n: int = 21) -> bool:
+    """Is there a distribution of point masses on an n^3 grid in the box (faces included) with mean
+    `com3` [3] and covariance diag(`variances`) (so the box frame is principal)? Linear program."""
+    from scipy.optimize import linprog
+
+    h = np.asarray(half, np.float64)
+    g = [np.linspace(-h[k], h[k], n) for k in range(3)]
+    x, y, z = (a.ravel() for a in np.meshgrid(*g, indexing="ij"))
+    c = np.asarray(com3, np.float64)
+    dx, dy, dz = x - c[0], y - c[1], z - c[2]
+    a_eq = np.stack([np.ones_like(x), dx, dy, dz, dx * dx, dy * dy, dz * dz, dx * dy, dx * dz, dy * dz])
+    b_eq = np.array([1.0, 0, 0, 0, *np.asarray(variances, np.float64), 0, 0, 0])
+    scale = np.array([1.0, *(1 / h), *(1 / h ** 2), 1 / (h[0] * h[1]), 1 / (h[0] * h[2]), 1 / (h[1] * h[2])])
+    res = linprog(np.zeros(x.size), A_eq=a_eq * scale[:, None], b_eq=b_eq * scale, bounds=(0, None),
+                  method="highs")
+    return res.status == 0
+
+
+def lp_bound(half, direction, n: int = 21, tol: float = 1e-5) -> float:
+    """Largest t with COM t * direction (in the footprint) for which `lp_feasible` holds with the
+    uniform box's variances (bisection; `tol` in m)."""
+    d = np.asarray([*direction, 0.0], np.float64)
+    var = uniform_variances(half)
+    lo, hi = 0.0, float(np.min(np.asarray(half[:2]) / np.maximum(np.abs(d[:2]), 1e-12)))
+    if lp_feasible(half, hi * d + [0, 0, sim_model.COM_Z], var, n):
+        return hi
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        if lp_feasible(half, mid * d + [0, 0, sim_model.COM_Z], var, n):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def com_violates(coms, half) -> np.ndarray:
+    """[N] True where a block-frame COM [N, 2] (half extents [N, 2] or [2]) is beyond the exact bound."""
+    c = np.abs(np.asarray(coms, np.float64))
+    return np.any(c > np.asarray(half, np.float64) * SQRT_2_3, axis=-1)
+
+
+def _record_coms(folders) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per folder, the distinct trials' COMs [N, 2] and footprint half extents [N, 2]."""
+    from npdpw.experiment import latest_by_trial, read_records
+
+    out = {}
+    for path in folders:
+        seen = {}
+        for r in latest_by_trial(read_records(path)).values():
+            if r.get("failed"):
+                continue
+            half = r["object"][:2] if "object" in r else (0.05, 0.05)
+            seen[(r["table"], int(r["trial"]), int(r.get("seed", 0)))] = (r["com"], half)
+        if seen:
+            coms, halves = zip(*(seen[k] for k in sorted(seen)))
+            out[path] = (np.asarray(coms, np.float64), np.asarray(halves, np.float64))
+    return out
+
+
+def part_a(cfg: SimConfig, folders, run: str, lp_grid: int) -> dict:
+    half = np.asarray(cfg.block.half)
+    relaxed = relaxed_bounds(half)
+    t0 = time.perf_counter()
+    lp_axis = lp_bound(half, (1.0, 0.0), lp_grid)
+    lp_corner = lp_bound(half, (1.0, 1.0), lp_grid)
+    lp_s = time.perf_counter() - t0
+    rng = np.random.default_rng(0)
+    u = rng.uniform(-1, 1, (1_000_000, 2))
+    share_mc = float(com_violates(u * half[:2], half[:2]).mean())
+    rows = []
+    # the trials' COMs as `trial_com` draws them, for the committed sweeps' (seed, table, trial)
+    from npdpw.experiment import trial_com
+
+    trials = [(t, i) for t in ("open", "strip", "ring") for i in range(30)]
+    coms = np.stack([trial_com(0, t, i, cfg.com_range) for t, i in trials])
+    rows.append({"source": "trial_com(seed 0, open/strip/ring, trials 0-29)", "coms": len(coms),
+                 "violating": int(com_violates(coms, half[:2]).sum())})
+    groups: dict[bytes, list] = {}  # folders that drew the same blocks (same seed, tables, trials)
+    for path, (c, h) in _record_coms(folders).items():
+        groups.setdefault(np.concatenate([c, h], 1).tobytes(), [path, c, h, 0])[3] += 1
+    for path, c, h, n in groups.values():
+        rows.append({"source": path + ("" if n == 1 else f" (and {n - 1} more folders with the same blocks)"),
+                     "coms": len(c), "violating": int(com_violates(c, h).sum())})
+    data = os.path.join(run, "pushes.npz")
+    if os.path.exists(data):
+        d = np.load(data)
+        h = d["properties"][:, :2] if "properties" in d.files else half[:2]
+        rows.append({"source": f"{data} (training objects)", "coms": len(d["coms"]),
+                     "violating": int(com_violates(d["coms"], h).sum())})
+    for r in rows:
+        r["share"] = r["violating"] / r["coms"]
+    return {"half_mm": (1000 * half).tolist(), "exact_axis_mm": 1000 * exact_bound(half[0]),
+            "exact_corner_mm": 1000 * min(exact_bound(half[0]), exact_bound(half[1])),
+            "lp_axis_mm": 1000 * lp_axis, "lp_corner_mm": 1000 * lp_corner, "lp_grid": lp_grid, "lp_s": lp_s,
+            "relaxed_axis_mm": 1000 * relaxed["axis"], "relaxed_corner_mm": 1000 * relaxed["corner"],
+            "share_analytic": 1 - 2 / 3, "share_mc": share_mc, "coms": rows}
+
+
+def print_a(a: dict) -> None:
+    hx, hy, hz = a["half_mm"]
+    print(f"## (a) The bound: default block, half extents {hx:g} x {hy:g} x {hz:g} mm\n")
+    print("Uniform box inertia about COM c is feasible iff hi^2/3 <= hi^2 - ci^2 per axis "
+          "(the three diagonal terms fix the three variances: Sigma = (tr I / 2 - I) / m).\n")
+    print("| COM direction | exact bound: h sqrt(2/3) [mm] | LP check (point masses on a grid) [mm] "
+          "| 'per-term' relaxation [mm] (not valid) |")
+    print("|---|---|---|---|")
+    print(f"| along an axis (c_y = 0), largest c_x | {a['exact_axis_mm']:.2f} | {a['lp_axis_mm']:.2f} "
+          f"| {a['relaxed_axis_mm']:.2f} |")
+    print(f"| corner (c_x = c_y), largest c_x | {a['exact_corner_mm']:.2f} "
+          f"(radius {math.sqrt(2) * a['exact_corner_mm']:.1f}) | {a['lp_corner_mm']:.2f} "
+          f"| {a['relaxed_corner_mm']:.2f} |")
+    print(f"\nLP: {a['lp_grid']}^3 grid, mean and all six second central moments matched, "
+          f"bisection to 0.01 mm, {a['lp_s']:.1f} s.")
+    print(f"Share of COMs uniform in the footprint beyond the bound: analytic 1 - (2/3) = "
+          f"{100 * a['share_analytic']:.1f}%, Monte Carlo (1e6) {100 * a['share_mc']:.2f}%.\n")
+    print("| COMs of | COMs | beyond the bound | share |")
+    print("|---|---|---|---|")
+    for r in a["coms"]:
+        print(f"| {r['source']} | {r['coms']} | {r['violating']} | {100 * r['share']:.1f}% |")
+    print()
+
+
+# --------------------------------------------------------------------- (b) the inertia in pushes
+
+
+def inertia_uniform(cfg: SimConfig, com2) -> np.ndarray:
+    """The project's inertia: a uniform box about the COM, whatever the COM ([3, 3])."""
+    return np.diag(sim_model.block_inertia(cfg))
+
+
+def inertia_nearest(cfg: SimConfig, com2) -> np.ndarray:
+    """The feasible diagonal inertia nearest the uniform box's: each axis variance capped at its
+    Bhatia-Davis bound hi^2 - ci^2 (the largest any distribution with that COM has; realised by
+    putting that axis's mass on its two faces, in the ratio (h + c) : (h - c)). Equals the uniform
+    box's inside the bound."""
+    h = np.asarray(cfg.block.half)
+    c = np.array([com2[0], com2[1], sim_model.COM_Z])
+    v = np.minimum(uniform_variances(h), (h - c) * (h + c))
+    m = cfg.block.mass
+    return np.diag([m * (v[1] + v[2]), m * (v[0] + v[2]), m * (v[0] + v[1])])
+
+
+def cube_weight(cfg: SimConfig, com2, side: float) -> tuple[float, np.ndarray]:
+    """(w, p [3]): the smallest mass fraction w of a dense cube of side `side`, centred at p inside
+    the box (its faces at most flush with the block's), with w p = COM (the rest of the mass a
+    uniform box centred at the origin)."""
+    h = np.asarray(cfg.block.half)
+    c = np.array([com2[0], com2[1], 0.0])
+    room = h - side / 2
+    w = float(np.max(np.abs(c[:2]) / room[:2]))
+    if not 0 < w < 1:
+        raise ValueError(f"no cube of side {1000 * side:g} mm inside the block puts the COM at "
+                         f"{1000 * c[:2]} mm with a mass fraction below 1 (w = {w:.3f})")
+    return w, c / w
+
+
+def inertia_cube(cfg: SimConfig, com2, side: float) -> np.ndarray:
+    """[3, 3] inertia about the COM of a uniform box of mass (1 - w) m plus a dense cube of mass w m
+    at p (`cube_weight`), by the parallel-axis theorem (products of inertia included)."""
+    m = cfg.block.mass
+    w, p = cube_weight(cfg, com2, side)
+    c = np.array([com2[0], com2[1], 0.0])
+
+    def shift(mass, r):
+        return mass * (np.dot(r, r) * np.eye(3) - np.outer(r, r))
+
+    box = (1 - w) * np.diag(sim_model.block_inertia(cfg)) + shift((1 - w) * m, -c)
+    cube = w * m * side * side / 6 * np.eye(3) + shift(w * m, p - c)
+    return box + cube
+
+
+def mjcf_with_inertia(cfg: SimConfig, com2, inertia) -> str:
+    """`sim.model.mjcf` of this COM with the `<inertial>`'s inertia replaced by `inertia` [3, 3]
+    (`diaginertia` when diagonal, else `fullinertia`: Ixx Iyy Izz Ixy Ixz Iyz)."""
+    xml = sim_model.mjcf(cfg, com2)
+    i = np.asarray(inertia, np.float64)
+    if np.allclose(i, np.diag(np.diag(i)), rtol=0, atol=1e-15):
+        attr = 'diaginertia="{} {} {}"'.format(*(repr(float(v)) for v in np.diag(i)))
+    else:
+        vals = (i[0, 0], i[1, 1], i[2, 2], i[0, 1], i[0, 2], i[1, 2])
+        attr = 'fullinertia="{}"'.format(" ".join(repr(float(v)) for v in vals))
+    new, n = re.subn(r'diaginertia="[^"]*"', attr, xml)
+    if n != 1:
+        raise RuntimeError("sim.model.mjcf no longer writes exactly one diaginertia attribute")
+    return new
+
+
+def make_inertia_engine(cfg: SimConfig, inertia_fn):
+    """A `sim.push.CEngine` (its `push`, rollout, pusher path and validity test unchanged) whose
+    per-COM model is compiled from `mjcf_with_inertia(cfg, com, inertia_fn(com))`."""
+    import mujoco
+
+    from sim import push as push_lib
+
+    class InertiaEngine(push_lib.CEngine):
+        def _model(self, com, friction_scale):
+            key = tuple(float(v) for v in com)
+            if len(key) != 2:
+                raise ValueError("the inertia engine takes COMs [B, 2], not object rows")
+            base = self._by_com.get(key)
+            if base is None:
+                base = mujoco.MjModel.from_xml_string(mjcf_with_inertia(self.cfg, key, inertia_fn(key)))
+                self._by_com[key] = base
+            m = copy.copy(base)
+            m.pair_friction[:] = sim_model.pair_friction(self.cfg, friction_scale)
+            return m
+
+    return InertiaEngine(cfg, nthread=1)
+
+
+def _com_cases(offsets_mm, control_mm) -> list[tuple[str, np.ndarray]]:
+    cases = []
+    for o in [control_mm, *offsets_mm]:
+        cases.append((f"axis {o:g}", np.array([o, 0.0]) / 1000))
+    for o in [control_mm, *offsets_mm]:
+        cases.append((f"corner {o:g}", np.array([o, o]) / 1000))
+    return cases
+
+
+def part_b(models, offsets_mm, control_mm: float, n_angles: int, repeats: int, cube_mm: float, seed: int) -> dict:
+    """Per COM case and inertia variant: noise-free outcome differences against the uniform inertia
+    over `n_angles` relative push angles, and with the world's noise (`repeats` draws per angle,
+    the same draws for every variant) the shift of the mean outcome against its spread and the
+    supervised model's fit (at the true COM) to each variant's observed outcomes."""
+    import jax
+
+    from npdpw import supervised as sup_lib
+    from sim import push as push_lib
+
+    cfg = models.sim
+    side = cube_mm / 1000
+    inertia = {"uniform": lambda c: inertia_uniform(cfg, c), "nearest": lambda c: inertia_nearest(cfg, c),
+               "cube": lambda c: inertia_cube(cfg, c, side)}
+    variants = ("nearest", "cube")
+    engines = {k: make_inertia_engine(cfg, f) for k, f in inertia.items()}
+    plain = push_lib.CEngine(cfg, nthread=1)  # the project's own engine: must equal "uniform"
+    angles = 2 * math.pi * np.arange(n_angles) / n_angles  # relative push angles (the block at yaw 0)
+    a = n_angles
+    poses = np.zeros((a, 3))
+    noises = [push_lib.sample_noise(cfg, jax.random.fold_in(jax.random.key(seed), r), a) for r in range(repeats)]
+    cases = _com_cases(offsets_mm, control_mm)
+    h = np.asarray(cfg.block.half)
+    rows, per_push = [], []
+    t0 = time.perf_counter()
+    for label, com in _progress(cases, len(cases), "(b) pushes"):
+        coms = np.tile(com, (a, 1))
+        c3 = np.array([com[0], com[1], sim_model.COM_Z])
+        g = sup_lib.predict(models.sup, np.asarray(com, np.float32)[None], np.asarray(angles, np.float32)[:, None])
+        mean_m, sd_m = np.asarray(g.mean, np.float64), np.asarray(g.std, np.float64)  # [A, 3]
+        free, valid, noisy, nll, within2 = {}, {}, {}, {}, {}
+        for name, eng in engines.items():
+            res = eng.push(poses, angles, coms, push_lib.zero_noise(a))
+            free[name] = np.asarray(push_lib.block_frame_outcome(poses, np.asarray(res.pose)))
+            valid[name] = np.asarray(res.valid)
+            outs, ll, w2 = [], [], []
+            for nz in noises:
+                res = eng.push(poses, angles, coms, nz)
+                ok = np.asarray(res.valid)
+                o = np.asarray(push_lib.block_frame_outcome(poses, np.asarray(res.pose)))
+                obs = np.asarray(push_lib.block_frame_outcome(poses, np.asarray(res.observed)))
+                o[~ok] = np.nan
+                obs[~ok] = np.nan
+                outs.append(o)
+                z = (obs - mean_m) / sd_m
+                ll.append(np.sum(-0.5 * z * z - np.log(sd_m) - 0.5 * math.log(2 * math.pi), -1))
+                w2.append(np.abs(z) <= 2)
+            noisy[name] = np.stack(outs)  # [R, A, 3]
+            nll[name] = -float(np.nanmean(np.stack(ll))) if repeats else float("nan")
+            ok_all = np.isfinite(np.stack(ll))
+            within2[name] = float(np.stack(w2)[ok_all].mean()) if repeats else float("nan")
+        ref = plain.push(poses, angles, coms, push_lib.zero_noise(a))
+        same_as_project = float(np.max(np.abs(np.asarray(ref.pose) - np.asarray(free["uniform"]))))
+        iu = inertia["uniform"](tuple(com))
+        uni = noisy["uniform"]
+        spread_xy = np.sqrt(np.nanmean(np.sum((uni[..., :2] - np.nanmean(uni[..., :2], 0)) ** 2, -1), 0))  # [A]
+        spread_yaw = np.nanstd(uni[..., 2], 0)
+        for name in variants:
+            iv = inertia[name](tuple(com))
+            ok = valid[name] & valid["uniform"]
+            d = free[name] - free["uniform"]
+            dxy, dyaw = np.linalg.norm(d[:, :2], axis=1), np.abs(d[:, 2])
+            shift = np.nanmean(noisy[name], 0) - np.nanmean(uni, 0)  # [A, 3] shift of the mean outcome
+            shift_xy, shift_yaw = np.linalg.norm(shift[:, :2], axis=1), np.abs(shift[:, 2])
+            paired = noisy[name] - uni  # same noise draw, the two inertias
+            w = cube_weight(cfg, com, side)[0] if name == "cube" else None
+            nan = None
+
+            def m(x, f=np.nanmean):
+                return 1000 * float(f(x)) if np.isfinite(x).any() else nan
+
+            rows.append({
+                "com": label, "com_mm": (1000 * com).tolist(), "variant": name, "cube_fraction": w,
+                "beyond_bound": bool(com_violates(com[None], h[:2])[0]),
+                "uniform_feasible": bool(np.all(bd_margin(iu, cfg.block.mass, h, c3) >= -1e-12)),
+                "variant_feasible": bool(np.all(bd_margin(iv, cfg.block.mass, h, c3) >= -1e-12)),
+                "inertia_ratio": (np.diag(iv) / np.diag(iu)).tolist(),
+                "products_over_izz": float(np.max(np.abs(iv - np.diag(np.diag(iv)))) / iv[2, 2]),
+                "pushes": int(a), "valid_uniform": int(valid["uniform"].sum()), "valid_variant": int(valid[name].sum()),
+                "dxy_mm_mean": m(np.where(ok, dxy, np.nan)), "dxy_mm_max": m(np.where(ok, dxy, np.nan), np.nanmax),
+                "dyaw_mrad_mean": m(np.where(ok, dyaw, np.nan)),
+                "dyaw_mrad_max": m(np.where(ok, dyaw, np.nan), np.nanmax),
+                "free_max_over_obs_noise": float(max(np.nanmax(np.where(ok, dxy, np.nan)) / cfg.noise.obs_xy_std,
+                                                     np.nanmax(np.where(ok, dyaw, np.nan)) / cfg.noise.obs_yaw_std)),
+                "free_mean_over_model_sd": float(np.nanmean(np.where(ok[:, None], np.abs(d) / sd_m, np.nan))),
+                "free_max_over_model_sd": float(np.nanmax(np.where(ok[:, None], np.abs(d) / sd_m, np.nan))),
+                "paired_dxy_mm_median": m(np.linalg.norm(paired[..., :2], axis=-1), np.nanmedian),
+                "paired_dyaw_mrad_median": m(np.abs(paired[..., 2]), np.nanmedian),
+                "shift_xy_mm": m(shift_xy), "shift_yaw_mrad": m(shift_yaw),
+                "spread_xy_mm": m(spread_xy), "spread_yaw_mrad": m(spread_yaw),
+                "shift_over_spread_xy": float(np.nanmean(shift_xy) / np.nanmean(spread_xy)),
+                "shift_over_spread_yaw": float(np.nanmean(shift_yaw) / np.nanmean(spread_yaw)),
+                "shift_over_spread_max": float(np.nanmax(np.maximum(shift_xy / spread_xy, shift_yaw / spread_yaw))),
+                "model_sd_mm": 1000 * float(np.mean(sd_m[:, :2])), "model_sd_mrad": 1000 * float(np.mean(sd_m[:, 2])),
+                "nll_uniform": nll["uniform"], "nll_variant": nll[name],
+                "within2_uniform": within2["uniform"], "within2_variant": within2[name],
+                "motion_mm": 1000 * float(np.linalg.norm(free["uniform"][:, :2], axis=1).mean()),
+                "turn_mrad": 1000 * float(np.abs(free["uniform"][:, 2]).mean()),
+                "uniform_vs_project_engine": same_as_project,
+            })
+            per_push.append({"com": label, "variant": name, "angles": angles.tolist(),
+                             "uniform": free["uniform"].tolist(), "variant_outcome": free[name].tolist(),
+                             "valid_uniform": valid["uniform"].tolist(), "valid_variant": valid[name].tolist()})
+    for e in (*engines.values(), plain):
+        e.close()
+    return {"angles": n_angles, "repeats": repeats, "cube_mm": cube_mm, "s": time.perf_counter() - t0,
+            "rows": rows, "pushes": per_push}
+
+
+def print_b(b: dict) -> None:
+    def f(v, spec=".1f"):
+        return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+    print(f"## (b) The inertia in pushes: MuJoCo C, {b['angles']} relative push angles per COM\n")
+    print("Inertias against the project's uniform box at the same COM: *nearest*: each axis variance capped at "
+          "its Bhatia-Davis bound h^2 - c^2 (the feasible diagonal inertia closest to the uniform box's; equal to "
+          f"it inside the bound); *cube*: a uniform box of mass (1-w)m plus a dense {b['cube_mm']:g} mm cube of "
+          "mass wm flush with the face(s), w the smallest fraction that puts the COM there (parallel-axis "
+          "theorem, full tensor with products of inertia). 'I ratio': the variant's I_xx, I_yy, I_zz (block frame) "
+          "over the uniform box's; 'products': the largest |product of inertia| over I_zz. Outcomes (dx, dy, dyaw) in the block frame.\n")
+    print("Noise off (one push per angle):\n")
+    print("| COM [mm] | beyond bound | variant | w | I ratio | products | valid (unif / var) | Δxy mm mean / max "
+          "| Δyaw mrad mean / max | max Δ / obs noise (1 mm, 10 mrad) | Δ / model sd: mean / max "
+          "| model sd mm / mrad | push moves mm / turns mrad |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in b["rows"]:
+        ratio = ", ".join(f"{v:.2f}" for v in r["inertia_ratio"])
+        w = "-" if r["cube_fraction"] is None else f"{r['cube_fraction']:.2f}"
+        print(f"| {r['com']} | {'yes' if r['beyond_bound'] else 'no'} | {r['variant']} | {w} | {ratio} | {r['products_over_izz']:.2f} "
+              f"| {r['valid_uniform']} / {r['valid_variant']} | {f(r['dxy_mm_mean'])} / {f(r['dxy_mm_max'])} "
+              f"| {f(r['dyaw_mrad_mean'])} / {f(r['dyaw_mrad_max'])} | {f(r['free_max_over_obs_noise'])} "
+              f"| {f(r['free_mean_over_model_sd'], '.2f')} / {f(r['free_max_over_model_sd'], '.2f')} "
+              f"| {r['model_sd_mm']:.1f} / {r['model_sd_mrad']:.0f} | {r['motion_mm']:.0f} / {r['turn_mrad']:.0f} |")
+    print(f"\nWith the world's noise ({b['repeats']} draws of contact offset and friction per angle, the same draws "
+          "for both inertias): the shift of the mean outcome and the uniform block's spread (RMS xy distance "
+          "from its mean, yaw sd), each averaged over the angles, their ratio, and the largest ratio at one angle "
+          "(xy or yaw); the median paired difference (same draw); "
+          "the supervised model at the true COM scoring the observed outcomes (1 mm / 0.01 rad observation noise "
+          "added): NLL per push and share of components within 2 sd.\n")
+    print("| COM [mm] | variant | mean shift xy mm / yaw mrad | spread xy mm / yaw mrad | shift / spread xy / yaw "
+          "| worst angle | paired Δ median xy mm / yaw mrad | model NLL unif / var | within 2 sd unif / var |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in b["rows"]:
+        print(f"| {r['com']} | {r['variant']} | {f(r['shift_xy_mm'])} / {f(r['shift_yaw_mrad'], '.0f')} "
+              f"| {f(r['spread_xy_mm'])} / {f(r['spread_yaw_mrad'], '.0f')} "
+              f"| {f(r['shift_over_spread_xy'], '.2f')} / {f(r['shift_over_spread_yaw'], '.2f')} "
+              f"| {f(r['shift_over_spread_max'], '.2f')} "
+              f"| {f(r['paired_dxy_mm_median'])} / {f(r['paired_dyaw_mrad_median'], '.0f')} "
+              f"| {f(r['nll_uniform'], '.2f')} / {f(r['nll_variant'], '.2f')} "
+              f"| {100 * r['within2_uniform']:.0f}% / {100 * r['within2_variant']:.0f}% |")
+    worst = max(r["uniform_vs_project_engine"] for r in b["rows"])
+    print(f"\nThe test engine with the uniform inertia reproduces the project's CEngine to {worst:.1e} m/rad "
+          f"(largest pose difference). {b['s']:.0f} s.\n")
+
+
+# ------------------------------------------------------------------ (c) falls by the COM or centre
+
+
+def _rot(yaw):
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def boundary_distance(table, pts) -> np.ndarray:
+    """[N] distance [m] from points [N, 2] to the nearest edge of the table's polygons and holes."""
+    pts = np.asarray(pts, np.float64).reshape(-1, 2)
+    d = np.full(len(pts), np.inf)
+    for poly in (*table.polygons, *table.holes):
+        p = np.asarray(poly, np.float64)
+        e = np.roll(p, -1, axis=0) - p
+        t = np.clip(np.einsum("nek,ek->ne", pts[:, None] - p[None], e) / np.sum(e * e, 1), 0.0, 1.0)
+        proj = p[None] + t[..., None] * e[None]
+        d = np.minimum(d, np.min(np.linalg.norm(pts[:, None] - proj, axis=-1), axis=1))
+    return d
+
+
+def com_world(poses, com) -> np.ndarray:
+    """[..., 2] world position of the block-frame COM [2] at poses [..., 3]."""
+    poses = np.asarray(poses, np.float64)
+    return poses[..., :2] + np.einsum("...ij,j->...i", _rot(poses[..., 2]), np.asarray(com, np.float64))
+
+
+def near_edge_pushes(record: dict, table, margin: float) -> list[int]:
+    """Pushes k (pose k to pose k + 1) whose COM chord (start COM to end COM) comes within
+    `margin` of a table edge: the pushes whose COM path `replay` checks step by step."""
+    poses = np.asarray(record["poses"], np.float64)
+    if len(poses) < 2:
+        return []
+    c = com_world(poses, record["com"])
+    s = np.linspace(0.0, 1.0, 11)
+    pts = c[:-1, None] + (c[1:, None] - c[:-1, None]) * s[None, :, None]  # [n, 11, 2]
+    d = boundary_distance(table, pts.reshape(-1, 2)).reshape(len(poses) - 1, len(s)).min(1)
+    return [int(k) for k in np.flatnonzero(d < margin)]
+
+
+class _CaptureRollout:
+    """Stands in for a `sim.push.CEngine`'s `mujoco.rollout.Rollout`: runs it and keeps the
+    full-physics states of every physics step (so the engine's `push` is reused unchanged)."""
+
+    def __init__(self, inner):
+        self.inner, self.states = inner, []
+
+    def rollout(self, *args, **kw):
+        self.inner.rollout(*args, **kw)
+        self.states.append(np.array(kw["state"]))
+
+    def close(self):
+        self.inner.close()
+
+
+def replay_engine(sim_cfg: SimConfig):
+    """The "mujoco" world's engine (`World(sim_cfg, "mujoco")` builds the same one), recording
+    every physics step."""
+    from sim import push as push_lib
+
+    eng = push_lib.CEngine(sim_cfg, nthread=1)
+    eng._rollout = _CaptureRollout(eng._rollout)
+    return eng
+
+
+def replay(engine, sim_cfg: SimConfig, record: dict, pushes: list[int]) -> dict[int, dict]:
+    """Re-simulate pushes `pushes` of a MuJoCo C trial exactly as `run_trial` ran them (its truth
+    from `trial_com` / `trial_object`, the world noise from its key, the recorded start pose and
+    angle) and return per push k: the centre and COM world paths [T + 1, 2] at every physics step,
+    and the largest difference of the replayed end pose from the recorded one (`end_error`)."""
+    import jax
+
+    from npdpw.experiment import trial_com, trial_key, trial_object
+    from sim import push as push_lib
+
+    pushes = [k for k in pushes if k + 1 < len(record["poses"])]  # a tipped push has no recorded end
+    if not pushes:
+        return {}
+    seed, name, trial = int(record["seed"]), record["table"], int(record["trial"])
+    if sim_cfg.family is not None:
+        truth = trial_object(seed, name, trial, sim_cfg)
+        com = truth[3:5]
+    else:
+        truth = com = trial_com(seed, name, trial, sim_cfg.com_range)
+    if np.max(np.abs(np.asarray(com) - np.asarray(record["com"]))) > 2e-6:
+        raise RuntimeError(f"{name} trial {trial}: the drawn COM {com} is not the record's {record['com']}")
+    k_world = jax.random.fold_in(trial_key(seed, name, trial), 1)  # as `run_trial`
+    noises = [push_lib.sample_noise(sim_cfg, jax.random.fold_in(k_world, k), 1) for k in pushes]
+    noise = push_lib.PushNoise(*(np.concatenate([np.asarray(getattr(n, f), np.float64) for n in noises])
+                                 for f in push_lib.PushNoise._fields))
+    poses = np.asarray(record["poses"], np.float64)
+    start = poses[pushes]
+    angles = np.asarray(record["actions"], np.float64)[pushes]
+    engine._rollout.states.clear()
+    res = engine.push(start, angles, np.tile(np.asarray(truth, np.float64), (len(pushes), 1)), noise)
+    qpos = np.concatenate(engine._rollout.states)[:, :, 1:8]  # [B, T, 7], block frame of the start pose
+    local = np.concatenate([qpos[..., :2], push_lib.yaw_from_quat(qpos[..., 3:7])[..., None]], axis=-1)
+    local = np.concatenate([np.zeros((len(pushes), 1, 3)), local], axis=1)  # the start itself
+    world = np.asarray(push_lib.compose(start[:, None], local))
+    comw = com_world(world, com)
+    out = {}
+    for i, k in enumerate(pushes):
+        err = float(np.max(np.abs(np.asarray(res.pose[i]) - poses[k + 1]))) if bool(res.valid[i]) else float("nan")
+        out[k] = {"centre": world[i, :, :2], "com": comw[i], "end_error": err}
+    return out
+
+
+def rejudge(record: dict, table, rule: str, max_steps: int, mid: dict | None = None) -> dict:
+    """The trial's end, judged on its recorded true poses with the fall test on `rule`'s point:
+    "centre" (the geometric centre: `run_trial`'s test, reproduces the record) or "com" (the COM's
+    world position, the pose composed with the block-frame COM). A block is on the table where that
+    point is; it reached the goal where its centre is within the goal radius and it is on the table.
+
+    `mid` (rule "com"): per push k, the replayed COM and centre paths (`replay`): a COM that leaves
+    the table at any physics step of that push ends the trial there, scored where the centre was at
+    that step. Without it (or for pushes not in it) the test sees the poses after each push only:
+    approximate, as a COM that crosses the edge and comes back within one push is missed, and one
+    that leaves is scored where the push ended.
+
+    Returns end_step (pushes), fell, goal, progress (at the centre, as `run_trial`), censored: the
+    rule does not end the trial where the record ended by a fall or the goal, so the trial would
+    have gone on and its true end is unknown (its progress is left as at the recorded end), and
+    mid_push: the end was found inside a push.
+    """
+    poses = np.asarray(record["poses"], np.float64)  # [n + 1, 3], the start pose first
+    after = poses[1:]
+    n = len(after)
+    mid = mid or {}
+    for k in range(n):
+        centre = after[k, :2]
+        pt = centre if rule == "centre" else com_world(after[k], record["com"]) if rule == "com" else None
+        if pt is None:
+            raise ValueError(rule)
+        if rule == "com" and k in mid:
+            off = ~np.asarray(table.on_table(mid[k]["com"]), bool)
+            if off.any():
+                t = int(np.argmax(off))
+                return {"end_step": k + 1, "fell": True, "goal": False, "censored": False,
+                        "progress": float(table.progress(mid[k]["centre"][t])), "mid_push": t < len(off) - 1}
+        on = bool(table.on_table(pt))
+        goal = on and bool(table.goal_distance(centre) <= table.goal_radius)
+        if not on or goal:
+            return {"end_step": k + 1, "fell": not on, "goal": goal, "censored": False,
+                    "progress": float(table.progress(centre)), "mid_push": False}
+    ended_by_rule = (record["fell"] or record["goal"]) and not record["tipped"]
+    return {"end_step": n + int(record["tipped"]), "fell": False, "goal": False,
+            "progress": float(table.progress(poses[-1, :2])), "censored": bool(ended_by_rule and n < max_steps),
+            "mid_push": False}
+
+
+def _classify(rec: dict, new: dict) -> str:
+    if new["censored"]:
+        return "fell -> would go on" if rec["fell"] else "goal -> would go on"
+    if new["end_step"] < rec["steps"]:
+        return "ends earlier: fell" if new["fell"] else "ends earlier: goal"
+    if (new["fell"], new["goal"]) != (rec["fell"], rec["goal"]):
+        a = "fell" if rec["fell"] else "goal" if rec["goal"] else "neither"
+        b = "fell" if new["fell"] else "goal" if new["goal"] else "neither"
+        return f"{a} -> {b}"
+    return "unchanged"
+
+
+# A replayed push is trusted where it ends within this of its recorded pose [m, rad]. Nearly all end
+# within 1e-6 (the records' rounding); a few chaotic pushes amplify that rounding (the record keeps
+# poses and angles to 1e-6) into millimetres: those are judged on their end poses instead.
+REPLAY_TOL = 1e-3
+
+
+def _chord_deviation(path) -> float:
+    """Largest distance [m] of a path [T, 2] from the segment between its ends."""
+    a, b = path[0], path[-1]
+    e = b - a
+    t = np.clip((path - a) @ e / max(float(e @ e), 1e-18), 0.0, 1.0)
+    return float(np.max(np.linalg.norm(path - (a + t[:, None] * e), axis=1)))
+
+
+def rejudge_folder(path: str, replay_margin: float | None = None) -> dict:
+    """Re-judge one results folder by the COM; with `replay_margin`, the pushes whose COM chord comes
+    within that distance of an edge are re-simulated (`replay`) and their COM paths judged at every
+    physics step. Raises if the centre rule does not reproduce every record's end, fell, goal and
+    progress, or a replayed push does not reproduce its recorded end pose (to 1e-4 m / rad).
+
+    Returns {"records", "end_pose": re-judged copies on the end poses, "replayed": on the replayed
+    paths (None without a margin), "summary"}."""
+    from npdpw import experiment as ex
+
+    doc = ex.read_config(path)
+    cfg = ex.ExperimentConfig.from_dict(doc["experiment"])
+    tables = cfg.tables_by_name
+    records = list(ex.latest_by_trial(ex.read_records(path)).values())
+    engine = None
+    if replay_margin is not None:
+        if cfg.engine != "mujoco":
+            raise RuntimeError(f"{path}: its world is {cfg.engine!r}; only MuJoCo C trials replay exactly")
+        sim_cfg = SimConfig.from_dict(doc["sim"])
+        engine = replay_engine(sim_cfg)
+    mismatch = 0
+    variants = {"end_pose": [], "replayed": [] if engine else None}
+    counts = {"end_pose": {}, "replayed": {}}
+    dprog = {"end_pose": [], "replayed": []}
+    rep = {"pushes": 0, "pushes_total": 0, "end_error_max": 0.0, "off_1e-5": 0, "diverged": 0, "chord_dev": [],
+           "transient": 0,
+           "off_at_end": 0, "mid_push_ends": 0, "trials_differ": 0, "mid_push_shift_pp": []}
+    it = records if engine is None else _progress(records, len(records), f"(c) replaying {path}")
+    for r in it:
+        if r.get("failed"):
+            for v in variants.values():
+                if v is not None:
+                    v.append(r)
+            continue
+        t = tables[r["table"]]
+        same = rejudge(r, t, "centre", cfg.max_steps)
+        if (same["end_step"] != r["steps"] or same["fell"] != r["fell"] or same["goal"] != r["goal"]
+                or abs(same["progress"] - r["progress"]) > 2e-6):
+            mismatch += 1
+        judged = {"end_pose": rejudge(r, t, "com", cfg.max_steps)}
+        if engine is not None:
+            ks = near_edge_pushes(r, t, replay_margin)
+            mid = replay(engine, sim_cfg, r, ks)
+            rep["pushes"] += len(mid)
+            rep["pushes_total"] += len(r["poses"]) - 1
+            for k in list(mid):
+                err = mid[k]["end_error"]
+                rep["end_error_max"] = max(rep["end_error_max"], err)
+                rep["off_1e-5"] += err > 1e-5
+                if not err <= REPLAY_TOL:  # chaotic: the record's rounded pose and angle ran another push
+                    rep["diverged"] += 1
+                    del mid[k]
+            for k, m in mid.items():
+                rep["chord_dev"].append(_chord_deviation(m["com"]))
+                off = ~np.asarray(t.on_table(m["com"]), bool)
+                rep["transient"] += bool(off[:-1].any() and not off[-1])
+                rep["off_at_end"] += bool(off[-1])
+            judged["replayed"] = rejudge(r, t, "com", cfg.max_steps, mid)
+            rep["mid_push_ends"] += judged["replayed"]["mid_push"]
+            a, b = judged["end_pose"], judged["replayed"]
+            rep["trials_differ"] += (a["end_step"], a["fell"], a["goal"]) != (b["end_step"], b["fell"], b["goal"])
+            if b["mid_push"]:
+                rep["mid_push_shift_pp"].append(100 * (b["progress"] - a["progress"]))
+        for name, new in judged.items():
+            kind = _classify(r, new)
+            counts[name][kind] = counts[name].get(kind, 0) + 1
+            m = dict(r)
+            m.update(fell=new["fell"], goal=new["goal"], progress=round(new["progress"], 6),
+                     rejudged=kind, censored=new["censored"])
+            if kind != "unchanged":
+                dprog[name].append(100 * (new["progress"] - r["progress"]))
+            variants[name].append(m)
+    if engine is not None:
+        engine.close()
+        if rep["diverged"] > 0.05 * max(rep["pushes"], 1):
+            raise RuntimeError(f"{path}: {rep['diverged']} of {rep['pushes']} replayed pushes end more than "
+                               f"{REPLAY_TOL} from their recorded poses: the replay does not reproduce the trials")
+    if mismatch:
+        raise RuntimeError(f"{path}: the centre rule reproduces {len(records) - mismatch} of {len(records)} records")
+    finished = [r for r in records if not r.get("failed")]
+    summary = {"folder": path, "trials": len(finished), "fell_before": sum(r["fell"] for r in finished),
+               "goal_before": sum(r["goal"] for r in finished)}
+    for name, v in variants.items():
+        if v is None:
+            continue
+        ok = [m for m in v if not m.get("failed")]
+        summary[name] = {"counts": counts[name], "changed": sum(n for k, n in counts[name].items() if k != "unchanged"),
+                         "progress_changes_pp": dprog[name], "fell_after": sum(m["fell"] for m in ok),
+                         "goal_after": sum(m["goal"] for m in ok)}
+        per = {}
+        for r, m in zip(records, v):
+            if r.get("failed"):
+                continue
+            pp = per.setdefault(r["planner"], {"trials": 0, "changed": 0, "dprog": 0.0})
+            pp["trials"] += 1
+            pp["changed"] += m["rejudged"] != "unchanged"
+            pp["dprog"] += 100 * (m["progress"] - r["progress"])
+        summary[name]["per_planner"] = per
+    if engine is not None:
+        dev = np.asarray(rep.pop("chord_dev"))
+        rep.update(margin=replay_margin, chord_dev_max=float(dev.max()) if dev.size else None,
+                   chord_dev_p99=float(np.percentile(dev, 99)) if dev.size else None)
+        summary["replay"] = rep
+    return {"records": records, "end_pose": variants["end_pose"], "replayed": variants["replayed"],
+            "summary": summary}
+
+
+def _verdicts(summary_mod, records, path):
+    from npdpw import experiment as ex
+
+    cfg = ex.ExperimentConfig.from_dict(ex.read_config(path)["experiment"])
+    paired = summary_mod.paired_differences(records, cfg)
+    return summary_mod.claim_verdicts(records, cfg, paired=paired), paired
+
+
+def _censored_variant(records, how: str, treatment: str = "npt"):
+    """Copies of re-judged records with the trials that would have gone on ('censored') dropped
+    (marked failed), or set to progress 1 (the goal's centre: the most any continuation could reach)
+    for the baselines ("worst for npt") or for the treatment ("best for npt")."""
+    out = []
+    for r in records:
+        if not r.get("censored"):
+            out.append(r)
+        elif how == "dropped":
+            out.append({**r, "failed": True})
+        elif how == "worst for npt":
+            out.append(r if r["planner"] == treatment else {**r, "progress": 1.0})
+        elif how == "best for npt":
+            out.append({**r, "progress": 1.0} if r["planner"] == treatment else r)
+        else:
+            raise ValueError(how)
+    return out
+
+
+SENSITIVITY = ("dropped", "worst for npt", "best for npt")
+
+
+def part_c(folders, claim_folders, replay_folders, replay_margin: float) -> dict:
+    from npdpw.experiment import summary
+
+    folders_out, claims, paired_flips = [], [], []
+    claim_set = {c.rstrip("/") for c in claim_folders}
+    replay_set = {c.rstrip("/") for c in replay_folders}
+    t0 = time.perf_counter()
+    for path in _progress(folders, len(folders), "(c) folders"):
+        key = path.rstrip("/")
+        res = rejudge_folder(path, replay_margin if key in replay_set else None)
+        folders_out.append(res["summary"])
+        if key not in claim_set:
+            continue
+        main_name = "replayed" if res["replayed"] is not None else "end_pose"
+        main = res[main_name]
+        sets = {"recorded": res["records"], "end_pose": res["end_pose"], main_name: main}
+        sets.update({how: _censored_variant(main, how) for how in SENSITIVITY})
+        got = {name: _verdicts(summary, recs, path) for name, recs in sets.items()}
+        for i, x in enumerate(got["recorded"][0]):
+            row = {"folder": path, "table": x["table"], "baseline": x["baseline"], "pairs": x["pairs"],
+                   "main": main_name}
+            for name, (cl, _) in got.items():
+                y = cl[i]
+                assert (x["table"], x["baseline"]) == (y["table"], y["baseline"])
+                row[name] = {"diff": y["progress_diff"], "lo": y["progress_lo"], "hi": y["progress_hi"],
+                             "p_holm": y.get("progress_p_holm"), "verdict": y["verdict"], "pairs": y["pairs"]}
+            claims.append(row)
+        pb, pa = got["recorded"][1], got[main_name][1]
+        flips = [(p1["table"], p1["budget"], p1["planner_a"], p1["planner_b"], p1["verdict"], p2["verdict"])
+                 for p1, p2 in zip(pb, pa) if p1["verdict"] != p2["verdict"]]
+        paired_flips.append({"folder": path, "rows": len(pb), "changes": flips})
+    return {"folders": folders_out, "claims": claims, "paired": paired_flips, "s": time.perf_counter() - t0}
+
+
+def _mean_min(v) -> str:
+    return "-" if not v else f"{np.mean(v):+.1f}, {np.min(v):+.1f}"
+
+
+def print_c(c: dict) -> None:
+    print("## (c) Falls judged by the COM instead of the centre\n")
+    print("Every committed trial re-judged with the fall test on the COM's world position (the pose composed "
+          "with the block-frame COM); the goal as before (centre within the radius) and also needing the COM on "
+          "the table; progress at the centre where the re-judged trial ends (`Table.progress`). *end poses*: "
+          "judged on the recorded poses after each push (approximate: a COM that leaves and comes back within a "
+          "push is missed; one that leaves is scored where the push ended). *replayed*: the pushes whose COM "
+          "chord passes near an edge re-simulated exactly as the trial ran them (MuJoCo C, the trial's COM and "
+          "world-noise keys) and the COM judged at every physics step, the trial scored where the centre was "
+          "when the COM left. 'would go on': the COM rule does not end the trial where the record did (its "
+          "centre left the table, its COM had not), so its real continuation is unknown: its progress is left "
+          "as recorded, fell cleared. The centre rule reproduces every record's end, fell, goal and progress "
+          "(checked).\n")
+    kinds = sorted({k for f in c["folders"] for v in ("end_pose", "replayed") if v in f
+                    for k in f[v]["counts"] if k != "unchanged"})
+    print("| folder | judged on | trials | changed | " + " | ".join(kinds)
+          + " | fell before / after | goal before / after | Δprogress pp of changed: mean, min |")
+    print("|---|---|---|---|" + "---|" * len(kinds) + "---|---|---|")
+    for f in c["folders"]:
+        for v in ("end_pose", "replayed"):
+            if v not in f:
+                continue
+            g = f[v]
+            d = g["progress_changes_pp"]
+            dp = "-" if not d else f"{np.mean(d):+.1f}, {np.min(d):+.1f}"
+            print(f"| {f['folder']} | {v.replace('_', ' ')} | {f['trials']} | {g['changed']} | "
+                  + " | ".join(str(g["counts"].get(k, 0)) for k in kinds)
+                  + f" | {f['fell_before']} / {g['fell_after']} | {f['goal_before']} / {g['goal_after']} | {dp} |")
+    tot = sum(f["trials"] for f in c["folders"])
+    ch = sum(f["end_pose"]["changed"] for f in c["folders"])
+    print(f"\nAll folders, end poses: {ch} of {tot} trials change ({100 * ch / max(tot, 1):.1f}%).\n")
+    reps = [f for f in c["folders"] if "replay" in f]
+    if reps:
+        print("| replayed folder | pushes replayed / all | end pose vs record: > 1e-5 / diverged (> 1 mm) / largest "
+              "| COM path off its chord: max, 99th pct [mm] | pushes with the COM off only mid-push | off at the end "
+              "| trials ending mid-push (progress there minus at the push's end: mean, min pp) "
+              "| trials ending otherwise (step, fell, goal) than on end poses |")
+        print("|---|---|---|---|---|---|---|---|")
+        for f in reps:
+            r = f["replay"]
+            print(f"| {f['folder']} | {r['pushes']} / {r['pushes_total']} | {r['off_1e-5']} / {r['diverged']} / "
+                  f"{r['end_error_max']:.1e} "
+                  f"| {1000 * r['chord_dev_max']:.1f}, {1000 * r['chord_dev_p99']:.1f} | {r['transient']} "
+                  f"| {r['off_at_end']} | {r['mid_push_ends']} ({_mean_min(r['mid_push_shift_pp'])}) "
+                  f"| {r['trials_differ']} |")
+        print(f"\n(Pushes replayed: those whose COM chord comes within {1000 * reps[0]['replay']['margin']:g} mm of "
+              "an edge; the chord deviation bounds how far a COM path strays from its chord.)\n")
+    for f in c["folders"]:
+        v = "replayed" if "replayed" in f else "end_pose"
+        if any(p["folder"] == f["folder"] for p in c["paired"]):
+            print(f"- {f['folder']} ({v.replace('_', ' ')}), per planner (changed / trials, summed Δprogress pp): "
+                  + "; ".join(f"{p} {x['changed']}/{x['trials']} {x['dprog']:+.1f}"
+                              for p, x in f[v]["per_planner"].items()))
+    print()
+    for p in c["paired"]:
+        print(f"- {p['folder']}, `paired_differences`: {len(p['changes'])} of {p['rows']} "
+              "per-budget verdicts change" + ("" if not p["changes"] else ": " + "; ".join(
+                  f"{t} {b:g} {a} vs {o}: {v0} -> {v1}" for t, b, a, o, v0, v1 in p["changes"])))
+
+    def iv(x):
+        if x is None:
+            return "-"
+        if x["lo"] is None:
+            return "-"
+        return f"{x['diff']:+.2f} [{x['lo']:+.2f}, {x['hi']:+.2f}]"
+
+    def vd(x, ref):
+        if x is None:
+            return "-"
+        return x["verdict"] if x["verdict"] == ref["verdict"] else f"**{x['verdict']}**"
+
+    rows = c["claims"]
+    if rows:
+        mains = sorted({r["main"].replace("_", " ") for r in rows})
+        print("\nThe paper claim's verdicts (`npdpw.experiment.claim_verdicts` as it is in this tree: npt minus "
+              "baseline, pp [95% interval]; the pooled rows read from their interval, the per-table rows from "
+              f"Holm-adjusted p-values); re-judged on the {' or '.join(mains)} (per folder as in the table "
+              "above; 'end poses' repeats the verdict judged on the end poses only). The last three columns bound the "
+              "trials that would have gone on: dropped, or set to progress 1 for the baselines (worst for npt) or "
+              "for npt (best for npt). Bold: a verdict that differs from the recorded one.\n")
+        sens = [s for s in SENSITIVITY if s in rows[0]]
+        both = any(r["main"] != "end_pose" for r in rows)
+        head = "| folder | table | baseline | blocks | recorded | verdict | re-judged by COM | verdict |"
+        if both:
+            head += " end poses |"
+        head += "".join(f" would-go-on {s} |" for s in sens)
+        print(head)
+        print("|" + "---|" * (head.count("|") - 1))
+        for r in rows:
+            rec = r["recorded"]
+            main = r["main"]
+            line = (f"| {r['folder']} | {r['table']} | {r['baseline']} | {r['pairs']} | {iv(rec)} | {rec['verdict']} "
+                    f"| {iv(r[main])} | {vd(r[main], rec)} |")
+            if both:
+                line += f" {vd(r['end_pose'], rec)} |"
+            line += "".join(f" {vd(r[s], rec)} |" for s in sens)
+            print(line)
+        n = sum(r[r["main"]]["verdict"] != r["recorded"]["verdict"] for r in rows)
+        print(f"\n{n} of {len(rows)} claim verdicts change.")
+    print(f"\n(c) took {c['s']:.0f} s.\n")
+
+
+# ---------------------------------------------------------------------------------------- main
+
+
+def default_folders() -> list[str]:
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    paths = sorted(glob.glob(os.path.join(root, "docs", "**", "results.jsonl"), recursive=True))
+    return [os.path.relpath(os.path.dirname(p), os.getcwd()) for p in paths]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--parts", nargs="+", choices=("a", "b", "c"), default=["a", "b", "c"],
+                   help="which parts to run (default all)")
+    p.add_argument("--run", default="checkpoints/default", help="training run: sim config and supervised model")
+    p.add_argument("--results", nargs="*", default=None, metavar="DIR",
+                   help="results folders to re-judge (default: every docs/**/results.jsonl folder)")
+    p.add_argument("--claim-folders", nargs="*", default=list(CLAIM_FOLDERS), metavar="DIR",
+                   help="folders whose claim verdicts are recomputed (default: the three paper sweeps)")
+    p.add_argument("--replay", nargs="*", default=None, metavar="DIR",
+                   help="folders whose near-edge pushes are re-simulated step by step (default: the claim folders)")
+    p.add_argument("--replay-margin", type=float, default=30.0, metavar="MM",
+                   help="re-simulate the pushes whose COM chord comes this close to an edge [mm] (default 30)")
+    p.add_argument("--offsets", nargs="+", type=float, default=[42.0, 45.0, 48.0], metavar="MM",
+                   help="COM offsets beyond the bound, along x and at corners [mm] (default 42 45 48)")
+    p.add_argument("--control", type=float, default=30.0, metavar="MM",
+                   help="a COM offset inside the bound, as a control [mm] (default 30)")
+    p.add_argument("--angles", type=int, default=24, help="relative push angles per COM (default 24)")
+    p.add_argument("--repeats", type=int, default=8,
+                   help="world-noise draws per push angle (default 8; 0: off)")
+    p.add_argument("--cube", type=float, default=3.0, metavar="MM", help="side of the dense cube [mm] (default 3)")
+    p.add_argument("--lp-grid", type=int, default=21, help="grid points per axis of the LP check (default 21)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the world-noise repeats (default 0)")
+    p.add_argument("--json", metavar="PATH", help="write every figure to this JSON file")
+    args = p.parse_args(argv)
+    if args.angles < 1:
+        p.error("--angles must be >= 1")
+    if not 0 < args.cube < 10:
+        p.error("--cube must be in (0, 10) mm")
+    folders = default_folders() if args.results is None else args.results
+    t0 = time.perf_counter()
+    from npdpw import pushing
+
+    models = pushing.load_models(args.run)
+    out = {"args": vars(args)}
+    if "a" in args.parts:
+        out["a"] = part_a(models.sim, folders, args.run, args.lp_grid)
+        print_a(out["a"])
+    if "b" in args.parts:
+        out["b"] = part_b(models, args.offsets, args.control, args.angles, args.repeats, args.cube, args.seed)
+        print_b(out["b"])
+    if "c" in args.parts:
+        replay_folders = args.claim_folders if args.replay is None else args.replay
+        out["c"] = part_c(folders, args.claim_folders, replay_folders, args.replay_margin / 1000)
+        print_c(out["c"])
+    out["seconds"] = time.perf_counter() - t0
+    print(f"Total {out['seconds']:.0f} s.")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1, default=float)
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
