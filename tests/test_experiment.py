@@ -129,9 +129,13 @@ def test_a_folder_resumes_on_the_search_that_ran_not_on_its_name(tmp_path):
     # by today's presets and resumes with observed_start=false
     legacy = {k: v for k, v in doc["rollout"].items() if k != "observed_start"}
     json.dump({**doc, "rollout": legacy}, open(os.path.join(out, "config.json"), "w"))
+    assert len(ex.ResultsFolder(out).check(ex.config_document(cfg))) == cfg.trials * 2  # no PFT-DPW here
+    doc["experiment"]["planners"] = [*cfg.planners, "pft10"]
+    json.dump({**doc, "rollout": legacy}, open(os.path.join(out, "config.json"), "w"))
+    with_pft = small(search={"preset": "alg1"}, planners=(*cfg.planners, "pft10"))
     with pytest.raises(ex.FolderError, match="observed_start: True here, False in the folder"):
-        ex.ResultsFolder(out).check(ex.config_document(cfg))
-    old = small(search={"preset": "alg1", "observed_start": False})
+        ex.ResultsFolder(out).check(ex.config_document(with_pft))
+    old = small(search={"preset": "alg1", "observed_start": False}, planners=(*cfg.planners, "pft10"))
     assert len(ex.ResultsFolder(out).check(ex.config_document(old))) == cfg.trials * 2
 
 

@@ -23,6 +23,16 @@ class FolderError(ValueError):
 LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": False}
 
 
+def _filters_real_pushes(planner: str) -> bool:
+    """Whether ``planner``'s records depend on ``observed_start``: PFT-DPW with N particles (and its
+    CEM variant) weighs particles by the likelihood of a real push; the oracle's one particle, NPT-DPW
+    and greedy do not (the oracle's push angles were checked the same with and without)."""
+    from npdpw.pushing import parse_pft
+    from npdpw.shooting import base_name
+
+    return parse_pft(base_name(planner) or planner) is not None
+
+
 def _first_difference(a: dict, b: dict) -> str | None:
     for k in sorted(set(a) | set(b)):
         if a.get(k) != b.get(k):
@@ -59,7 +69,11 @@ class ResultsFolder:
             diff = _first_difference({k: v for k, v in theirs_exp.items() if k != "search"},
                                      {k: v for k, v in mine_exp.items() if k != "search"})
             diff = diff or _first_difference(theirs["dpw"], config_doc["dpw"])
-            diff = diff or _first_difference({**LEGACY_ROLLOUT, **theirs["rollout"]}, config_doc["rollout"])
+            theirs_rollout, mine_rollout = {**LEGACY_ROLLOUT, **theirs["rollout"]}, dict(config_doc["rollout"])
+            if not any(_filters_real_pushes(p) for p in mine_exp.get("planners", ())):
+                for d in (theirs_rollout, mine_rollout):  # no planner reads it: the records do not depend on it
+                    d.pop("observed_start", None)
+            diff = diff or _first_difference(theirs_rollout, mine_rollout)
         else:
             diff = _first_difference(theirs_exp, mine_exp)
         if diff is None and theirs.get("checkpoint_fingerprint") != config_doc["checkpoint_fingerprint"]:
