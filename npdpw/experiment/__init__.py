@@ -47,7 +47,8 @@ from npdpw.experiment.config import (BUDGET_UNITS, DEFAULT_CHECKPOINT, ENGINES, 
 from npdpw.experiment.folder import (CONFIG, RESULTS, VERSION, FolderError, ResultsFolder, config_document,
                                      latest_by_trial, read_config, read_records)
 from npdpw.experiment.summary import (BOOTSTRAP_RESAMPLES, CLAIM_FIELDS, PAIRED_CSV, PAIRED_FIELDS, SUMMARY_CSV,
-                                      SUMMARY_FIELDS, SUMMARY_MD, claim_markdown, claim_verdicts, holm, mean_interval,
+                                      SUMMARY_FIELDS, SUMMARY_MD, claim_markdown, claim_verdicts, claim_wide_markdown, holm,
+                                      mean_interval,
                                       oriented_progress, paired_differences, paired_markdown, summarize,
                                       summary_markdown, write_summary)
 from npdpw.experiment.sweep import SweepOutcome, prepare_sweep, run_sweep

@@ -239,10 +239,10 @@ def mean_interval(d: np.ndarray, resamples: int = BOOTSTRAP_RESAMPLES, level: fl
     gives t* = (mean* - mean) / se*, se the standard error (sample sd / sqrt n); the interval is
     [mean - t*_(1-a/2) se, mean - t*_(a/2) se] and p = 2 min(P(t* >= t), P(t* <= t)) with
     t = mean / se. Why both (`tests/test_intervals.py`; at n = 15, 600-1,000 repeats each):
-      * the percentile bootstrap we used before covers the mean 88% of the time for exponential
-        differences and 91% for normal ones;
-      * bootstrap-t covers 92-96% on normal, exponential and 60%-zero differences, where Student's
-        t covers only 86-90% of the skewed ones;
+      * the percentile bootstrap we used before covers the mean 85-91% of the time (normal,
+        exponential, 60%-zero and heavy-tailed differences), the union 94.6-96.6%;
+      * bootstrap-t alone covers 92-96% on normal, exponential and 60%-zero differences, where
+        Student's t covers only 86-90% of the skewed ones;
       * but on populations made of our own sweeps' per-block differences (heavy tails: kurtosis
         up to 12) bootstrap-t covers as little as 84% where Student's t covers 95%;
       * their union covers 92.5-98.5% on all of these (median width 7% above bootstrap-t's).
@@ -475,3 +475,27 @@ def claim_markdown(rows: list[dict[str, Any]]) -> str:
                    f"| {_p(r.get('progress_p'))} | {_p(r.get('progress_p_holm'))} "
                    f"| {r['better_at']} / {r['worse_at']} of {r['cells']} | **{r['verdict']}** |")
     return "\n".join(out) + "\n"
+
+
+def claim_wide_markdown(rows: list[dict[str, Any]]) -> str:
+    """The verdicts of `claim_verdicts` as one row per table (pooled first) and one column per
+    baseline: "+8.7 [+4.7, +13.4]* n=45 **holds**", with Holm's p on the per-table rows."""
+    if not rows:
+        return ""
+    bases = list(dict.fromkeys(r["baseline"] for r in rows))
+    tables = sorted(dict.fromkeys(r["table"] for r in rows), key=lambda t: t != "all")
+    by = {(r["table"], r["baseline"]): r for r in rows}
+    out = ["| table | " + " | ".join(f"minus {b}" for b in bases) + " |", "|---|" + "---|" * len(bases)]
+    for t in tables:
+        cells = []
+        for b in bases:
+            r = by.get((t, b))
+            if r is None:
+                cells.append("-")
+                continue
+            p = "" if t == "all" else f" (p Holm {_p(r['progress_p_holm'])})"
+            v = f"**{r['verdict']}**" if r["verdict"] != "undecided" else "undecided"
+            cells.append(f"{_interval(r, 'progress')} {v}{p}")
+        out.append(f"| {'pooled (primary)' if t == 'all' else t} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
