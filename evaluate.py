@@ -166,7 +166,7 @@ def _positive_float(s: str) -> float:
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
-    from npdpw.experiment import BUDGET_UNITS, ENGINES, PRESETS, TABLE_NAMES
+    from npdpw.experiment import BUDGET_UNITS, ENGINES, FALL_TESTS, PRESETS, TABLE_NAMES
     from npdpw.experiment.config import parse_setting
 
     p.add_argument("--preset", default="quick",
@@ -200,6 +200,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "rollout_extra=0 leaf_value=geodesic (DPWConfig fields and rollout_depth / rollout_policy / "
                         "rollout_candidates / rollout_extra / leaf_value / leaf_speed; values are JSON: numbers, "
                         "true/false, null, or text)")
+    p.add_argument("--fall-test", choices=FALL_TESTS,
+                   help="when the block fell off: com (default: its centre of mass left the table, so it tips over "
+                        "the edge) or centre (its geometric centre did: every sweep before issue 18; resume those "
+                        "folders with it)")
     p.add_argument("--run", dest="checkpoint", help=f"training run folder with the models (default: {SHIPPED_RUN})")
     p.add_argument("--out", help="results folder (default: out/<preset>); an existing one of the same experiment resumes")
     p.add_argument("--workers", type=_int_at_least(0),
@@ -250,7 +254,7 @@ def run_run(args: argparse.Namespace) -> int:
     cfg = experiment.preset(args.preset, tables=args.maps, planners=args.planners, budgets=args.budgets,
                             budget_unit=args.budget_unit, trials=args.trials, seed=args.seed,
                             max_steps=args.max_steps, engine=args.engine, checkpoint=args.checkpoint,
-                            search=dict(args.search) if args.search else None)
+                            search=dict(args.search) if args.search else None, fall_test=args.fall_test)
     out = args.out or os.path.join("out", args.preset)
     workers = experiment.default_workers(args.preset) if args.workers is None and not args.ray else (args.workers or 0)
     prepared = experiment.prepare_sweep(cfg, out)  # checkpoint and folder checked before anything is written

@@ -83,17 +83,21 @@ class Table:
         g = xp.asarray(self.goal, dtype=xy.dtype)
         return xp.sqrt(xp.sum((xy - g) ** 2, axis=-1))
 
-    def reward(self, xy):
+    def reward(self, xy, fallen=None):
         """Paper Eq. 1: -10 * distance - 100 * fallen + 10000 * inRange, for block centres [..., 2].
 
         inRange is `in_goal`: within the goal radius *and on the table*. The goal disc may overlap
         the table's edge (14% of it does on strip and ring); a block that fell there is fallen,
-        not at the goal, and earns -100 - 10 d, never the goal reward.
+        not at the goal, and earns -100 - 10 d, never the goal reward. ``fallen`` [...] (bool)
+        replaces "the centre is off the table" as the fall (the world's COM test,
+        `npdpw.experiment.ExperimentConfig.fall_test`); a fallen block is never in range.
         """
+        xp = array_module(xy)
         d = self.goal_distance(xy)
         on = self.on_table(xy)
-        in_range = (d <= self.goal_radius) & on
-        return -DISTANCE_WEIGHT * d - FALL_PENALTY * ~on + GOAL_REWARD * in_range
+        fell = ~on if fallen is None else xp.asarray(fallen, dtype=bool)
+        in_range = (d <= self.goal_radius) & on & ~fell
+        return -DISTANCE_WEIGHT * d - FALL_PENALTY * fell + GOAL_REWARD * in_range
 
     def in_goal(self, xy):
         """True where points [..., 2] are within the goal radius and on the table. numpy or jax."""

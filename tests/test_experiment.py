@@ -137,6 +137,13 @@ def test_a_folder_resumes_on_the_search_that_ran_not_on_its_name(tmp_path):
         ex.ResultsFolder(out).check(ex.config_document(with_pft))
     old = small(search={"preset": "alg1", "observed_start": False}, planners=(*cfg.planners, "pft10"))
     assert len(ex.ResultsFolder(out).check(ex.config_document(old))) == cfg.trials * 2
+    # before issue 18 a fall was the centre's: such a folder resumes only with fall_test "centre"
+    doc = json.load(open(os.path.join(out, "config.json")))
+    doc["experiment"].pop("fall_test")
+    json.dump(doc, open(os.path.join(out, "config.json"), "w"))
+    with pytest.raises(ex.FolderError, match="fall_test: 'com' here, 'centre' in the folder"):
+        ex.ResultsFolder(out).check(ex.config_document(old))
+    assert len(ex.ResultsFolder(out).check(ex.config_document(old.replace(fall_test="centre")))) == cfg.trials * 2
 
 
 class ScriptedAgent:
@@ -179,7 +186,7 @@ class ScriptedWorld:
 ])
 def test_run_trial_flags_and_rewards_with_a_scripted_world(case, outcomes, max_steps, flags):
     table = get_table("strip")
-    cfg = small(tables=("strip",), planners=("random",), trials=1, max_steps=max_steps)
+    cfg = small(tables=("strip",), planners=("random",), trials=1, max_steps=max_steps, fall_test="centre")
     agent, world = ScriptedAgent(), ScriptedWorld(outcomes)
     r = ex.run_trial(ex.TrialSpec("strip", "random", 8.0, 0), agent, world, table, cfg, (0.05, 0.05))
     assert {k: r[k] for k in flags} == flags
@@ -199,6 +206,32 @@ def test_run_trial_flags_and_rewards_with_a_scripted_world(case, outcomes, max_s
         xy = np.asarray(valid_xy[0])
         assert table.goal_distance(xy) < table.goal_radius and not table.on_table(xy)  # the premise
         assert r["rewards"] == pytest.approx([-100 - 10 * 0.18], abs=1e-4)  # fallen, never the goal reward
+
+
+@pytest.mark.parametrize("fall_test", ["com", "centre"])
+def test_a_block_falls_when_its_com_leaves_the_table_not_its_centre(fall_test):
+    """fall_test "com": a block whose centre is on the strip but whose COM is over its edge falls
+    (it would tip); one whose centre overhangs but whose COM is on the table slides on.
+    "centre" (before issue 18) judges the same pushes the other way round."""
+    table = get_table("strip")  # edges at y = +-0.15
+    cfg = small(tables=("strip",), planners=("random",), trials=1, max_steps=2, fall_test=fall_test)
+    com = ex.trial_com(cfg.seed, "strip", 0, (0.05, 0.05))
+    wy = math.sin(0.1) * com[0] + math.cos(0.1) * com[1]  # the COM's y offset at the scripted yaw 0.1
+    assert abs(wy) > 0.005  # the premise: this block's COM is off its centre across the strip
+    edge = 0.15 * np.sign(wy)
+    com_over = edge - wy / 2  # centre on the strip, COM |wy| / 2 beyond its edge
+    centre_over = -edge - wy / 2  # centre |wy| / 2 beyond the other edge, COM |wy| / 2 inside it
+    assert table.on_table(np.asarray([0.0, com_over])) and not table.on_table(np.asarray([0.0, centre_over]))
+    world = ScriptedWorld([((0.0, com_over), True), ((0.0, 0.0), True)])
+    r = ex.run_trial(ex.TrialSpec("strip", "random", 8.0, 0), ScriptedAgent(), world, table, cfg, (0.05, 0.05))
+    assert r["fell"] == (fall_test == "com") and r["fall_test"] == fall_test
+    assert r["steps"] == (1 if fall_test == "com" else 2)
+    if r["fell"]:
+        assert r["rewards"][0] == pytest.approx(float(-10 * table.goal_distance(np.asarray([0.0, com_over])) - 100), abs=1e-3)
+    world = ScriptedWorld([((0.0, centre_over), True), ((0.0, 0.0), True)])
+    r = ex.run_trial(ex.TrialSpec("strip", "random", 8.0, 0), ScriptedAgent(), world, table, cfg, (0.05, 0.05))
+    assert r["fell"] == (fall_test == "centre") and r["steps"] == (2 if fall_test == "com" else 1)
+    assert ex.support_point([0.0, com_over, 0.1], com, "com")[1] == pytest.approx(com_over + wy)
 
 
 def test_run_trial_refuses_a_table_of_another_name():

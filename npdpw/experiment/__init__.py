@@ -40,7 +40,7 @@ the claim's verdicts), `sweep` (`run_sweep`) and `runners` (in-process, worker p
 Everything public is importable from ``npdpw.experiment``.
 """
 
-from npdpw.experiment.config import (BUDGET_UNITS, DEFAULT_CHECKPOINT, ENGINES, PAPER_TABLE_I, PRESET_WORKERS,
+from npdpw.experiment.config import (BUDGET_UNITS, DEFAULT_CHECKPOINT, ENGINES, FALL_TESTS, PAPER_TABLE_I, PRESET_WORKERS,
                                      PRESETS, TABLE_NAMES, ExperimentConfig, TrialSpec, checkpoint_fingerprint,
                                      default_workers, paper_batch_size, paper_simulations, preset, record_key,
                                      resolve_engine)
@@ -52,5 +52,5 @@ from npdpw.experiment.summary import (BOOTSTRAP_RESAMPLES, CLAIM_FIELDS, PAIRED_
                                       oriented_progress, paired_differences, paired_markdown, summarize,
                                       summary_markdown, write_summary)
 from npdpw.experiment.sweep import SweepOutcome, prepare_sweep, run_sweep
-from npdpw.experiment.trial import (TrialContext, World, execute, failed_record, run_trial, trial_com, trial_key,
+from npdpw.experiment.trial import (TrialContext, World, execute, failed_record, run_trial, support_point, trial_com, trial_key,
                                     trial_object)

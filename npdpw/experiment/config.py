@@ -11,6 +11,9 @@ from typing import Any, Iterable
 VERSION = 1
 ENGINES = ("mjx", "mujoco")  # the worlds; "auto" in a config picks one (`resolve_engine`)
 BUDGET_UNITS = ("seconds", "simulations", "paper")
+FALL_TESTS = ("com", "centre")  # what leaving the table means (`ExperimentConfig.fall_test`)
+# Experiment fields added after folders were written, at the values that reproduce those folders.
+LEGACY_EXPERIMENT = {"search": {}, "fall_test": "centre"}
 TABLE_NAMES = ("open", "strip", "ring")
 DEFAULT_CHECKPOINT = "checkpoints/default"
 
@@ -39,6 +42,12 @@ class ExperimentConfig:
       search: search settings that replace the planners' defaults (`npdpw.pushing.search_settings`:
         a named set ``"preset"``, `DPWConfig` fields and rollout keywords), e.g.
         ``{"preset": "alg1", "k_action": 2.0}``; {} for the defaults (search "lookahead").
+      fall_test: when the world says the block fell off. "com" (the default): its centre of mass
+        left the table polygon at the end of a push, so it tips over the edge (the simulated
+        table is an infinite plane, so the physics itself never drops it). "centre": its
+        geometric centre did, whatever the COM (every sweep before issue 18; a block whose COM is
+        over the edge then slides on, one whose centre overhangs falls). The planners' own fall
+        test is the centre's either way: NPT-DPW cannot see the COM.
     """
 
     tables: tuple[str, ...]
@@ -51,6 +60,7 @@ class ExperimentConfig:
     engine: str = "auto"
     checkpoint: str = DEFAULT_CHECKPOINT
     search: dict = dataclasses.field(default_factory=dict)
+    fall_test: str = "com"
 
     def __post_init__(self):
         for name in ("tables", "planners", "budgets"):
@@ -101,6 +111,8 @@ class ExperimentConfig:
         if self.engine not in ("auto",) + ENGINES:
             raise ValueError(f"engine must be one of {('auto',) + ENGINES}, got {self.engine!r}")
         object.__setattr__(self, "engine", resolve_engine(self.engine))
+        if self.fall_test not in FALL_TESTS:
+            raise ValueError(f"fall_test must be one of {FALL_TESTS}, got {self.fall_test!r}")
         if not isinstance(self.search, dict):
             raise ValueError(f"search must be a dict of search settings, got {self.search!r}")
         from npdpw.pushing import search_settings
@@ -131,7 +143,8 @@ class ExperimentConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ExperimentConfig":
-        return cls(**d)
+        """From `to_dict` or a config.json's experiment (written before ``fall_test``: "centre")."""
+        return cls(**{**LEGACY_EXPERIMENT, **d})
 
     def specs(self) -> list["TrialSpec"]:
         """Every trial, grouped by planner and table (agents and compiled code are reused)."""

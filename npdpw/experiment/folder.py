@@ -7,7 +7,8 @@ import os
 import time
 from typing import Any, Iterable
 
-from npdpw.experiment.config import ExperimentConfig, checkpoint_fingerprint, paper_simulations, record_key
+from npdpw.experiment.config import (LEGACY_EXPERIMENT, ExperimentConfig, checkpoint_fingerprint, paper_simulations,
+                                     record_key)
 from npdpw.experiment.trial import planner_budget
 
 VERSION = 1
@@ -61,7 +62,7 @@ class ResultsFolder:
                 raise FolderError(f"{self.path} has {RESULTS} but no {CONFIG}: not a folder this tool wrote")
             return []
         theirs = read_config(self.path)
-        theirs_exp = {"search": {}, **theirs.get("experiment", {})}  # folders from before `search`
+        theirs_exp = {**LEGACY_EXPERIMENT, **theirs.get("experiment", {})}  # folders from before `search`, `fall_test`
         mine_exp = config_doc["experiment"]
         if "dpw" in theirs and "rollout" in theirs:
             # The search settings that ran, not how they were named: {} in a folder from before the

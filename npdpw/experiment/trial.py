@@ -74,6 +74,18 @@ class World:
         return (np.asarray(res.pose[0], np.float64), np.asarray(res.observed[0], np.float64), bool(res.valid[0]))
 
 
+def support_point(pose, com, fall_test: str = "com") -> np.ndarray:
+    """The point [2] whose leaving the table is a fall (`ExperimentConfig.fall_test`): the COM's
+    world position for "com" (``com`` [2] in the block frame, composed with ``pose`` [3]), the
+    block's centre for "centre"."""
+    from sim.push import compose
+
+    pose = np.asarray(pose, np.float64)
+    if fall_test == "centre":
+        return pose[:2]
+    return np.asarray(compose(pose, np.asarray([com[0], com[1], 0.0], np.float64)), np.float64)[:2]
+
+
 def _floats(x, nd=6):
     return [round(float(v), nd) for v in np.ravel(x)]
 
@@ -131,8 +143,9 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
         xy = pose[:2]
         poses.append(_floats(pose))
         observed.append(_floats(obs))
-        rewards.append(round(float(table.reward(xy)), 4))
-        fell, goal = not bool(table.on_table(xy)), bool(table.in_goal(xy))
+        fell = not bool(table.on_table(support_point(pose, com, config.fall_test)))
+        goal = not fell and bool(table.in_goal(xy))
+        rewards.append(round(float(table.reward(xy, fallen=fell)), 4))
         if not (fell or goal) and step + 1 < config.max_steps:
             state = agent.observe(jax.random.fold_in(k_obs, step), state, d.action, obs)
         wall_t.append(round(time.perf_counter() - t0, 6))
@@ -140,6 +153,7 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
             break
     return {
         **spec.to_dict(), "budget_unit": config.budget_unit, "seed": config.seed, "engine": config.engine,
+        "fall_test": config.fall_test,
         "failed": False, "com": _floats(com), **({} if obj is None else {"object": _floats(obj)}),
         "steps": len(actions),
         "progress": round(float(table.progress(np.asarray(pose[:2]))), 6), "fell": fell, "goal": goal,
