@@ -104,6 +104,12 @@ def labelled(records, candidate: str) -> list[dict]:
     return [{**r, "planner": f"{r['planner']}@{candidate}"} for r in records if not r.get("failed")]
 
 
+def _setting(s: str):
+    from npdpw.experiment.config import parse_setting
+
+    return parse_setting(s)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="candidates: " + ", ".join(CANDIDATES))
@@ -116,6 +122,11 @@ def main(argv=None) -> int:
     p.add_argument("--max-steps", type=int, default=30)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default=os.path.join("out", "tuning"))
+    p.add_argument("--fall-test", choices=("com", "centre"), default="com",
+                   help="com (default) or centre: the fall test of the folders committed before issue 18")
+    p.add_argument("--search", nargs="+", type=_setting, default=[],
+                   metavar="KEY=VALUE", help="settings on top of every candidate's, e.g. observed_start=false for "
+                                             "the PFT-DPW folders committed before issue 18")
     p.add_argument("--json", action="store_true", help="print the table rows as JSON on the last line")
     args = p.parse_args(argv)
     unknown = [c for c in args.candidates if c not in CANDIDATES]
@@ -130,7 +141,8 @@ def main(argv=None) -> int:
     for name in args.candidates:
         cfg = ex.ExperimentConfig(tables=args.tables, planners=args.planners, budgets=(args.budget,),
                                   trials=args.trials, seed=args.seed, max_steps=args.max_steps,
-                                  budget_unit="simulations", engine="mujoco", search=CANDIDATES[name])
+                                  budget_unit="simulations", engine="mujoco",
+                                  search={**CANDIDATES[name], **dict(args.search)}, fall_test=args.fall_test)
         out = os.path.join(args.out, f"seed{args.seed}", name)
         print(f"candidate {name}: {json.dumps(CANDIDATES[name], sort_keys=True)} -> {out}", file=sys.stderr)
         outcome = ex.run_sweep(cfg, out, workers=args.workers)

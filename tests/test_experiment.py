@@ -388,6 +388,24 @@ def test_summary_numbers_from_known_records(tmp_path):
     assert npt["tree_depth"] is None  # these records have no tree statistics
 
 
+def test_time_budget_summary_shows_what_the_budget_bought(tmp_path):
+    """First-push simulations (median, cv over trials; flagged above 15%) and the 10-90% range over
+    all pushes, for time budgets only; sims.png draws them."""
+    records = [_rec("npt", i, 0.5, sims=(1000 + 100 * i, 500)) for i in range(4)]
+    records += [_rec("pft30", i, 0.5, sims=(1000, 900)) for i in range(4)]
+    rows = ex.summarize(records)
+    npt, pft = rows
+    assert npt["sims_first_median"] == pytest.approx(1150) and npt["sims_first_cv"] == pytest.approx(
+        np.std([1000, 1100, 1200, 1300], ddof=1) / 1150)
+    assert pft["sims_first_cv"] == 0 and (npt["sims_p10"], npt["sims_p90"]) == (500, pytest.approx(1230))
+    md = ex.summary_markdown(rows)
+    assert "| open | npt | 1 s | 1150 | 11% |" in md and "| open | pft30 | 1 s | 1000 | 0% |" in md
+    assert "Simulations per push at the time budget" not in ex.summary_markdown(
+        [{**r, "budget_unit": "simulations"} for r in rows])
+    assert report.plot_sims(records, str(tmp_path / "sims.png")) and os.path.getsize(tmp_path / "sims.png") > 0
+    assert not report.plot_sims([{**r, "budget_unit": "simulations"} for r in records], str(tmp_path / "no.png"))
+
+
 def test_summary_reports_what_the_search_built():
     """The tree columns are per-plan means of the records' `TreeStats` (visited / revisited below the root)."""
     tree = lambda d, v, rv, outc: {"depth": d, "nodes": [1, 9, 3, 0], "visited": [1, *v], "revisited": [1, *rv],

@@ -43,7 +43,8 @@ def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None
     ``sims_p10`` / ``sims_p90``: percentiles of the simulations per push over all pushes;
     ``sims_first_median`` / ``sims_first_cv``: the median and coefficient of variation (sd / mean)
     over trials of the first push's simulations. Every trial's first push plans from the same start
-    on a fresh belief, so at a time budget its spread is the load's doing (`budget_markdown`).
+    on a fresh belief, so at a time budget only load and the search's own randomness move it
+    (`budget_markdown`; on `docs/paper_1s_fair_seed0` mostly the latter).
     """
     latest = latest_by_trial(records)
     groups: dict[tuple, list[dict]] = {}
@@ -128,11 +129,12 @@ FAIR_CV = 0.15  # issue 18: at a time budget a planner's simulations per push sh
 
 def budget_markdown(rows: list[dict[str, Any]]) -> str:
     """What a time budget bought each planner (`summarize`'s sims_*): the spread of simulations on the
-    first push, which every trial plans from the same start (so the spread is load), and over all
-    pushes (which also follow the belief: PFT-DPW's particle count shrinks, trees differ)."""
+    first push, which every trial plans from the same start (so only load and the search's own
+    randomness move it), and over all pushes (which also follow the belief: PFT-DPW's particle count
+    shrinks, trees differ)."""
     out = [f"Simulations per push at the time budget. First push: the same start and a fresh belief in every trial, "
-           f"so its spread (cv = sd / mean over trials) is what load did; marked ! above {FAIR_CV:.0%}. All pushes: "
-           "10th-90th percentile (they also follow the belief).", "",
+           f"so only load and the search's own randomness move it (cv = sd / mean over trials; marked ! above "
+           f"{FAIR_CV:.0%}). All pushes: 10th-90th percentile (they also follow the belief).", "",
            "| table | planner | budget | first push: median | first push: cv | all pushes: p10-p90 |",
            "|---|---|---|---|---|---|"]
     for r in rows:
