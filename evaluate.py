@@ -194,7 +194,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--engine", choices=("auto",) + ENGINES,
                    help="the world: auto (default: MJX on an accelerator, MuJoCo C on a CPU), mjx, or mujoco "
                         "(MuJoCo C; the same physics, about 10x faster on a CPU)")
-    p.add_argument("--search", nargs="+", type=parse_setting, metavar="KEY=VALUE",
+    p.add_argument("--search", nargs="+", action="extend", type=parse_setting, metavar="KEY=VALUE",
                    help="search settings on top of the preset's, e.g. preset=alg1 (the paper's Algorithm 1) or "
                         "preset=lookahead (the default's named set), k_action=1 final_action=visits "
                         "rollout_extra=0 leaf_value=geodesic (DPWConfig fields and rollout_depth / rollout_policy / "

@@ -124,7 +124,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=os.path.join("out", "tuning"))
     p.add_argument("--fall-test", choices=("com", "centre"), default="com",
                    help="com (default) or centre: the fall test of the folders committed before issue 18")
-    p.add_argument("--search", nargs="+", type=_setting, default=[],
+    p.add_argument("--search", nargs="+", action="extend", type=_setting, default=[],
                    metavar="KEY=VALUE", help="settings on top of every candidate's, e.g. observed_start=false for "
                                              "the PFT-DPW folders committed before issue 18")
     p.add_argument("--json", action="store_true", help="print the table rows as JSON on the last line")

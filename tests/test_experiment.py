@@ -726,3 +726,13 @@ def test_world_close_releases_the_c_engine_and_contexts_are_closed_when_replaced
     monkeypatch.setattr(trial, "TrialContext", FakeContext)
     assert trial.execute(ex.TrialSpec("ring", "random", 8.0, 0).to_dict(), small().to_dict()) == {"ran": 0}
     assert closed == [old] and "another experiment" not in trial._CONTEXTS
+
+
+def test_repeated_search_options_add_up_and_fall_test_parses():
+    """`--search preset=alg1 ... --search observed_start=false` keeps both (how the README resumes
+    the folders from before issue 18); --fall-test takes com or centre only."""
+    p = evaluate.build_parser("run")
+    a = p.parse_args(["run", "--search", "preset=alg1", "--fall-test", "centre", "--search", "observed_start=false"])
+    assert a.search == [("preset", "alg1"), ("observed_start", False)] and a.fall_test == "centre"
+    with pytest.raises(SystemExit):
+        p.parse_args(["run", "--fall-test", "edge"])

@@ -186,8 +186,10 @@ def test_block_order_rotates_planners_and_keeps_blocks_together():
 
 def test_time_budget_pool_runs_each_blocks_planners_back_to_back_on_one_worker():
     """keep_blocks: every planner of a block runs on the worker that started it, one after another,
-    whatever the other worker does, and no trial is lost or run twice. Only the last block may be
-    shared: with no block left to start, the idle worker helps with its planners (at the same moment)."""
+    whatever the other worker does, and no trial is lost or run twice. Only once no block is left
+    to start may an idle worker help with the block the other one is on (its planners then run at
+    the same moment): with 2 workers, at most one block is shared, whichever it is (a worker that
+    starts slowly, as under load, may still be on its first)."""
     cfg = small(tables=("ring",), planners=("npt", "pft10", "oracle"), budgets=(1.0,), trials=6, budget_unit="seconds")
     specs = runners.block_order(cfg.specs(), cfg.planners)
     pool = runners.PoolRunner(cfg.to_dict(), 2, record_where_and_when, keep_blocks=True, poll_s=0.05)
@@ -199,10 +201,13 @@ def test_time_budget_pool_runs_each_blocks_planners_back_to_back_on_one_worker()
     by_block: dict = {}
     for r in out:
         by_block.setdefault(r["spec"]["trial"], []).append(r)
+    shared = [t for t, rs in by_block.items() if len({r["pid"] for r in rs}) > 1]
+    assert len(shared) <= 1, f"blocks {shared} ran on two workers"
     for trial, rs in by_block.items():
-        if trial == max(by_block):
+        if trial in shared:
+            last_start = max(min(x["start"] for x in by_block[t]) for t in by_block)
+            assert max(r["start"] for r in rs) >= last_start  # helped only once every block had started
             continue
-        assert len({r["pid"] for r in rs}) == 1, f"block {trial} ran on two workers"
         rs.sort(key=lambda r: r["start"])
         others = [r for r in out if r["pid"] == rs[0]["pid"] and r["spec"]["trial"] != trial]
         first, last = rs[0]["start"], rs[-1]["end"]
