@@ -198,8 +198,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="search settings on top of the preset's, e.g. preset=alg1 (the paper's Algorithm 1) or "
                         "preset=lookahead (the default's named set), k_action=1 final_action=visits "
                         "rollout_extra=0 leaf_value=geodesic (DPWConfig fields and rollout_depth / rollout_policy / "
-                        "rollout_candidates / rollout_extra / leaf_value / leaf_speed; values are JSON: numbers, "
-                        "true/false, null, or text)")
+                        "rollout_candidates / rollout_extra / leaf_value / leaf_speed / observed_start; values are "
+                        "JSON: numbers, true/false, null, or text; repeated --search options add up)")
     p.add_argument("--fall-test", choices=FALL_TESTS,
                    help="when the block fell off: com (default: its centre of mass left the table, so it tips over "
                         "the edge) or centre (its geometric centre did: every sweep before issue 18; resume those "

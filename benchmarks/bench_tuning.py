@@ -124,7 +124,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=os.path.join("out", "tuning"))
     p.add_argument("--fall-test", choices=("com", "centre"), default="com",
                    help="com (default) or centre: the fall test of the folders committed before issue 18")
-    p.add_argument("--search", nargs="+", action="extend", type=_setting, default=[],
+    p.add_argument("--search", nargs="+", action="extend", type=_setting,
                    metavar="KEY=VALUE", help="settings on top of every candidate's, e.g. observed_start=false for "
                                              "the PFT-DPW folders committed before issue 18")
     p.add_argument("--json", action="store_true", help="print the table rows as JSON on the last line")
@@ -142,7 +142,7 @@ def main(argv=None) -> int:
         cfg = ex.ExperimentConfig(tables=args.tables, planners=args.planners, budgets=(args.budget,),
                                   trials=args.trials, seed=args.seed, max_steps=args.max_steps,
                                   budget_unit="simulations", engine="mujoco",
-                                  search={**CANDIDATES[name], **dict(args.search)}, fall_test=args.fall_test)
+                                  search={**CANDIDATES[name], **dict(args.search or ())}, fall_test=args.fall_test)
         out = os.path.join(args.out, f"seed{args.seed}", name)
         print(f"candidate {name}: {json.dumps(CANDIDATES[name], sort_keys=True)} -> {out}", file=sys.stderr)
         outcome = ex.run_sweep(cfg, out, workers=args.workers)

@@ -36,21 +36,19 @@ def resummarize(path: str, figures: bool) -> str:
     from npdpw import report
 
     if os.path.exists(os.path.join(path, "report.md")):
-        report.write_report(path, figures=False)  # also writes the summaries
-    else:
-        doc = ex.read_config(path)
-        cfg = ex.ExperimentConfig.from_dict(doc["experiment"])
-        records = list(ex.latest_by_trial(ex.read_records(path)).values())
-        rows = ex.summarize(records, cfg)
-        paired = ex.paired_differences(records, cfg)
+        report.write_report(path, figures=False)  # the summaries and report.md
+        if not figures:
+            return path
+    doc = ex.read_config(path)
+    cfg = ex.ExperimentConfig.from_dict(doc["experiment"])
+    records = list(ex.latest_by_trial(ex.read_records(path)).values())
+    rows = ex.summarize(records, cfg)
+    paired = ex.paired_differences(records, cfg)
+    if not os.path.exists(os.path.join(path, "report.md")):
         ex.write_summary(path, rows, paired, ex.claim_verdicts(records, cfg, paired=paired))
     if figures:
-        doc = ex.read_config(path)
-        cfg = ex.ExperimentConfig.from_dict(doc["experiment"])
-        records = list(ex.latest_by_trial(ex.read_records(path)).values())
-        rows = ex.summarize(records, cfg)
         report.plot_results(rows, os.path.join(path, "results.png"))
-        report.plot_paired(ex.paired_differences(records, cfg), os.path.join(path, "paired.png"))
+        report.plot_paired(paired, os.path.join(path, "paired.png"))
         report.plot_sims(records, os.path.join(path, "sims.png"))
     return path
 

@@ -462,9 +462,10 @@ def pft_observation_model(problem: PushProblem, obs_xy_std: float, obs_yaw_std: 
 
     def log_likelihood(sup, s, a, s2, o):
         rel = angle_wrap(a[0] - s[2])
-        mean, dmean = jax.jvp(lambda r: _sup_predict(sup, s[3:], r[None]).mean[0], (rel,), (jnp.ones_like(rel),))
-        std = _sup_predict(sup, s[3:], rel[None]).std[0]
-        var = std * std + start_noise_variance(mean, dmean, obs_xy_std, obs_yaw_std)
+        # one prediction and its derivative in the relative angle (only the mean's is used)
+        pred, dpred = jax.jvp(lambda r: _sup_predict(sup, s[3:], r[None]), (rel,), (jnp.ones_like(rel),))
+        mean, std = pred.mean[0], pred.std[0]
+        var = std * std + start_noise_variance(mean, dpred.mean[0], obs_xy_std, obs_yaw_std)
         return pnp_lib.Gaussian(mean, jnp.sqrt(var)).log_prob(block_frame_outcome(s[:3], o))
 
     return dataclasses.replace(pft_model(problem), log_likelihood=log_likelihood)

@@ -85,7 +85,7 @@ def _yerr(mean, lo, hi):
 
 def plot_results(rows: list[dict[str, Any]], path: str) -> None:
     """Mean progress [%] vs budget per push, per table (panels) and planner (lines), with the 95%
-    95% interval of each mean (`mean_interval`; the paper's Fig. results)."""
+    interval of each mean (`mean_interval`; the paper's Fig. results)."""
     plt = _plt()
     tables = list(dict.fromkeys(r["table"] for r in rows))
     planners = list(dict.fromkeys(r["planner"] for r in rows))
@@ -157,9 +157,10 @@ def plot_paired(paired: list[dict[str, Any]], path: str, treatment: str = "npt")
 def plot_sims(records: list[dict[str, Any]], path: str) -> bool:
     """At time budgets, what each planner got: simulations per push over all pushes (left, per
     planner and budget), and each trial's first-push simulations over its planner's median,
-    block by block (right: the first push plans from the same start in every trial, so the lines
-    show load; under `npdpw.experiment.runners.block_order` they rise and fall together). False
-    (nothing drawn) without time-budget records with a search."""
+    block by block (right: the first push plans from the same start in every trial, so only load
+    and the search's own randomness move the lines; under `npdpw.experiment.runners.block_order`
+    load moves a block's planners together). False (nothing drawn) without time-budget records
+    with a search."""
     ok = [r for r in records if not r.get("failed") and r.get("budget_unit") == "seconds"
           and r.get("simulations") and max(r["simulations"]) > 0]
     if not ok:
@@ -333,8 +334,8 @@ def animate_episode(record: dict[str, Any], path: str, fps: float = 2.0, table=N
 
 def write_figures(path: str, rows: list[dict[str, Any]], records: list[dict[str, Any]],
                   tables: dict[str, Any] | None = None, paired: list[dict[str, Any]] | None = None) -> list[str]:
-    """results.png, paired.png, sims.png (time budgets), example_plan.png and episode.gif in folder ``path``; returns the
-    files written. ``tables`` maps the records' table names to tables (default: the folder's
+    """results.png, paired.png, sims.png (time budgets), example_plan.png and episode.gif in folder
+    ``path``; returns the files written. ``tables`` maps the records' table names to tables (default: the folder's
     `folder_tables`); ``paired`` is the records' `paired_differences` (computed when None)."""
     written = []
     if any(r["progress_mean"] is not None for r in rows):

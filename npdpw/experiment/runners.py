@@ -121,7 +121,8 @@ def block_of(spec) -> tuple:
 def _pick_block(pending: list, current: tuple | None, started: set) -> int:
     """Index of the next trial for a worker on block ``current``: the next of that block's planners,
     else the first trial of a block no worker has started, else the first (with no block left to
-    start, an idle worker helps with the last one's planners: they run at the same moment)."""
+    start, an idle worker helps with the planners left of a block another worker is on: they run
+    at the same moment)."""
     if current is not None:
         k = next((k for k, s in enumerate(pending) if block_of(s) == current), None)
         if k is not None:
