@@ -198,7 +198,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="search settings on top of the preset's, e.g. preset=alg1 (the paper's Algorithm 1) or "
                         "preset=lookahead (the default's named set), k_action=1 final_action=visits "
                         "rollout_extra=0 leaf_value=geodesic (DPWConfig fields and rollout_depth / rollout_policy / "
-                        "rollout_candidates / rollout_extra / leaf_value / leaf_speed / observed_start; values are "
+                        "rollout_candidates / rollout_extra / leaf_value / leaf_speed / observed_start / "
+                        "decoder_calibration (false: the PNP decoder's sd as trained, as every sweep before issue 18's "
+                        "fix; true, the presets': times the checkpoint's pnp/calibration.json); values are "
                         "JSON: numbers, true/false, null, or text; repeated --search options add up)")
     p.add_argument("--fall-test", choices=FALL_TESTS,
                    help="when the block fell off: com (default: its centre of mass left the table, so it tips over "

@@ -303,6 +303,9 @@ def run(args) -> dict:
 
     # --- PNP at max_history pushes ----------------------------------------------------------------
     h = args.max_history
+    # The decoder sd factor (`pnp_lib.fit_std_scale`): fitted here with --fit, else the checkpoint's own.
+    scale = None if args.fit else pnp_lib.load_calibration(args.checkpoint)
+    info["std_scale"] = None if scale is None else list(scale)
     long = [i for i, t in enumerate(trials) if len(t["observed"]) > h]
     capacity = h + pushing.DEFAULT_DPW.max_depth  # NPTAgent's; rows past the mask are ignored
     key = jax.random.key(args.seed)
@@ -350,6 +353,25 @@ def run(args) -> dict:
             rows[f"PNP {h} pushes, sampled z | {kind}"] = shares(r[:, 1:], std[:, 1:], weight_axis=1)
             mix_mean, mix_std = mixture(mean[:, 1:], std[:, 1:])
             rows[f"PNP {h} pushes, z mixture | {kind}"] = shares(out - mix_mean, mix_std)
+            if kind == "observed" and args.fit:  # the decoder sd factor of the planner's predictive
+                fitted, dev = pnp_lib.fit_std_scale(mean[:, 1:], std[:, 1:], out, criterion="coverage")
+                ml, ll = pnp_lib.fit_std_scale(mean[:, 1:], std[:, 1:], out, criterion="loglik")
+                _, ll1 = pnp_lib.fit_std_scale(mean[:, 1:], std[:, 1:], out, grid=np.ones(1), criterion="loglik")
+                ll_fit = [pnp_lib.fit_std_scale(mean[:, 1:], std[:, 1:], out, grid=[f], criterion="loglik")[1][c]
+                          for c, f in enumerate(fitted)]  # the log-likelihood at the fitted factor
+                info["fit"] = {"std_scale": [float(v) for v in fitted], "worst_share_deviation": [float(v) for v in dev],
+                               "criterion": "coverage", "loglik_per_push": [float(v) for v in ll_fit],
+                               "loglik_per_push_uncalibrated": [float(v) for v in ll1],
+                               "max_likelihood_std_scale": [float(v) for v in ml],
+                               "loglik_per_push_at_max_likelihood": [float(v) for v in ll]}
+                scale = fitted
+            if kind == "observed" and scale is not None:  # the planners' predictive, calibrated
+                sc = np.asarray(scale)
+                rows[f"PNP {h} pushes, mean z | observed, calibrated"] = shares(r[:, 0], std[:, 0] * sc)
+                rows[f"PNP {h} pushes, sampled z | observed, calibrated"] = shares(r[:, 1:], std[:, 1:] * sc,
+                                                                                   weight_axis=1)
+                cal_mean, cal_std = mixture(mean[:, 1:], std[:, 1:] * sc)
+                rows[f"PNP {h} pushes, z mixture | observed, calibrated"] = shares(out - cal_mean, cal_std)
             if kind == "observed":
                 for label, angle_term in (("+widen", True), ("+widen, no angle term", False)):
                     wide = np.sqrt(std ** 2 + start_noise_variance(mean, dmean, sx, sy, angle_term))
@@ -412,11 +434,21 @@ def main(argv=None) -> int:
     p.add_argument("--noise-draws", type=int, default=16,
                    help="fresh end-noise draws per transition for the supervised true+1obs row (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed of the fresh noise, z draws and subsample (default 0)")
+    p.add_argument("--fit", action="store_true",
+                   help="fit the PNP decoder's sd factor per component on these folders' closed-loop pushes "
+                        "(maximum likelihood of the z mixture, `npdpw.pnp.fit_std_scale`) and print the rows with it; "
+                        "without --fit the 'calibrated' rows use the checkpoint's pnp/calibration.json, if any")
+    p.add_argument("--save", action="store_true",
+                   help="with --fit: write the factor to <checkpoint>/pnp/calibration.json (refused if one exists)")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     if args.max_history < 1 or args.z_samples < 1 or args.noise_draws < 1:
         p.error("--max-history, --z-samples and --noise-draws must be >= 1")
+    if args.save and not args.fit:
+        p.error("--save needs --fit")
+    if args.save and os.path.exists(os.path.join(args.checkpoint, "pnp", pnp_lib.CALIBRATION)):
+        p.error(f"{os.path.join(args.checkpoint, 'pnp', pnp_lib.CALIBRATION)} exists; remove it first to refit")
     result = run(args)
     i = result["info"]
     print(f"{i['trials']} unique trials from {', '.join(i['folders'])} ({i['duplicates']} duplicate trials dropped, "
@@ -431,6 +463,26 @@ def main(argv=None) -> int:
           f"{i.get('pnp_capacity_check', float('nan')):.2e}")
     print()
     print(markdown(result))
+    if "fit" in i:
+        f = i["fit"]
+        print(f"\nfitted decoder sd factor (dx, dy, dyaw; criterion: 1- and 2-sd shares of the z mixture): "
+              f"{' / '.join(f'{v:.2f}' for v in f['std_scale'])}, worst share deviation "
+              f"{' / '.join(f'{100 * v:.1f}' for v in f['worst_share_deviation'])} pts; z-mixture log-likelihood per "
+              f"push {' / '.join(f'{v:+.3f}' for v in f['loglik_per_push'])} (uncalibrated "
+              f"{' / '.join(f'{v:+.3f}' for v in f['loglik_per_push_uncalibrated'])}; the maximum-likelihood factor "
+              f"{' / '.join(f'{v:.2f}' for v in f['max_likelihood_std_scale'])} gives "
+              f"{' / '.join(f'{v:+.3f}' for v in f['loglik_per_push_at_max_likelihood'])})")
+        if args.save:
+            path = pnp_lib.save_calibration(
+                args.checkpoint, f["std_scale"], fitted_on=list(i["folders"]), transitions=i.get("pnp_transitions"),
+                trials=i.get("pnp_trials"), z_samples=i["z_samples"], seed=i["seed"], max_history=i["max_history"],
+                criterion=f["criterion"], worst_share_deviation=f["worst_share_deviation"],
+                loglik_per_push=f["loglik_per_push"], loglik_per_push_uncalibrated=f["loglik_per_push_uncalibrated"],
+                max_likelihood_std_scale=f["max_likelihood_std_scale"],
+                command="python benchmarks/bench_calibration.py --fit --save " + " ".join(i["folders"]))
+            print(f"wrote {path}")
+    elif i.get("std_scale") is not None:
+        print(f"\n'calibrated' rows: the checkpoint's decoder sd factor {' / '.join(f'{v:.2f}' for v in i['std_scale'])}")
     print("\nCalibrated: 68.3 / 95.4%, 0.27% beyond 3 sd. sd ratio: median(|residual| / sd) / 0.6745 "
           "(> 1: overconfident).")
     if args.json:

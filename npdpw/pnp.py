@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
 import os
 from typing import Any, ClassVar, NamedTuple
@@ -452,6 +453,10 @@ class PNPInference(InferenceBundle):
     graphdef: nnx.GraphDef = struct.field(pytree_node=False)
     params: Any  # nested dict of arrays: the model's nnx.Param values
     config: PNPConfig = struct.field(pytree_node=False)
+    # Decoder sd calibration (issue 18): the predicted outcome sd is multiplied by this, per
+    # (dx, dy, dyaw); None leaves it as trained. Fitted on closed-loop pushes (`fit_std_scale`),
+    # stored beside the checkpoint (`CALIBRATION`), applied by `with_std_scale`.
+    std_scale: tuple[float, float, float] | None = struct.field(pytree_node=False, default=None)
     module_cls = PNP
 
     def encode(self, history, mask, properties=None) -> Gaussian:
@@ -507,7 +512,8 @@ def decode_targets(
       properties: [B, P] or None.
       context: (history [B, T, 4], mask [B, T]); required iff the config has a deterministic path.
     Returns:
-      Gaussian(mean [B, S, M, 3], std [B, S, M, 3]) over raw outcomes.
+      Gaussian(mean [B, S, M, 3], std [B, S, M, 3]) over raw outcomes (the std times
+      ``pnp.std_scale`` where set).
     """
     chex.assert_rank([z, actions], [3, 3])
     chex.assert_axis_dimension(actions, 2, ACTION_DIM)
@@ -531,7 +537,10 @@ def decode_targets(
         jnp.broadcast_to(props[:, None, None], (B, S, M, props.shape[-1])),
         r,
     )
-    return denormalize_outcome(stats, pred)
+    g = denormalize_outcome(stats, pred)
+    if pnp.std_scale is not None:
+        g = Gaussian(g.mean, g.std * _const(pnp.std_scale))
+    return g
 
 
 @jax.jit
@@ -626,3 +635,89 @@ def load_pnp(path: str | os.PathLike, config: PNPConfig | None = None) -> PNPInf
     graphdef, template = abstract_params(stored)
     tree, _ = checkpoint.load_tree(file, {"params": template}, kind=KIND, expected_config=expected)
     return PNPInference(graphdef, tree["params"], stored)
+
+
+# --------------------------------------------------------------------------------------------
+# Decoder calibration (issue 18): one sd factor per outcome component, fitted on closed-loop
+# pushes, where the PNP is overconfident (two observation noises, a shifted distribution).
+
+CALIBRATION = "calibration.json"  # beside the PNP checkpoint: <run>/pnp/calibration.json
+
+
+def with_std_scale(pnp: PNPInference, scale) -> PNPInference:
+    """``pnp`` whose decoder sd is multiplied by ``scale`` ([3] positive floats, or None: as trained)."""
+    if scale is not None:
+        scale = tuple(float(v) for v in scale)
+        if len(scale) != OUTCOME_DIM or not all(math.isfinite(v) and v > 0 for v in scale):
+            raise ValueError(f"std_scale must be {OUTCOME_DIM} positive finite numbers, got {scale!r}")
+    return pnp.replace(std_scale=scale)
+
+
+def fit_std_scale(mean: np.ndarray, std: np.ndarray, outcome: np.ndarray,
+                  grid: np.ndarray = np.linspace(0.8, 2.0, 121), criterion: str = "coverage"
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The sd factor per component for the planner's predictive: the equal-weight mixture over S
+    latent draws of N(mean, factor * std).
+
+    mean, std [N, S, 3], outcome [N, 3] -> (factor [3], the criterion at it [3]), by a grid search
+    over ``grid``. ``criterion``:
+
+      "coverage": the shares of outcomes within 1 and 2 sd of the mixture's moment-matched
+          Gaussian closest (least squares) to a Gaussian's 68.3 / 95.4% (what issue 18 measures;
+          returns the worse of the two deviations, in share units);
+      "loglik": the mixture's mean log-likelihood per push, maximised (a proper scoring rule;
+          returns it). With heavy tails it widens the core: the 1-sd share overshoots.
+    """
+    if criterion not in ("coverage", "loglik"):
+        raise ValueError(f"criterion must be 'coverage' or 'loglik', got {criterion!r}")
+    mean, std, outcome = (np.asarray(a, np.float64) for a in (mean, std, outcome))
+    best, best_score, best_value = np.ones(OUTCOME_DIM), np.full(OUTCOME_DIM, np.inf), np.zeros(OUTCOME_DIM)
+    m, var_m = mean.mean(1), mean.var(1)  # [N, 3]
+    for f in np.asarray(grid, np.float64):
+        if criterion == "loglik":
+            r = (outcome[:, None] - mean) / (f * std)  # [N, S, 3]
+            lp = -0.5 * r ** 2 - np.log(f * std) - 0.5 * math.log(2 * math.pi)
+            top = lp.max(1, keepdims=True)
+            value = (top[:, 0] + np.log(np.exp(lp - top).mean(1))).mean(0)  # [3]
+            score = -value
+        else:
+            z = np.abs(outcome - m) / np.sqrt(f ** 2 * (std ** 2).mean(1) + var_m)  # [N, 3]
+            dev = np.stack([(z <= 1).mean(0) - 0.682689, (z <= 2).mean(0) - 0.954500])  # [2, 3]
+            score, value = (dev ** 2).sum(0), np.abs(dev).max(0)
+        better = score < best_score
+        best, best_score, best_value = np.where(better, f, best), np.where(better, score, best_score), \
+            np.where(better, value, best_value)
+    return best, best_value
+
+
+def load_calibration(run: str | os.PathLike) -> tuple[float, float, float] | None:
+    """The decoder sd factor stored with a run's PNP (``<run>/pnp/calibration.json``), or None if
+    it has none. Raises `npdpw.checkpoint.CheckpointError` for an unreadable file."""
+    folder = os.path.dirname(checkpoint.resolve(run, KIND))
+    path = os.path.join(folder, CALIBRATION)
+    if not os.path.exists(path):
+        return None
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+        scale = doc["std_scale"]
+        if len(scale) != OUTCOME_DIM or not all(isinstance(v, (int, float)) and v > 0 for v in scale):
+            raise ValueError(f"std_scale must be {OUTCOME_DIM} positive numbers, got {scale!r}")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise checkpoint.CheckpointError(f"{path}: not a readable PNP calibration ({e})") from None
+    return tuple(float(v) for v in scale)
+
+
+def save_calibration(run: str | os.PathLike, scale, **meta) -> str:
+    """Write ``scale`` (and ``meta``: what it was fitted on) as ``<run>/pnp/calibration.json``;
+    refuses to overwrite an existing one. Returns the path."""
+    folder = os.path.dirname(checkpoint.resolve(run, KIND))
+    path = os.path.join(folder, CALIBRATION)
+    if os.path.exists(path):
+        raise FileExistsError(f"{path} exists; remove it first to refit")
+    scale = with_std_scale(PNPInference(None, None, None), scale).std_scale
+    with open(path + ".tmp", "w") as f:
+        json.dump({"std_scale": list(scale), **meta}, f, indent=2)
+        f.write("\n")
+    os.replace(path + ".tmp", path)
+    return path

@@ -93,6 +93,10 @@ class PushProblem:
         (`start_noise_variance`): the models were trained on pushes from an exact start, but a
         closed-loop transition runs from one noisy observation to the next. False: the
         likelihood as trained (every sweep before issue 18).
+      decoder_calibration: the PNP planners (NPT-DPW, its ablation, greedy) multiply the decoder's
+        outcome sd by the factor fitted on closed-loop pushes and stored with the checkpoint
+        (`npdpw.pnp.load_calibration`; `make_agent` applies it, `Models.pnp_std_scale`). False, or
+        a checkpoint without one: the decoder as trained (every sweep before issue 18's fix).
     """
 
     table: Table
@@ -105,12 +109,13 @@ class PushProblem:
     leaf_value: str = "none"
     leaf_speed: float = 0.1
     observed_start: bool = False
+    decoder_calibration: bool = False
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
             raise TypeError(f"PushProblem.table must be a sim.tables.Table, got {type(self.table).__name__}")
         self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra,
-                           self.leaf_value, self.leaf_speed, self.observed_start)
+                           self.leaf_value, self.leaf_speed, self.observed_start, self.decoder_calibration)
         object.__setattr__(self, "leaf_speed", float(self.leaf_speed))
         if not (0.0 < self.discount <= 1.0):
             raise ValueError(f"PushProblem.discount must be in (0, 1], got {self.discount!r}")
@@ -118,7 +123,7 @@ class PushProblem:
 
     @staticmethod
     def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
-                      leaf_speed=0.1, observed_start=False) -> None:
+                      leaf_speed=0.1, observed_start=False, decoder_calibration=False) -> None:
         """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
         if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
             raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
@@ -135,6 +140,8 @@ class PushProblem:
             raise ValueError(f"PushProblem.leaf_speed must be a number of metres per push > 0, got {leaf_speed!r}")
         if not isinstance(observed_start, bool):
             raise ValueError(f"PushProblem.observed_start must be true or false, got {observed_start!r}")
+        if not isinstance(decoder_calibration, bool):
+            raise ValueError(f"PushProblem.decoder_calibration must be true or false, got {decoder_calibration!r}")
 
     def reward(self, pose: jax.Array) -> jax.Array:
         """Eq. 1 at poses [..., 3] -> [...]."""
@@ -502,9 +509,17 @@ def uniform_hidden(key: jax.Array, n: int, sim: SimConfig, properties) -> jax.Ar
 class Models(NamedTuple):
     """Trained models and the simulator config of the data they were trained on."""
 
-    pnp: pnp_lib.PNPInference | None
+    pnp: pnp_lib.PNPInference | None  # as trained; `make_agent` applies pnp_std_scale
     sup: sup_lib.SupervisedInference | None
     sim: SimConfig
+    pnp_std_scale: tuple[float, float, float] | None = None  # the run's decoder calibration, if any
+
+    def planner_pnp(self, problem: "PushProblem") -> pnp_lib.PNPInference | None:
+        """The PNP a planner on ``problem`` uses: with the decoder sd factor where
+        ``problem.decoder_calibration`` is set and the run has one."""
+        if self.pnp is None or not problem.decoder_calibration:
+            return self.pnp
+        return pnp_lib.with_std_scale(self.pnp, self.pnp_std_scale)
 
 
 def load_models(run: str | os.PathLike) -> Models:
@@ -519,7 +534,7 @@ def load_models(run: str | os.PathLike) -> Models:
         sim_cfg = SimConfig.from_dict(data_cfg["sim_config"]["sim"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{run}: data_config.json has no readable sim config ({e})") from None
-    return Models(pnp_lib.load_pnp(run), sup_lib.load_supervised(run), sim_cfg)
+    return Models(pnp_lib.load_pnp(run), sup_lib.load_supervised(run), sim_cfg, pnp_lib.load_calibration(run))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -580,9 +595,12 @@ ALG1_DPW = DPWConfig(
     final_action="visits", batch_size=64, pad_to_batch_size=True,
 )
 ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0,
-                    leaf_value="none", leaf_speed=0.1, observed_start=True)
+                    leaf_value="none", leaf_speed=0.1, observed_start=True, decoder_calibration=True)
 # observed_start (issue 18): both presets widen PFT-DPW's closed-loop likelihood by the start
 # pose's observation noise; sweeps before issue 18 ran without (``--search observed_start=false``).
+# decoder_calibration (issue 18): both presets widen the PNP decoder's sd by the checkpoint's
+# closed-loop factor (checkpoints/default: 1.07 / 1.10 / 1.08, fitted on seed 1's sweeps);
+# sweeps before ran without (``--search decoder_calibration=false``).
 # "lookahead" (issue 17; tuned on seed 1, judged on seeds 0 and 2, README "A planner that looks
 # further"): the same search with a table-aware cost-to-go where a rollout stops (the geodesic
 # leaf value, `PushProblem.leaf`), which the search also returns at its depth limit; a 5-push
@@ -841,7 +859,8 @@ _UNSET = object()  # a `make_agent` rollout keyword not given: the search preset
 def make_agent(name: str, table: Table, models: Models, budget: float | None = None, dpw: DPWConfig | None = None,
                *, search: str | None = None, rollout_depth: int = _UNSET, rollout_policy: str = _UNSET,
                rollout_candidates: int = _UNSET, rollout_extra: int | None = _UNSET, leaf_value: str = _UNSET,
-               leaf_speed: float = _UNSET, observed_start: bool = _UNSET, max_history: int = 10,
+               leaf_speed: float = _UNSET, observed_start: bool = _UNSET, decoder_calibration: bool = _UNSET,
+               max_history: int = 10,
                filter_config: ParticleFilterConfig = ParticleFilterConfig()):
     """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
     ``oracle``, ``greedy``, ``random``, ``nptroot`` (NPT-DPW with the root's q(z | h) at every
@@ -858,7 +877,8 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
     given = {k: v for k, v in dict(rollout_depth=rollout_depth, rollout_policy=rollout_policy,
                                    rollout_candidates=rollout_candidates, rollout_extra=rollout_extra,
                                    leaf_value=leaf_value, leaf_speed=leaf_speed,
-                                   observed_start=observed_start).items() if v is not _UNSET}
+                                   observed_start=observed_start,
+                                   decoder_calibration=decoder_calibration).items() if v is not _UNSET}
     base = shooting.base_name(name)
     if base is not None:  # <tree planner>cem: the same belief, CEM over push sequences instead of the tree
         return shooting.CEMAgent(make_agent(base, table, models, budget, dpw, search=search, **given,
@@ -873,8 +893,9 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
         return model
 
     sim = models.sim
+    pnp = models.planner_pnp(problem)
     if name in ("npt", "nptroot"):
-        return NPTAgent(problem, need(models.pnp, "PNP"), dpw, budget, max_history, sim=sim,
+        return NPTAgent(problem, need(pnp, "PNP"), dpw, budget, max_history, sim=sim,
                         update_in_tree=name == "npt")
     if name == "oracle":
         return PFTAgent(problem, need(models.sup, "supervised"), 1, dpw, budget, filter_config, oracle=True, sim=sim)
@@ -888,7 +909,7 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
         agent.name = name
         return agent
     if name == "greedy":
-        return GreedyAgent(problem, need(models.pnp, "PNP"), max_history=max_history, sim=sim)
+        return GreedyAgent(problem, need(pnp, "PNP"), max_history=max_history, sim=sim)
     if name == "random":
         return RandomAgent(problem)
     raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)} (or pft<N>, pft<N>rs for N particles; npt, oracle or pft<N> + cem for open-loop CEM)")

@@ -93,3 +93,76 @@ def test_pft_dpw_scores_a_real_push_with_the_widened_likelihood():
     x = np.asarray(block_frame_outcome(np.asarray(s[:3], np.float64), np.asarray(o, np.float64)))
     want = float(np.sum(-0.5 * (x - mean) ** 2 / var - 0.5 * np.log(2 * np.pi * var)))
     assert ll == pytest.approx(want, abs=1e-3) and ll > ll_trained + 0.05  # wider: a 1.5 sd miss costs less
+
+
+def _mixture_data(factor, n=40_000, s=8, seed=0):
+    """Synthetic predictive: S latent draws per push, each N(mean, std); outcomes drawn from one
+    of the S components with sd ``factor`` * std (a decoder overconfident by ``factor``)."""
+    rng = np.random.default_rng(seed)
+    mean = rng.normal(size=(n, s, 3)) * 0.5
+    std = rng.uniform(0.5, 2.0, (n, s, 3))
+    pick = rng.integers(0, s, n)
+    rows = np.arange(n)
+    out = mean[rows, pick] + factor * std[rows, pick] * rng.normal(size=(n, 3))
+    return mean, std, out
+
+
+@pytest.mark.parametrize("factor", [1.0, 1.3])
+def test_fit_std_scale_recovers_the_decoders_overconfidence(factor):
+    """With Gaussian components both criteria find the factor the outcomes were drawn with: the
+    likelihood exactly (a proper scoring rule), the coverage one within its moment matching."""
+    from npdpw import pnp as pnp_lib
+
+    mean, std, out = _mixture_data(factor)
+    ml, _ = pnp_lib.fit_std_scale(mean, std, out, criterion="loglik")
+    cov, dev = pnp_lib.fit_std_scale(mean, std, out, criterion="coverage")
+    assert np.allclose(ml, factor, atol=0.03), ml
+    assert np.allclose(cov, factor, atol=0.1), cov
+    assert np.all(dev < 0.03)  # the moment-matched Gaussian of a mixture is not exactly Gaussian
+    with pytest.raises(ValueError, match="criterion"):
+        pnp_lib.fit_std_scale(mean, std, out, criterion="nll")
+
+
+def test_the_decoder_calibration_scales_the_sd_the_pnp_planners_sample_from(tmp_path):
+    """``decoder_calibration`` (the presets' default) gives NPT-DPW and greedy the checkpoint's sd
+    factor, exactly on the decoder's sd and nowhere else; false, PFT-DPW and the oracle keep the
+    model as trained. The calibration file round-trips, refuses to be overwritten, and bad values
+    are refused by name."""
+    import shutil
+
+    import jax.numpy as jnp
+
+    from npdpw import checkpoint, pushing
+    from npdpw import pnp as pnp_lib
+    from sim.tables import get_table
+
+    run = os.path.join(os.path.dirname(__file__), "..", "checkpoints", "default")
+    models = pushing.load_models(run)
+    assert models.pnp_std_scale == pnp_lib.load_calibration(run) and len(models.pnp_std_scale) == 3
+    table, dpw = get_table("ring"), pushing.DEFAULT_DPW.replace(num_simulations=8)
+    assert pushing.make_agent("npt", table, models, dpw=dpw).pnp.std_scale == models.pnp_std_scale
+    assert pushing.make_agent("greedy", table, models).pnp.std_scale == models.pnp_std_scale
+    assert pushing.make_agent("npt", table, models, dpw=dpw, decoder_calibration=False).pnp.std_scale is None
+    assert pushing.make_agent("npt", table, models, dpw=dpw, search="alg1").problem.decoder_calibration
+
+    z = jnp.zeros((2, 3, models.pnp.config.latent_dim)).at[1].set(0.7)
+    actions = jnp.asarray([[[0.3], [2.0]], [[-1.0], [4.0]]])
+    raw = pnp_lib.decode_targets(models.pnp, z, actions)
+    cal = pnp_lib.decode_targets(pnp_lib.with_std_scale(models.pnp, (1.5, 2.0, 0.5)), z, actions)
+    assert np.array_equal(np.asarray(cal.mean), np.asarray(raw.mean))
+    assert np.allclose(np.asarray(cal.std), np.asarray(raw.std) * np.asarray([1.5, 2.0, 0.5]), rtol=1e-6)
+    with pytest.raises(ValueError, match="std_scale"):
+        pnp_lib.with_std_scale(models.pnp, (1.0, -1.0, 1.0))
+    with pytest.raises(ValueError, match="decoder_calibration"):
+        pushing.PushProblem(table, decoder_calibration="yes")
+
+    copy = tmp_path / "run"
+    shutil.copytree(os.path.join(run, "pnp"), copy / "pnp", ignore=shutil.ignore_patterns(pnp_lib.CALIBRATION))
+    assert pnp_lib.load_calibration(copy) is None
+    pnp_lib.save_calibration(copy, (1.1, 1.2, 1.3), fitted_on=["somewhere"])
+    assert pnp_lib.load_calibration(copy) == (1.1, 1.2, 1.3)
+    with pytest.raises(FileExistsError, match="calibration.json exists"):
+        pnp_lib.save_calibration(copy, (1.0, 1.0, 1.0))
+    (copy / "pnp" / pnp_lib.CALIBRATION).write_text('{"std_scale": [1.0, 0.0, 1.0]}')
+    with pytest.raises(checkpoint.CheckpointError, match="calibration.json: not a readable PNP calibration"):
+        pnp_lib.load_calibration(copy)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import evaluate
+from npdpw import pushing
 from npdpw import experiment as ex
 from npdpw import report
 from npdpw.pushing import Decision
@@ -144,6 +145,23 @@ def test_a_folder_resumes_on_the_search_that_ran_not_on_its_name(tmp_path):
     with pytest.raises(ex.FolderError, match="fall_test: 'com' here, 'centre' in the folder"):
         ex.ResultsFolder(out).check(ex.config_document(old))
     assert len(ex.ResultsFolder(out).check(ex.config_document(old.replace(fall_test="centre")))) == cfg.trials * 2
+    # before issue 18's fix the PNP decoder's sd was as trained: such a folder (no pnp_std_scale)
+    # resumes while no planner reads the decoder, is refused with one that does, and resumes with
+    # decoder_calibration=false
+    doc = json.load(open(os.path.join(out, "config.json")))
+    assert doc["pnp_std_scale"] == list(pushing.load_models(CKPT).pnp_std_scale)
+    doc.pop("pnp_std_scale")
+    doc["rollout"].pop("decoder_calibration")
+    json.dump(doc, open(os.path.join(out, "config.json"), "w"))
+    old = old.replace(fall_test="centre")
+    assert len(ex.ResultsFolder(out).check(ex.config_document(old))) == cfg.trials * 2  # random, oracle, pft10
+    doc["experiment"]["planners"] = [*doc["experiment"]["planners"], "greedy"]
+    json.dump(doc, open(os.path.join(out, "config.json"), "w"))
+    with_greedy = old.replace(planners=(*old.planners, "greedy"))
+    with pytest.raises(ex.FolderError, match=r"pnp_std_scale .*\[1\.07, 1\.1, 1\.08\] here, None in the folder"):
+        ex.ResultsFolder(out).check(ex.config_document(with_greedy))
+    uncalibrated = with_greedy.replace(search={**with_greedy.search, "decoder_calibration": False})
+    assert len(ex.ResultsFolder(out).check(ex.config_document(uncalibrated))) == cfg.trials * 2
 
 
 class ScriptedAgent:

@@ -21,7 +21,7 @@ class FolderError(ValueError):
 
 
 # Rollout keywords added after folders were written, at the values that reproduce those folders.
-LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": False}
+LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": False, "decoder_calibration": False}
 
 
 def _filters_real_pushes(planner: str) -> bool:
@@ -32,6 +32,20 @@ def _filters_real_pushes(planner: str) -> bool:
     from npdpw.shooting import base_name
 
     return parse_pft(base_name(planner) or planner) is not None
+
+
+def _reads_decoder(planner: str) -> bool:
+    """Whether ``planner``'s records depend on the PNP decoder's sd (``decoder_calibration``): the
+    PNP planners (NPT-DPW, its ablation and CEM variant, greedy) sample outcomes from it."""
+    from npdpw.shooting import base_name
+
+    return (base_name(planner) or planner) in ("npt", "nptroot", "greedy")
+
+
+def decoder_std_scale(config_doc: dict[str, Any]) -> list[float] | None:
+    """The decoder sd factor a folder's PNP planners ran with: ``pnp_std_scale`` in config.json
+    (None, or absent in a folder from before, means the decoder as trained)."""
+    return config_doc.get("pnp_std_scale")
 
 
 def _first_difference(a: dict, b: dict) -> str | None:
@@ -74,7 +88,14 @@ class ResultsFolder:
             if not any(_filters_real_pushes(p) for p in mine_exp.get("planners", ())):
                 for d in (theirs_rollout, mine_rollout):  # no planner reads it: the records do not depend on it
                     d.pop("observed_start", None)
+            for d in (theirs_rollout, mine_rollout):  # what counts is the factor it resolved to, below
+                d.pop("decoder_calibration", None)
             diff = diff or _first_difference(theirs_rollout, mine_rollout)
+            if diff is None and any(_reads_decoder(p) for p in mine_exp.get("planners", ())):
+                theirs_scale, mine_scale = decoder_std_scale(theirs), decoder_std_scale(config_doc)
+                if theirs_scale != mine_scale:
+                    diff = (f"pnp_std_scale (the PNP decoder's sd factor, `decoder_calibration`): {mine_scale!r} here, "
+                            f"{theirs_scale!r} in the folder")
         else:
             diff = _first_difference(theirs_exp, mine_exp)
         if diff is None and theirs.get("checkpoint_fingerprint") != config_doc["checkpoint_fingerprint"]:
@@ -161,8 +182,10 @@ def config_document(config: ExperimentConfig) -> dict[str, Any]:
     for the record the simulator config of the models and the search settings."""
     from npdpw import pushing
 
-    models_sim = pushing.load_models(config.checkpoint).sim
+    models = pushing.load_models(config.checkpoint)
+    models_sim = models.sim
     dpw, rollout = pushing.search_settings(config.search)
+    scale = models.pnp_std_scale if rollout.get("decoder_calibration") else None
     extra = {}
     if config.budget_unit == "paper":  # what each planner ran: simulations and batch per budget
         extra["paper_budgets"] = {p: {f"{b:g}": {"num_simulations": paper_simulations(p, b),
@@ -175,6 +198,8 @@ def config_document(config: ExperimentConfig) -> dict[str, Any]:
         "sim": models_sim.to_dict(),
         "dpw": dpw.to_dict(),
         "rollout": rollout,
+        # The PNP decoder's sd factor the PNP planners run with (None: as trained; compared on resume).
+        "pnp_std_scale": None if scale is None else [float(v) for v in scale],
         **extra,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
