@@ -31,6 +31,17 @@ Gaussian gives 68.3 / 95.4%) for
     variance widened by the start pose's observation noise carried into the block frame
     (`start_noise_variance`), to first order, with and without the angle-input term.
 
+The fix that ships (issue 18): one factor per outcome component on the PNP decoder's sd
+(`npdpw.pnp.fit_std_scale`), chosen so that the z mixture's shares within 1 and 2 sd on closed-loop
+pushes come closest to a Gaussian's. ``--fit`` fits it on the folders given (tune on seed 1's
+sweeps, judge on seed 0's), ``--save`` writes it beside the checkpoint (``pnp/calibration.json``,
+which the presets' ``decoder_calibration`` applies); rows ``observed, calibrated`` score the
+checkpoint's factor (or the one just fitted). The maximum-likelihood factor is printed beside it:
+with the mixture's heavy tails it overshoots the 1-sd share.
+
+  .venv/bin/python benchmarks/bench_calibration.py --fit --save docs/tuning/seed1/* docs/tuning17/seed1/* \
+      docs/tuning17_cem/seed1/geo_deep
+
 The supervised model is also scored on the PNP rows' transitions (k >= ``max_history``: long
 trials only, a harder subset). Columns: n, the shares within 1 and 2 sd, the share beyond 3 sd
 (0.27% for a Gaussian; the JSON also has beyond 4 sd) and median(|residual| / sd) / 0.6745.
