@@ -1,17 +1,21 @@
 """A push, as in the paper, simulated by MJX (jitted, vmapped) or MuJoCo C (`mujoco.rollout`).
 
 A push: the pusher moves along the world-frame direction `angle` (theta in [0, 2pi), the
-heading of the pusher's motion), its line of motion through the block's geometric centre
-(jittered across itself by the contact-offset noise), at `cfg.pusher.speed` for
-`cfg.pusher.duration`, starting `standoff` short of the block; then it backs off and the block
-settles for `cfg.physics.settle_time`. The observation is the block's new pose (x, y, yaw) in
-SE(2), with Gaussian observation noise.
+heading of the pusher's motion), its line of motion offset from the block's geometric centre
+across itself by the commanded `offset` (the action is (angle, offset); offset 0, the default,
+runs the line through the centre) and jittered by the contact-offset noise, at
+`cfg.pusher.speed` for `cfg.pusher.duration`, starting `standoff` short of the block; then it
+backs off and the block settles for `cfg.physics.settle_time`. The observation is the block's
+new pose (x, y, yaw) in SE(2), with Gaussian observation noise.
 
 Poses are [..., 3] = (x [m], y [m], yaw [rad]); COMs are [..., 2] offsets from the geometric
-centre in the block frame [m]. Where a COM [B, 2] is taken, an object row [B, 7] may be given
-instead (`sim.objects`: half extents, COM, block-table friction, mass): every push then simulates
-its own object, as the object family needs (MJX edits the batched model fields and the constants
-MuJoCo's compiler derives from them; MuJoCo C compiles each object's MJCF).
+centre in the block frame [m]. Offsets are [B] metres along n = (-sin rel, cos rel) in the block
+frame (rel = angle - yaw: the push direction in the block frame; positive offsets lie to the left
+of the push), bounded by the contacted face's reach, `offset_bound`. Where a COM [B, 2] is taken,
+an object row [B, 7] may be given instead (`sim.objects`: half extents, COM, block-table
+friction, mass): every push then simulates its own object, as the object family needs (MJX
+edits the batched model fields and the constants MuJoCo's compiler derives from them; MuJoCo C
+compiles each object's MJCF).
 """
 
 from __future__ import annotations
@@ -72,12 +76,50 @@ def zero_noise(batch: int) -> PushNoise:
     return PushNoise(jnp.zeros((batch,)), jnp.ones((batch, 2)), jnp.zeros((batch, 3)))
 
 
+def offset_bound(half, rel_angle):
+    """The largest |offset| [...] a push at `rel_angle` [...] (push direction in the block frame,
+    rad) may be commanded: hx |sin rel| + hy |cos rel|, the half-width of the block's footprint
+    seen along the push (numpy or jax inputs).
+
+    `half`: [..., >=2] half extents (hx, hy, ...) [m], e.g. `cfg.block.half` or object rows'
+    first three columns [B, 3]; broadcast against `rel_angle`. At the bound the push line passes
+    through a corner of the footprint.
+    """
+    xp = _xp(half, rel_angle)
+    half = xp.asarray(half)
+    return half[..., 0] * xp.abs(xp.sin(rel_angle)) + half[..., 1] * xp.abs(xp.cos(rel_angle))
+
+
+def check_offsets(offsets, rel_angles, half) -> np.ndarray:
+    """Commanded offsets [B] as float64, refused (ValueError) if not [B], not finite or beyond
+    `offset_bound(half, rel_angles)`; `rel_angles` [B], `half` [B, >=2] or [>=2]. Concrete values only."""
+    rel = np.asarray(rel_angles, np.float64)
+    off = np.asarray(offsets, np.float64)
+    if off.shape != rel.shape:
+        raise ValueError(f"offsets must be [B] = [{rel.shape[0]}], got shape {off.shape}")
+    bound = np.broadcast_to(offset_bound(np.asarray(half, np.float64), rel), rel.shape)
+    # the slack covers float32 rounding of offsets drawn at the bound (sim.datagen)
+    bad = ~np.isfinite(off) | ~(np.abs(off) <= bound * (1 + 1e-6) + 1e-9)
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"push {i}: offset {off[i]:.6g} m at relative angle {rel[i]:.6g} rad must be finite and "
+                         f"within the contacted face's reach +-{bound[i]:.6g} m (offset_bound)")
+    return off
+
+
+def _line_offset(noise: PushNoise, offsets):
+    """Offset [B] of the pusher's line: the commanded `offsets` plus the contact-offset noise
+    (None: the noise alone, the computation of angle-only pushes as it always was)."""
+    return noise.contact_offset if offsets is None else offsets + noise.contact_offset
+
+
 def pusher_path(cfg: SimConfig, pose, angle, contact_offset, half=None):
     """World positions of the pusher before each physics step: [n_steps, 3] (numpy or jax inputs).
 
     The pusher starts just outside the block inflated by its radius + standoff, on the line
-    through the centre (offset across by `contact_offset`), so it pushes for the whole duration.
-    `half` [3]: the object's half extents (None: `cfg.block`'s).
+    through the centre offset across by `contact_offset` (the line's whole offset: commanded plus
+    noise), so it pushes for the whole duration. `half` [3]: the object's half extents (None:
+    `cfg.block`'s).
     """
     xp = _xp(pose, half)
     hx, hy, hz = cfg.block.half if half is None else (half[0], half[1], half[2])
@@ -201,15 +243,16 @@ def _mjx_object_push_one(cfg: SimConfig, mx, rel_angle, obj, fields, offset, fsc
 
 @functools.lru_cache(maxsize=16)
 def make_object_push_fn(cfg: SimConfig):
-    """A jitted MJX push of per-push objects: fn(poses[B,3], angles[B], objects[B,7], fields, noise)
-    -> PushResult, with `fields` = `sim.model.object_fields(cfg, objects)` (dict of [B, ...])."""
+    """A jitted MJX push of per-push objects: fn(poses[B,3], angles[B], objects[B,7], fields, noise,
+    offsets=None) -> PushResult, with `fields` = `sim.model.object_fields(cfg, objects)` (dict of
+    [B, ...]) and `offsets` [B] the commanded offsets (None: 0; unchecked here, `push_batch` checks)."""
     mx, _ = _mjx_model(cfg)
 
     @jax.jit
-    def push(poses, angles, objects, fields, noise: PushNoise) -> PushResult:
+    def push(poses, angles, objects, fields, noise: PushNoise, offsets=None) -> PushResult:
         one = functools.partial(_mjx_object_push_one, cfg, mx)
         rel = angles - poses[:, 2]
-        qpos, worst = jax.vmap(one)(rel, objects, fields, noise.contact_offset, noise.friction_scale)
+        qpos, worst = jax.vmap(one)(rel, objects, fields, _line_offset(noise, offsets), noise.friction_scale)
         return _finish(cfg, poses, qpos, noise.obs, worst)
 
     return push
@@ -217,20 +260,22 @@ def make_object_push_fn(cfg: SimConfig):
 
 @functools.lru_cache(maxsize=16)
 def make_push_fn(cfg: SimConfig):
-    """A jitted MJX push for this config: fn(poses[B,3], angles[B], coms[B,2], noise) -> PushResult."""
+    """A jitted MJX push for this config: fn(poses[B,3], angles[B], coms[B,2], noise, offsets=None)
+    -> PushResult; `offsets` [B] the commanded offsets (None: 0; unchecked here, `push_batch` checks)."""
     mx, block_id = _mjx_model(cfg)
 
     @jax.jit
-    def push(poses, angles, coms, noise: PushNoise) -> PushResult:
+    def push(poses, angles, coms, noise: PushNoise, offsets=None) -> PushResult:
         one = functools.partial(_mjx_push_one, cfg, mx, block_id)
         rel = angles - poses[:, 2]
-        qpos, worst = jax.vmap(one)(rel, coms, noise.contact_offset, noise.friction_scale)
+        qpos, worst = jax.vmap(one)(rel, coms, _line_offset(noise, offsets), noise.friction_scale)
         return _finish(cfg, poses, qpos, noise.obs, worst)
 
     return push
 
 
-def push_batch(cfg: SimConfig, poses, angles, coms, key=None, noise: PushNoise | None = None) -> PushResult:
+def push_batch(cfg: SimConfig, poses, angles, coms, key=None, noise: PushNoise | None = None,
+               *, offsets=None) -> PushResult:
     """Simulate B pushes in MJX, jitted and vmapped.
 
     Args:
@@ -241,6 +286,9 @@ def push_batch(cfg: SimConfig, poses, angles, coms, key=None, noise: PushNoise |
         values, not traced: their model fields come from MuJoCo's compiler, cached per object).
       key: PRNG key for the noise; None simulates noise-free (unless `noise` is given).
       noise: the pushes' noise draws instead of `key`.
+      offsets: [B] commanded offsets of the push lines [m] (module docstring), each within
+        `offset_bound` (ValueError otherwise, checked where the values are concrete); the
+        contact-offset noise adds to them. None: 0, the angle-only push.
     Returns:
       PushResult with pose [B, 3], observed [B, 3], valid [B].
     """
@@ -250,11 +298,20 @@ def push_batch(cfg: SimConfig, poses, angles, coms, key=None, noise: PushNoise |
     b = poses.shape[0]
     if noise is None:
         noise = zero_noise(b) if key is None else sample_noise(cfg, key, b)
-    if np.shape(coms)[1] == sim_objects.OBJECT_DIM:
-        objects = sim_objects.check_objects(coms)
+    is_objects = np.shape(coms)[1] == sim_objects.OBJECT_DIM
+    objects = sim_objects.check_objects(coms) if is_objects else None
+    if offsets is not None:
+        if not any(isinstance(x, jax.core.Tracer) for x in (offsets, angles, poses)):  # under jit: unchecked
+            half = objects[:, :3] if is_objects else cfg.block.half
+            check_offsets(offsets, np.asarray(angles, np.float64) - np.asarray(poses[:, 2], np.float64), half)
+        offsets = jnp.asarray(offsets, jnp.float32)
+        if offsets.shape != (b,):
+            raise ValueError(f"offsets must be [B] = [{b}], got shape {tuple(offsets.shape)}")
+    if is_objects:
         fields = {k: jnp.asarray(v, jnp.float32) for k, v in sim_model.object_fields(cfg, objects).items()}
-        return make_object_push_fn(cfg)(poses, angles, jnp.asarray(objects, jnp.float32), fields, noise)
-    return make_push_fn(cfg)(poses, angles, jnp.asarray(coms, jnp.float32), noise)
+        return make_object_push_fn(cfg)(poses, angles, jnp.asarray(objects, jnp.float32), fields, noise,
+                                        offsets=offsets)
+    return make_push_fn(cfg)(poses, angles, jnp.asarray(coms, jnp.float32), noise, offsets=offsets)
 
 
 def _check_batch(poses, angles, coms):
@@ -334,9 +391,10 @@ class CEngine:
         mujoco.mj_getState(m, d, state, self._spec)
         return state
 
-    def push(self, poses, angles, coms, noise: PushNoise) -> PushResult:
+    def push(self, poses, angles, coms, noise: PushNoise, *, offsets=None) -> PushResult:
         """Simulate B pushes; inputs as `push_batch` (numpy; COMs [B, 2] or object rows [B, 7]),
-        noise from `sample_noise`."""
+        noise from `sample_noise`, `offsets` [B] the commanded offsets (None: 0; ValueError
+        beyond `offset_bound`)."""
         poses = np.asarray(poses, np.float64)
         angles = np.asarray(angles, np.float64)
         coms = np.asarray(coms, np.float64)
@@ -345,7 +403,9 @@ class CEngine:
             half = sim_objects.check_objects(coms)[:, :3]
         else:
             half = np.broadcast_to(np.asarray(self.cfg.block.half), (coms.shape[0], 3))
-        offsets = np.asarray(noise.contact_offset, np.float64)
+        line = np.asarray(noise.contact_offset, np.float64)
+        if offsets is not None:
+            line = check_offsets(offsets, angles - poses[:, 2], half) + line
         fscale = np.asarray(noise.friction_scale, np.float64)
         b = poses.shape[0]
         final_qpos = np.empty((b, 7))
@@ -355,7 +415,7 @@ class CEngine:
             models, states, controls = [], [], []
             for i in range(lo, hi):
                 m = self._model(coms[i], fscale[i])
-                path = pusher_path(self.cfg, _ORIGIN, angles[i] - poses[i, 2], offsets[i], half=half[i])
+                path = pusher_path(self.cfg, _ORIGIN, angles[i] - poses[i, 2], line[i], half=half[i])
                 states.append(self._initial_state(m, self._datas[0], _ORIGIN, path[0], half[i, 2]))
                 controls.append(path)
                 models.append(m)

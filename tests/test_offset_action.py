@@ -51,7 +51,7 @@ def _numpy_noise(cfg, key, n):
     return sim_push.PushNoise(*(np.asarray(x) for x in sim_push.sample_noise(cfg, key, n)))
 
 
-@pytest.mark.parametrize("kwargs", [{}], ids=["angle_only"])
+@pytest.mark.parametrize("kwargs", [{}, {"offsets": np.zeros(4)}], ids=["offsets_none", "offsets_zero"])
 def test_angle_only_c_pushes_are_bit_for_bit_as_recorded(kwargs):
     quiet = SimConfig().replace(noise=QUIET)
     with sim_push.CEngine(quiet, nthread=1) as eng:
@@ -68,3 +68,100 @@ def test_angle_only_c_pushes_are_bit_for_bit_as_recorded(kwargs):
         res = eng.push(POSES[:2], ANGLES[:2], ROWS, sim_push.zero_noise(2),
                        **{k: v[:2] for k, v in kwargs.items()})
     np.testing.assert_array_equal(res.pose, FAMILY_POSE)
+
+
+def test_offset_bound_is_the_footprint_seen_along_the_push():
+    half = (0.05, 0.03, 0.02)
+    np.testing.assert_allclose(sim_push.offset_bound(half, 0.0), 0.03)  # face-on to the x face: +-hy
+    np.testing.assert_allclose(sim_push.offset_bound(half, np.pi / 2), 0.05)
+    np.testing.assert_allclose(sim_push.offset_bound(half, np.array([np.pi, -np.pi / 2])), [0.03, 0.05])
+    np.testing.assert_allclose(sim_push.offset_bound(half, np.pi / 4), 0.08 / np.sqrt(2))  # through a corner
+    rows = np.array([[0.05, 0.03, 0.02], [0.02, 0.06, 0.02]])  # per-object extents
+    np.testing.assert_allclose(sim_push.offset_bound(rows, np.array([0.0, np.pi / 2])), [0.03, 0.02])
+    import jax.numpy as jnp
+
+    b = sim_push.offset_bound(jnp.asarray(rows, jnp.float32), jnp.array([0.0, np.pi / 2], jnp.float32))
+    assert isinstance(b, jax.Array)
+    np.testing.assert_allclose(np.asarray(b), [0.03, 0.02], rtol=1e-6)
+
+
+@pytest.mark.parametrize("offset, message", [(0.0501, "push 1: offset 0.0501 m at relative angle 0 rad"),
+                                             (np.nan, "push 1: offset nan m"), (-np.inf, "push 1: offset -inf m")])
+def test_out_of_reach_or_non_finite_offsets_are_refused(offset, message):
+    """Both engines refuse before simulating; MJX's check runs before anything is compiled."""
+    quiet = SimConfig().replace(noise=QUIET)
+    offsets = np.array([0.05, offset])  # the first exactly at the bound (default block, face-on): allowed
+    with sim_push.CEngine(quiet, nthread=1) as eng, pytest.raises(ValueError, match=message) as e:
+        eng.push(np.zeros((2, 3)), np.zeros(2), np.zeros((2, 2)), sim_push.zero_noise(2), offsets=offsets)
+    assert "+-0.05 m" in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(ValueError, match=message):
+        sim_push.push_batch(quiet, np.zeros((2, 3)), np.zeros(2), np.zeros((2, 2)), offsets=offsets)
+    rows = np.array([ROWS[0], ROWS[0]])  # an object's own extents: hy 0.06 m face-on
+    with sim_push.CEngine(box_family().replace(noise=QUIET), nthread=1) as eng:
+        with pytest.raises(ValueError, match="push 1: offset 0.07 m .* reach \\+-0.06 m"):
+            eng.push(np.zeros((2, 3)), np.zeros(2), rows, sim_push.zero_noise(2), offsets=np.array([0.0, 0.07]))
+    with pytest.raises(ValueError, match="offsets must be"):
+        sim_push.push_batch(quiet, np.zeros((2, 3)), np.zeros(2), np.zeros((2, 2)), offsets=np.zeros(3))
+
+
+def test_commanded_offset_and_contact_noise_add_up():
+    """The pusher's line lies at offsets + noise.contact_offset: a commanded offset with no noise is
+    the same push as that offset drawn as noise."""
+    quiet = SimConfig().replace(noise=QUIET)
+    offsets = np.array([0.012, -0.03])
+    noise = sim_push.zero_noise(2)
+    as_noise = sim_push.PushNoise(offsets, np.asarray(noise.friction_scale), np.asarray(noise.obs))
+    half = np.array([0.006, -0.004])
+    half_noise = sim_push.PushNoise(offsets - half, np.asarray(noise.friction_scale), np.asarray(noise.obs))
+    with sim_push.CEngine(quiet, nthread=1) as eng:
+        a = eng.push(POSES[:2], ANGLES[:2], COMS[:2], noise, offsets=offsets)
+        b = eng.push(POSES[:2], ANGLES[:2], COMS[:2], as_noise)
+        c = eng.push(POSES[:2], ANGLES[:2], COMS[:2], half_noise, offsets=half)
+    np.testing.assert_array_equal(a.pose, b.pose)
+    np.testing.assert_allclose(c.pose, a.pose, atol=1e-9)  # (o - h) + h rounds to o within an ulp
+
+
+def _main_face_range(half, rel):
+    """(lo, hi) offsets [m] whose push line meets the face most squarely facing the push (the x face
+    where |cos rel| >= |sin rel|, else the y face); the rest of `offset_bound`'s range meets the
+    neighbouring face, at more than 45 degrees from its normal, where the pusher slides along it."""
+    hx, hy = half[0], half[1]
+    c, s = np.cos(rel), np.sin(rel)
+    centre, reach = (np.sign(c) * hx * s, hy * abs(c)) if abs(c) >= abs(s) else (-np.sign(s) * hy * c, hx * abs(s))
+    return centre - reach, centre + reach
+
+
+# COM (block frame), pose yaw, push angle relative to the block
+SWEEPS = {
+    "com_left_face_on": ((0.0, 0.02), 0.0, 0.0),
+    "com_right_face_on_turned_block": ((0.0, -0.015), 0.7, 0.0),
+    "com_off_axis_30deg": ((0.01, 0.02), -0.4, 30 * DEG),
+}
+
+
+@pytest.mark.parametrize("name", list(SWEEPS))
+def test_push_through_the_com_turns_the_block_least(name):
+    """Quasi-static pushing (Mason 1986): a push line through the COM translates the block, one to the
+    right of the COM turns it counter-clockwise, one to its left clockwise. Commanded offsets from
+    -40 to 40 mm (where they meet the face that faces the push) in MuJoCo C without noise: |dyaw| is
+    least within 10 mm of the COM's own offset across the push line, and dyaw changes sign there."""
+    com, yaw, rel = SWEEPS[name]
+    quiet = SimConfig().replace(noise=QUIET)
+    half = quiet.block.half
+    com_across = -np.sin(rel) * com[0] + np.cos(rel) * com[1]  # the COM's offset along n
+    lo, hi = _main_face_range(half, rel)
+    offsets = np.arange(-8, 9) * 0.005
+    offsets = offsets[(offsets >= lo) & (offsets <= hi)]
+    n = len(offsets)
+    poses = np.tile([0.2, -0.1, yaw], (n, 1))
+    with sim_push.CEngine(quiet, nthread=1) as eng:
+        res = eng.push(poses, np.full(n, yaw + rel), np.tile(com, (n, 1)), sim_push.zero_noise(n), offsets=offsets)
+    assert res.valid.all()
+    dyaw = sim_push.block_frame_outcome(poses, res.pose)[:, 2]
+    print(f"\n{name}: COM {1e3 * com_across:.1f} mm across the push line; offset [mm] -> dyaw [deg]: "
+          + ", ".join(f"{1e3 * o:.0f}: {d / DEG:.1f}" for o, d in zip(offsets, dyaw)))
+    least = offsets[np.argmin(np.abs(dyaw))]
+    assert abs(least - com_across) <= 0.010, (least, com_across)
+    left, right = offsets < com_across - 0.005, offsets > com_across + 0.005
+    assert (dyaw[left] > 0).all() and (dyaw[right] < 0).all(), dyaw
+    assert dyaw[left].max() > 10 * DEG and dyaw[right].min() < -10 * DEG  # a real turn either side

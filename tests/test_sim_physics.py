@@ -35,29 +35,39 @@ def _inputs(cases, names):
     return poses, angles, coms
 
 
-def well_conditioned_pushes(cfg, n):
+def well_conditioned_pushes(cfg, n, with_offsets=False):
     """`n` seeded random pushes whose outcome is stable: a 1 um / 1 urad nudge of the COM and angle
-    moves it by under 0.02 mm and 0.02 degrees in float64 MuJoCo C.
+    (and the commanded offset) moves it by under 0.02 mm and 0.02 degrees in float64 MuJoCo C.
 
     Single-point pushing is unstable near the knife edge where the push line passes the COM: there
     a 1 um nudge changes the outcome by millimetres in either engine (README, "Conditioning"), and
     float32 MJX cannot agree with float64 C to better than that. The engine test uses pushes away
-    from that edge; which ones is decided by this criterion, not by hand.
+    from that edge; which ones is decided by this criterion, not by hand. `with_offsets`: other
+    seeded pushes, each with a commanded offset uniform in 0.8 of its `offset_bound`, as a 4th value.
     """
-    rng = np.random.default_rng(1234)
+    rng = np.random.default_rng(4321 if with_offsets else 1234)
     m = 64
     yaw = rng.uniform(-np.pi, np.pi, m)
     poses = np.stack([rng.uniform(-0.5, 0.5, m), rng.uniform(-0.5, 0.5, m), yaw], axis=1)
     angles = yaw + rng.uniform(0, 2 * np.pi, m)
     coms = rng.uniform(-0.04, 0.04, (m, 2))
+    if with_offsets:
+        bound = sim_push.offset_bound(cfg.block.half, angles.astype(np.float32) - poses[:, 2].astype(np.float32))
+        offsets = rng.uniform(-0.8, 0.8, m) * bound
+        kw, nudged = {"offsets": offsets}, {"offsets": offsets + 1e-6}
+    else:
+        kw = nudged = {}
     with sim_push.CEngine(cfg, nthread=2) as eng:
-        a = eng.push(poses, angles, coms, sim_push.zero_noise(m))
-        b = eng.push(poses, angles + 1e-6, coms + 1e-6, sim_push.zero_noise(m))
+        a = eng.push(poses, angles, coms, sim_push.zero_noise(m), **kw)
+        b = eng.push(poses, angles + 1e-6, coms + 1e-6, sim_push.zero_noise(m), **nudged)
     stable = (np.linalg.norm(a.pose[:, :2] - b.pose[:, :2], axis=1) < 2e-5) & (
         np.abs(a.pose[:, 2] - b.pose[:, 2]) < 0.02 * DEG
     ) & a.valid
     idx = np.flatnonzero(stable)
     assert len(idx) >= n, f"only {len(idx)} of {m} candidate pushes are well-conditioned"
+    if with_offsets:
+        return {f"offset_{k}": (tuple(poses[i]), float(angles[i]), tuple(coms[i]), float(offsets[i]))
+                for k, i in enumerate(idx[:n])}
     return {f"agree_{k}": (tuple(poses[i]), float(angles[i]), tuple(coms[i])) for k, i in enumerate(idx[:n])}
 
 
@@ -142,6 +152,48 @@ def test_mjx_and_mujoco_c_agree(quiet_cfg, cases, mjx_results):
     err = np.linalg.norm(mjx_pose[:, :2] - res.pose[:, :2], axis=1)
     assert err.mean() < 1.5e-3, err
     assert np.abs(mjx_pose[:, 2] - res.pose[:, 2]).mean() < 1 * DEG
+
+
+@pytest.fixture(scope="module")
+def mjx_offset_results(quiet_cfg, cases):
+    """One MJX batch with commanded offsets, of `mjx_results`' size (one more compile, one run):
+    the first rows are `CASES` in their slots with offset 0, the rest `N_AGREE` well-conditioned
+    pushes with offsets (up to 0.8 of `offset_bound`) in place of the `agree_` pushes."""
+    offset_cases = well_conditioned_pushes(quiet_cfg, N_AGREE, with_offsets=True)
+    names = list(CASES) + list(offset_cases)
+    assert len(names) == len(cases) and list(cases)[: len(CASES)] == list(CASES)
+    all_cases = {**CASES, **offset_cases}
+    poses, angles, coms = _inputs(all_cases, names)
+    offsets = np.array([0.0] * len(CASES) + [c[3] for c in offset_cases.values()], np.float32)
+    res = sim_push.push_batch(quiet_cfg, poses, angles, coms, offsets=offsets)
+    return {"names": names, "poses": poses, "angles": angles, "coms": coms, "offsets": offsets,
+            "pose": np.asarray(res.pose), "valid": np.asarray(res.valid)}
+
+
+def test_mjx_zero_offsets_are_the_angle_only_push_bit_for_bit(mjx_results, mjx_offset_results):
+    """Offsets of 0 take the other compiled path (line = offsets + noise) and give the same bits as
+    angle-only pushes in the same batch slots."""
+    r, k = mjx_offset_results, len(CASES)
+    np.testing.assert_array_equal(r["pose"][:k], np.array([mjx_results[n][2] for n in CASES]))
+    np.testing.assert_array_equal(r["valid"][:k], [mjx_results[n][1] for n in CASES])
+
+
+def test_mjx_and_mujoco_c_agree_on_offset_pushes(quiet_cfg, mjx_offset_results):
+    """As `test_mjx_and_mujoco_c_agree`, for well-conditioned pushes with commanded offsets: 1.5 mm
+    mean, 1 degree mean."""
+    r, k = mjx_offset_results, len(CASES)
+    poses, angles, coms, offsets = r["poses"][k:], r["angles"][k:], r["coms"][k:], r["offsets"][k:]
+    with sim_push.CEngine(quiet_cfg, nthread=2) as eng:
+        ref = eng.push(poses, angles, coms, sim_push.zero_noise(len(offsets)), offsets=offsets)
+    assert ref.valid.all() and r["valid"][k:].all()
+    mjx_pose = r["pose"][k:].astype(np.float64)
+    err = np.linalg.norm(mjx_pose[:, :2] - ref.pose[:, :2], axis=1)
+    yaw_err = np.abs(mjx_pose[:, 2] - ref.pose[:, 2])
+    bound = sim_push.offset_bound(quiet_cfg.block.half, angles - poses[:, 2])
+    print(f"\noffset pushes, MJX vs C: xy {1e3 * err.mean():.2f} mm mean ({1e3 * err.max():.2f} max), "
+          f"yaw {yaw_err.mean() / DEG:.2f} deg mean; offset / bound {np.round(offsets / bound, 2)}")
+    assert err.mean() < 1.5e-3, err
+    assert yaw_err.mean() < 1 * DEG
 
 
 def test_c_engine_matches_python_step_loop(quiet_cfg):
