@@ -126,3 +126,51 @@ def test_c_engine_model_cache_is_bounded():
     with sim_push.CEngine(cfg, nthread=2, chunk=32) as eng:
         eng.push(np.zeros((n, 3)), np.zeros(n), coms, sim_push.zero_noise(n))
         assert len(eng._by_com) == sim_push._MODEL_CACHE
+
+
+# Recorded at fca2169, before commanded offsets: sha256 of each array of
+# generate(<preset>, 3, 4, seed=5, backend="mujoco"), of the saved file's config_json, and
+# npdpw.training.dataset_fingerprint of the saved file.
+RECORDED = {
+    "default": {
+        "angles": "3bdb14ee9e5899907a040eec3c1ad7f97b9aa89e0446c6a9eb9cdeb45ed4a9e7",
+        "outcomes": "5964be847707fd2fdd6fcdefc9565da288c6271fd06a22f027d3fbc69c5e6aee",
+        "valid": "3ee5f0d83bf791f0fb4d750a5719ce19d6d352ef7e5a4264e4b760f0f9c15014",
+        "coms": "26b7ae7f3e4b86ede773852a726e7201b19dfb42dd6b3fdba934aa4068c4ce15",
+        "properties": "84f8fbaecf4657a12aac03cfc05c875ea769b1781c14189e25c22943487459bd",
+        "dynamics": "c013875a9f78603015faf9bc16de6bf9f8de6a12ee6a8d630aaf6dc781535299",
+        "config_json": "9d95bb674ed8b40b495f38fa2bee0bc6a2ab8938d687f66d8458c663b3fd0667",
+        "fingerprint": "95bb0f06949881615bf21841c3f7ddd58a64388de2c2201eeeb647df105555ea",
+    },
+    "box_family": {
+        "angles": "3bdb14ee9e5899907a040eec3c1ad7f97b9aa89e0446c6a9eb9cdeb45ed4a9e7",
+        "outcomes": "35e59eeb6b8762b6f3fba5c4460f2d8a8e8ccc723a4f59a97c94b749245d3617",
+        "valid": "3ee5f0d83bf791f0fb4d750a5719ce19d6d352ef7e5a4264e4b760f0f9c15014",
+        "coms": "04b9b99abe69d7925ef1102dab1d7042639415417e62bd6427eb7af7ac7dfb97",
+        "properties": "09acd7ebe4c8f7b99a83a2f7551ebc16281f377c297eb30b61c0e367ef3c7d22",
+        "dynamics": "bed482e49c8e6b9883af6dac4daeaf984df07026a4b54a400c7a7863c9fa9cd6",
+        "config_json": "70c3f5b899f1cb8b12e04762681256bb92f6ba9658a2e6e995ed2448b5c87bc7",
+        "fingerprint": "6d1dcd9619426fa0f28d08846879ced4a7421c6a3b962d2f6cee96fb9c5169c4",
+    },
+}
+OLD_FILE_FIELDS = ["version", "config_json", "angles", "outcomes", "valid", "coms", "properties", "dynamics"]
+
+
+@pytest.mark.parametrize("name", list(RECORDED))
+def test_angle_only_datagen_is_as_recorded(name, tmp_path):
+    """Without offsets, generation gives today's arrays and file fields exactly."""
+    import hashlib
+
+    from npdpw.training import dataset_fingerprint
+    from sim.config import preset
+
+    sha = lambda b: hashlib.sha256(b).hexdigest()
+    ds = datagen.generate(preset(name), 3, 4, seed=5, backend="mujoco", progress=False)
+    for field in OLD_FILE_FIELDS[2:]:
+        assert sha(np.ascontiguousarray(getattr(ds, field)).tobytes()) == RECORDED[name][field], field
+    path = tmp_path / "d.npz"
+    save_dataset(path, ds)
+    with np.load(path, allow_pickle=False) as f:
+        assert f.files == OLD_FILE_FIELDS
+        assert sha(str(f["config_json"]).encode()) == RECORDED[name]["config_json"]
+    assert dataset_fingerprint(load_dataset(path)) == RECORDED[name]["fingerprint"]
