@@ -5,10 +5,13 @@
 Each object gets a COM sampled uniformly in the block's footprint (with `--preset box_family`,
 also its extents, block-table friction and mass: `sim.objects.sample_objects`); each push starts with the
 block at rest at the origin (yaw 0), at an angle uniform in [0, 2pi), so the world frame is the
-block frame. Outcomes are what the robot observes (with the config's observation noise).
-Invalid pushes (physics failure) are zeroed, masked out by `valid`, and counted.
+block frame. With `--offset-fraction f` > 0, each push also gets a commanded offset of its line
+(the action (angle, offset), `sim.push`) uniform in [-f, f] times the reach of the face it meets
+(`sim.push.offset_bound`); by default every push runs through the centre, as before offsets
+existed, and the file is the same. Outcomes are what the robot observes (with the config's
+observation noise). Invalid pushes (physics failure) are zeroed, masked out by `valid`, and counted.
 
-Reproducible: the COMs, angles and every push's noise are drawn from the seed by index
+Reproducible: the COMs, angles, offsets and every push's noise are drawn from the seed by index
 (`jax.random.fold_in`), so a seed gives the same file bit for bit for a given backend, whatever
 the chunk size. Memory stays flat: pushes run in chunks of `--chunk`.
 """
@@ -53,6 +56,18 @@ def sample_problem(cfg: SimConfig, n_objects: int, n_pushes: int, seed: int):
     return np.asarray(coms, np.float32), np.asarray(angles, np.float32)
 
 
+def sample_offsets(objects: np.ndarray, angles: np.ndarray, seed: int, fraction: float) -> np.ndarray:
+    """Commanded offsets [N, K] float32, uniform in [-fraction, fraction] * `offset_bound` of each
+    push (objects [N, 7] rows, angles [N, K] block-frame push directions), from the seed's own
+    stream (the COMs, angles and noise are drawn as without offsets)."""
+    if not (0.0 <= fraction <= 1.0):
+        raise ValueError(f"offset fraction must be in [0, 1] (of the face's reach), got {fraction}")
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), 2)
+    u = np.asarray(jax.random.uniform(key, np.shape(angles), minval=-1.0, maxval=1.0), np.float64)
+    bound = sim_push.offset_bound(np.asarray(objects, np.float64)[:, None, :3], np.asarray(angles, np.float64))
+    return (fraction * u * bound).astype(np.float32)
+
+
 @functools.partial(jax.jit, static_argnums=0)
 def _noise_by_index(cfg: SimConfig, seed, index):
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
@@ -80,12 +95,21 @@ def generate(
     backend: str = "auto",
     chunk: int = 256,
     progress: bool = True,
+    offset_fraction: float = 0.0,
 ) -> PushDataset:
-    """Simulate `n_objects` x `n_pushes` pushes and return them as a PushDataset."""
+    """Simulate `n_objects` x `n_pushes` pushes and return them as a PushDataset.
+
+    `offset_fraction` f in [0, 1]: commanded offsets uniform in [-f, f] * `sim.push.offset_bound`
+    (`sample_offsets`); 0 (the default) pushes through the centre and gives the dataset of the
+    generator before offsets existed, bit for bit.
+    """
     if n_objects < 1 or n_pushes < 1:
         raise ValueError(f"need at least one object and one push, got {n_objects} x {n_pushes}")
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
+    offset_fraction = float(offset_fraction)
+    if not (0.0 <= offset_fraction <= 1.0):
+        raise ValueError(f"offset_fraction must be in [0, 1] (of the face's reach), got {offset_fraction}")
     engine = resolve_backend(backend)
     coms, angles = sample_problem(cfg, n_objects, n_pushes, seed)
     if cfg.family is not None:  # a family samples whole objects (the single-block COM draw is kept as it was)
@@ -96,6 +120,8 @@ def generate(
     total = n_objects * n_pushes
     flat_angles = angles.reshape(-1)
     flat_coms = np.repeat(coms if cfg.family is None else objects, n_pushes, axis=0)
+    offsets = sample_offsets(objects, angles, seed, offset_fraction) if offset_fraction > 0 else None
+    flat_offsets = None if offsets is None else offsets.reshape(-1)
     outcomes = np.zeros((total, 3), np.float32)
     valid = np.zeros((total,), bool)
 
@@ -112,11 +138,13 @@ def generate(
                 pad = chunk - (hi - lo)  # keep one compiled shape
                 padded = lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)]) if pad else a
                 noise_p = sim_push.PushNoise(*(jnp.asarray(padded(np.asarray(x))) for x in noise))
+                off = None if flat_offsets is None else padded(flat_offsets[lo:hi])
                 res = sim_push.push_batch(cfg, padded(poses), padded(flat_angles[lo:hi]), padded(flat_coms[lo:hi]),
-                                          noise=noise_p)
+                                          noise=noise_p, offsets=off)
                 obs, ok = np.asarray(res.observed)[: hi - lo], np.asarray(res.valid)[: hi - lo]
             else:
-                res = c_engine.push(poses, flat_angles[lo:hi], flat_coms[lo:hi], noise)
+                off = None if flat_offsets is None else flat_offsets[lo:hi]
+                res = c_engine.push(poses, flat_angles[lo:hi], flat_coms[lo:hi], noise, offsets=off)
                 obs, ok = res.observed, res.valid
             out = sim_push.block_frame_outcome(poses.astype(np.float64), obs.astype(np.float64))
             outcomes[lo:hi] = np.where(ok[:, None], out, 0.0)
@@ -131,7 +159,10 @@ def generate(
         "sim": cfg.to_dict(),
         "generation": {"n_objects": n_objects, "n_pushes": n_pushes, "seed": seed, "backend": engine},
     }
-    angles_out = np.where(valid.reshape(n_objects, n_pushes), angles, 0.0).astype(np.float32)
+    if offsets is not None:  # recorded only when on: angle-only configs stay as they were
+        config["generation"]["offset_fraction"] = offset_fraction
+    ok = valid.reshape(n_objects, n_pushes)
+    angles_out = np.where(ok, angles, 0.0).astype(np.float32)
     ds = PushDataset(
         angles=angles_out,
         outcomes=outcomes.reshape(n_objects, n_pushes, 3),
@@ -139,6 +170,7 @@ def generate(
         coms=coms,
         properties=objects[:, sim_objects.PROPERTIES].astype(np.float32),
         dynamics=objects[:, sim_objects.DYNAMICS].astype(np.float32),
+        offsets=None if offsets is None else np.where(ok, offsets, 0.0).astype(np.float32),
         config=config,
     )
     generate.last_rate = total / max(elapsed, 1e-9)  # pushes/s of the last call (for sim.bench)
@@ -164,6 +196,9 @@ def main(argv=None) -> int:
                    help="simulator preset: default, paper_block, box_family (6-14 cm boxes with hidden COM, "
                         "friction and mass) or box_family_heldout (extents outside that range)")
     p.add_argument("--noise-free", action="store_true", help="turn all simulator noise off")
+    p.add_argument("--offset-fraction", type=float, default=0.0, metavar="F",
+                   help="commanded push offsets uniform in [-F, F] of the contacted face's reach "
+                        "(sim.push.offset_bound), e.g. 0.8; default 0: every push through the centre")
     p.add_argument("--chunk", type=int, default=256, help="pushes per batch (memory stays flat)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -179,7 +214,8 @@ def main(argv=None) -> int:
         if args.noise_free:
             cfg = cfg.replace(noise=dict(contact_offset_std=0.0, friction_rel_std=0.0, obs_xy_std=0.0, obs_yaw_std=0.0))
         enable_compilation_cache()
-        ds = generate(cfg, args.objects, args.pushes, args.seed, args.backend, args.chunk, not args.quiet)
+        ds = generate(cfg, args.objects, args.pushes, args.seed, args.backend, args.chunk, not args.quiet,
+                      offset_fraction=args.offset_fraction)
         save_dataset(args.out, ds, overwrite=args.force)
     except (ValueError, ConfigError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)

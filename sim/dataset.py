@@ -7,6 +7,11 @@ travels beside the arrays as a JSON string.
 
 Fields (shapes in brackets):
   angles:     [N, K] float32  push direction relative to the block's yaw before the push, rad in [0, 2pi)
+  offsets:    [N, K] float32  commanded offset of the push line across itself [m] (`sim.push`: along
+                              (-sin angle, cos angle), within `sim.push.offset_bound`); the action is
+                              (angle, offset). Written only when some offset is non-zero: files
+                              without it (angle-only pushes, and every file from before offsets
+                              existed) load with zeros
   outcomes:   [N, K, 3] float32  block-frame displacement (dx [m], dy [m], dyaw [rad])
   valid:      [N, K] bool     False where the physics failed; those entries are zero, mask them out
   coms:       [N, 2] float32  COM offset from the geometric centre in the block frame [m] (the label)
@@ -35,8 +40,9 @@ _ARRAYS = {
     "coms": (np.float32, 2),
     "properties": (np.float32, 2),
     "dynamics": (np.float32, 2),
+    "offsets": (np.float32, 2),
 }
-_OPTIONAL = ("dynamics",)
+_OPTIONAL = ("dynamics", "offsets")
 
 
 class DatasetError(ValueError):
@@ -54,6 +60,7 @@ class PushDataset:
     properties: np.ndarray  # [N, P]
     config: dict[str, Any]  # simulator + generation config, JSON-serialisable
     dynamics: np.ndarray | None = None  # [N, 2] (friction, mass); None: the config's block values
+    offsets: np.ndarray | None = None  # [N, K] commanded push offsets [m]; None: zeros (angle-only pushes)
 
     @property
     def n_objects(self) -> int:
@@ -67,11 +74,18 @@ class PushDataset:
     def n_invalid(self) -> int:
         return int((~self.valid).sum())
 
+    @property
+    def has_offsets(self) -> bool:
+        """Whether any push has a non-zero commanded offset (else every push is angle-only)."""
+        return bool(np.any(self.offsets != 0))
+
     def __post_init__(self):
         if self.dynamics is None:
             block = self.config.get("sim", {}).get("block", {}) if isinstance(self.config, dict) else {}
             row = np.array([block.get("friction", np.nan), block.get("mass", np.nan)], np.float32)
             object.__setattr__(self, "dynamics", np.tile(row, (self.angles.shape[0], 1)))
+        if self.offsets is None:
+            object.__setattr__(self, "offsets", np.zeros(np.shape(self.angles), np.float32))
         check_shapes(self)
 
     def hidden(self, dim: int = 2) -> np.ndarray:
@@ -92,6 +106,7 @@ class PushDataset:
             coms=self.coms[objects],
             properties=self.properties[objects],
             dynamics=self.dynamics[objects],
+            offsets=self.offsets[objects],
         )
 
 
@@ -105,7 +120,7 @@ def check_shapes(ds: PushDataset) -> None:
                 f"{getattr(a, 'dtype', type(a).__name__)} with shape {getattr(a, 'shape', None)}"
             )
     n, k = ds.angles.shape
-    expected = {"outcomes": (n, k, 3), "valid": (n, k), "coms": (n, 2), "dynamics": (n, 2)}
+    expected = {"outcomes": (n, k, 3), "valid": (n, k), "coms": (n, 2), "dynamics": (n, 2), "offsets": (n, k)}
     for name, shape in expected.items():
         if getattr(ds, name).shape != shape:
             raise DatasetError(
@@ -122,7 +137,8 @@ def save_dataset(path: str | os.PathLike, ds: PushDataset, *, overwrite: bool = 
     """Write `ds` to `path` (.npz, no pickle). Refuses to replace an existing file unless `overwrite`.
 
     The file is written to a temporary name and renamed, so an interrupted write never leaves a
-    half-written dataset under `path`.
+    half-written dataset under `path`. `offsets` is written only when some offset is non-zero, so an
+    angle-only dataset is the same file as before offsets existed.
     """
     path = os.fspath(path)
     if not path.endswith(".npz"):
@@ -135,7 +151,7 @@ def save_dataset(path: str | os.PathLike, ds: PushDataset, *, overwrite: bool = 
         tmp,
         version=np.array(DATASET_VERSION, np.int64),
         config_json=np.array(json.dumps(ds.config, sort_keys=True)),
-        **{name: getattr(ds, name) for name in _ARRAYS},
+        **{name: getattr(ds, name) for name in _ARRAYS if name != "offsets" or ds.has_offsets},
     )
     os.replace(tmp, path)
 

@@ -62,6 +62,8 @@ def test_cli_refuses_overwrite_and_bad_numbers(small, capsys):
     assert datagen.main(["--objects", "0", "--pushes", "5", "--out", "x.npz"]) == 2
     assert datagen.main(["--objects", "2", "--pushes", "5", "--out", "x.csv"]) == 2
     assert datagen.main(["--objects", "2", "--pushes", "5", "--out", "x.npz", "--preset", "nope"]) == 2
+    assert datagen.main(["--objects", "2", "--pushes", "5", "--out", "x.npz", "--offset-fraction", "1.5"]) == 2
+    assert "offset_fraction must be in [0, 1]" in capsys.readouterr().err
     assert not os.path.exists("x.npz")
 
 
@@ -90,6 +92,8 @@ def _rewrite(src, dst, **changes):
         ({"outcomes": np.zeros((3, 5, 2), np.float32)}, "'outcomes' has shape"),
         ({"valid": np.zeros((3, 5), np.float32)}, "'valid' must be"),
         ({"config_json": np.array("{bad")}, "unreadable config"),
+        ({"offsets": np.zeros((3, 4), np.float32)}, "'offsets' has shape"),
+        ({"offsets": np.zeros((3, 5), np.float64)}, "'offsets' must be"),
     ],
 )
 def test_load_checks_version_and_shapes(small, tmp_path, changes, message):
@@ -174,3 +178,66 @@ def test_angle_only_datagen_is_as_recorded(name, tmp_path):
         assert f.files == OLD_FILE_FIELDS
         assert sha(str(f["config_json"]).encode()) == RECORDED[name]["config_json"]
     assert dataset_fingerprint(load_dataset(path)) == RECORDED[name]["fingerprint"]
+
+
+def test_file_without_offsets_loads_angle_only_pushes(small):
+    """Angle-only files (all files from before offsets existed) have no 'offsets': they load as 0."""
+    with np.load(small, allow_pickle=False) as f:
+        assert "offsets" not in f.files
+    ds = load_dataset(small)
+    assert ds.offsets.dtype == np.float32 and ds.offsets.shape == (3, 5) and not ds.offsets.any()
+    assert not ds.has_offsets and ds.subset(slice(1, 3)).offsets.shape == (2, 5)
+
+
+@pytest.fixture(scope="module")
+def with_offsets(tmp_path_factory):
+    """2 objects x 6 pushes of the box family with commanded offsets (fraction 0.8), from the CLI."""
+    path = tmp_path_factory.mktemp("offsets") / "o.npz"
+    assert datagen.main(["--objects", "2", "--pushes", "6", "--out", str(path), "--backend", "mujoco",
+                         "--preset", "box_family", "--seed", "5", "--offset-fraction", "0.8", "--quiet"]) == 0
+    return path
+
+
+def test_sampled_offsets_lie_within_the_faces_reach(with_offsets):
+    from sim.push import offset_bound
+
+    ds = load_dataset(with_offsets)
+    assert ds.has_offsets and ds.config["generation"]["offset_fraction"] == 0.8
+    bound = offset_bound(ds.properties[:, None, :], ds.angles.astype(np.float64))  # per-object extents
+    assert (np.abs(ds.offsets) <= 0.8 * bound * (1 + 1e-6)).all()
+    assert (np.abs(ds.offsets[ds.valid]) > 0).all()  # uniform in [-0.8, 0.8] x bound: none is 0
+    assert np.abs(ds.offsets[ds.valid] / (0.8 * bound[ds.valid])).max() > 0.5
+    assert not ds.offsets[~ds.valid].any()  # zeroed with the angles where the physics failed
+
+
+def test_offset_dataset_round_trips_and_keeps_the_seeds_draws(with_offsets, tmp_path):
+    """The file keeps the offsets; COMs, objects and angles are the seed's draws without offsets, and
+    the outcomes are those of the offset pushes."""
+    from sim import push as sim_push
+    from sim.config import preset
+
+    ds = load_dataset(with_offsets)
+    with np.load(with_offsets, allow_pickle=False) as f:
+        np.testing.assert_array_equal(f["offsets"], ds.offsets)
+    again = tmp_path / "again.npz"
+    save_dataset(again, ds)
+    assert again.read_bytes() == with_offsets.read_bytes()
+    np.testing.assert_array_equal(ds.subset(np.array([1])).offsets, ds.offsets[1:])
+    cfg = preset("box_family")
+    plain = datagen.generate(cfg, 2, 6, seed=5, backend="mujoco", progress=False)
+    assert not plain.has_offsets and "offset_fraction" not in plain.config["generation"]
+    for name in ("coms", "properties", "dynamics"):
+        np.testing.assert_array_equal(getattr(ds, name), getattr(plain, name))
+    both = ds.valid & plain.valid
+    np.testing.assert_array_equal(ds.angles[both], plain.angles[both])
+    # the first push re-simulated with its offset and the seed's noise gives the recorded outcome
+    from sim.objects import sample_objects
+
+    objects = sample_objects(cfg, 2, 5)  # the rows generate simulated (float64, as drawn)
+    np.testing.assert_array_equal(objects[:, 3:5].astype(np.float32), ds.coms)
+    noise = datagen.noise_for(cfg, 5, np.array([0]))
+    with sim_push.CEngine(cfg, nthread=1) as eng:
+        res = eng.push(np.zeros((1, 3), np.float32), ds.angles[0, :1], objects[:1], noise, offsets=ds.offsets[0, :1])
+    np.testing.assert_allclose(sim_push.block_frame_outcome(np.zeros((1, 3)), res.observed)[0], ds.outcomes[0, 0],
+                               atol=1e-6)
+    assert np.abs(ds.outcomes - plain.outcomes)[both].max() > 1e-3  # the offsets changed the pushes
