@@ -54,6 +54,22 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(config)))
 
 
+def without_later_defaults(expected: dict[str, Any], found: Any, defaults: dict[str, Any]) -> dict[str, Any]:
+    """``expected`` without the fields a checkpoint written before they existed lacks: those absent
+    from ``found`` (its header config) whose expected value is the default (``defaults``: the
+    `config_to_dict` of the config class with its defaults), recursively. So adding a config field
+    with a default that keeps the old behaviour leaves every old checkpoint loadable, and a
+    checkpoint that needs another value still has to say so."""
+    if not isinstance(found, dict) or not isinstance(defaults, dict):
+        return expected
+    out = {}
+    for k, v in expected.items():
+        if k not in found and k in defaults and v == defaults[k]:
+            continue
+        out[k] = without_later_defaults(v, found.get(k), defaults.get(k)) if isinstance(v, dict) else v
+    return out
+
+
 def _coerce(tp: Any, value: Any, where: str) -> Any:
     """Convert a JSON value to the annotated type `tp` (dataclasses, tuples, optionals, scalars)."""
     origin = typing.get_origin(tp)

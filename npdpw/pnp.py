@@ -55,11 +55,22 @@ from flax import nnx, struct
 
 from npdpw import checkpoint
 
-HISTORY_DIM = 4  # (angle, dx, dy, dyaw)
-ACTION_DIM = 1  # (angle,)
+HISTORY_DIM = 4  # (angle, dx, dy, dyaw): the paper's action; with a contact offset 5 (`history_dim`)
+ACTION_DIM = 1  # (angle,); with a contact offset 2, (angle, offset) (`PNPConfig.action_dim`)
 OUTCOME_DIM = 3  # (dx, dy, dyaw)
+ACTION_DIMS = (1, 2)  # the paper's angle; angle and contact offset (issue 20)
 _ANGLE_FEATURES = 2  # cos, sin
 _HISTORY_FEATURES = _ANGLE_FEATURES + OUTCOME_DIM
+
+
+def history_dim(action_dim: int = ACTION_DIM) -> int:
+    """Length of a history row: the action's ``action_dim`` values, then the outcome's 3."""
+    return action_dim + OUTCOME_DIM
+
+
+def action_feature_dim(action_dim: int = ACTION_DIM) -> int:
+    """Network features of an action: (cos, sin) of its angle, then its normalised offset if any."""
+    return _ANGLE_FEATURES + action_dim - 1
 
 KIND = "pnp"
 
@@ -92,13 +103,18 @@ def kl_divergence(q: Gaussian, p: Gaussian) -> jax.Array:
 
 
 class PushBatch(NamedTuple):
-    """Pushes of B objects, K each, in raw units (a slice of `sim.dataset.PushDataset`)."""
+    """Pushes of B objects, K each, in raw units (a slice of `sim.dataset.PushDataset`).
+
+    ``offsets`` [B, K]: each push's commanded contact offset [m] (issue 20), read only by a model
+    whose config has ``action_dim`` 2; None for the paper's angle-only pushes.
+    """
 
     angles: jax.Array  # [B, K] relative push angle [rad]
     outcomes: jax.Array  # [B, K, 3] block-frame (dx, dy, dyaw)
     valid: jax.Array  # [B, K] bool
     coms: jax.Array  # [B, H] hidden label: COM [m] (H = 2) or COM, friction, mass (H = 4); only the supervised model reads it
     properties: jax.Array  # [B, P] observable properties x
+    offsets: jax.Array | None = None  # [B, K] contact offsets [m] (action_dim 2 only)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,12 +133,17 @@ class FeatureStats:
     property_std: tuple[float, ...] = (1.0, 1.0, 1.0)
     com_mean: tuple[float, ...] = (0.0, 0.0)
     com_std: tuple[float, ...] = (1.0, 1.0)
+    # The contact offset's scale [m] (issue 20; 1 where the data has none): an offset enters the
+    # networks as offset / offset_std. A field added after checkpoints were written: absent in them.
+    offset_std: float = 1.0
 
     @classmethod
     def from_arrays(
-        cls, outcomes: np.ndarray, valid: np.ndarray, properties: np.ndarray, coms: np.ndarray
+        cls, outcomes: np.ndarray, valid: np.ndarray, properties: np.ndarray, coms: np.ndarray,
+        offsets: np.ndarray | None = None,
     ) -> "FeatureStats":
-        """Statistics of outcomes [N, K, 3] (valid [N, K] only), properties [N, P], hidden labels coms [N, H]."""
+        """Statistics of outcomes [N, K, 3] (valid [N, K] only), properties [N, P], hidden labels
+        coms [N, H], and contact offsets [N, K] (None or all zero: offset_std 1)."""
         o = np.asarray(outcomes, np.float64)[np.asarray(valid, bool)]
         if o.shape[0] < 2:
             raise ValueError("need at least 2 valid pushes to compute normalisation statistics")
@@ -135,13 +156,16 @@ class FeatureStats:
         om, os_ = mean_std(o)
         pm, ps = mean_std(np.asarray(properties, np.float64))
         cm, cs = mean_std(np.asarray(coms, np.float64))
-        return cls(om, os_, pm, ps, cm, cs)
+        offset_std = 1.0
+        if offsets is not None and np.any(np.asarray(offsets)[np.asarray(valid, bool)] != 0):
+            offset_std = float(np.sqrt(np.mean(np.square(np.asarray(offsets, np.float64)[np.asarray(valid, bool)]))))
+        return cls(om, os_, pm, ps, cm, cs, offset_std)
 
     @classmethod
     def from_dataset(cls, ds, n_hidden: int = 2) -> "FeatureStats":
         """Statistics of a `sim.dataset.PushDataset` (pass the training split); the hidden label has
         `n_hidden` dimensions (`PushDataset.hidden`)."""
-        return cls.from_arrays(ds.outcomes, ds.valid, ds.properties, ds.hidden(n_hidden))
+        return cls.from_arrays(ds.outcomes, ds.valid, ds.properties, ds.hidden(n_hidden), getattr(ds, "offsets", None))
 
 
 def _const(values) -> jax.Array:
@@ -153,10 +177,20 @@ def angle_features(angle: jax.Array) -> jax.Array:
     return jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)
 
 
-def history_features(stats: FeatureStats, history: jax.Array) -> jax.Array:
-    """Network input for history rows: [..., 4] raw -> [..., 5] (cos, sin, normalised dx, dy, dyaw)."""
-    o = (history[..., 1:] - _const(stats.outcome_mean)) / _const(stats.outcome_std)
-    return jnp.concatenate([angle_features(history[..., 0]), o], axis=-1)
+def action_features(stats: FeatureStats, action: jax.Array) -> jax.Array:
+    """Network input for actions: [..., A] raw (angle[, offset]) -> [..., 2 + A - 1]
+    (cos, sin[, offset / offset_std]). For A = 1 exactly `angle_features`."""
+    feats = angle_features(action[..., 0])
+    if action.shape[-1] == 1:
+        return feats
+    return jnp.concatenate([feats, action[..., 1:] / jnp.float32(stats.offset_std)], axis=-1)
+
+
+def history_features(stats: FeatureStats, history: jax.Array, action_dim: int = ACTION_DIM) -> jax.Array:
+    """Network input for history rows: [..., A + 3] raw -> [..., 2 + A - 1 + 3] (the action's
+    features, normalised dx, dy, dyaw); the paper's rows [..., 4] -> [..., 5]."""
+    o = (history[..., action_dim:] - _const(stats.outcome_mean)) / _const(stats.outcome_std)
+    return jnp.concatenate([action_features(stats, history[..., :action_dim]), o], axis=-1)
 
 
 def property_features(stats: FeatureStats, properties: jax.Array) -> jax.Array:
@@ -175,9 +209,11 @@ def denormalize_outcome(stats: FeatureStats, g: Gaussian) -> Gaussian:
     return Gaussian(g.mean * scale + _const(stats.outcome_mean), g.std * scale)
 
 
-def make_history(angles: jax.Array, outcomes: jax.Array) -> jax.Array:
-    """History rows from angles [..., T] and outcomes [..., T, 3]: -> [..., T, 4]."""
-    return jnp.concatenate([jnp.asarray(angles)[..., None], jnp.asarray(outcomes)], axis=-1)
+def make_history(angles: jax.Array, outcomes: jax.Array, offsets: jax.Array | None = None) -> jax.Array:
+    """History rows from angles [..., T], outcomes [..., T, 3] and contact offsets [..., T] (None:
+    the paper's angle-only rows): -> [..., T, 4], or [..., T, 5] (angle, offset, dx, dy, dyaw)."""
+    action = [jnp.asarray(angles)[..., None]] + ([] if offsets is None else [jnp.asarray(offsets)[..., None]])
+    return jnp.concatenate([*action, jnp.asarray(outcomes)], axis=-1)
 
 
 def default_properties(stats: FeatureStats, properties: jax.Array | None, batch_shape) -> jax.Array:
@@ -206,8 +242,13 @@ class PNPConfig:
     min_outcome_std: float = 0.01  # decoder std is min + softplus(.), in normalised outcome units
     n_properties: int = 3  # P, length of x
     stats: FeatureStats = FeatureStats()
+    # 1: the paper's action, a push angle; 2: (angle, contact offset [m]) (issue 20). A field
+    # added after checkpoints were written: absent in them, which means 1.
+    action_dim: int = ACTION_DIM
 
     def __post_init__(self):
+        if self.action_dim not in ACTION_DIMS:
+            raise ValueError(f"PNPConfig.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
         for name in ("latent_dim", "hidden", "embed_layers", "heads", "decoder_layers", "n_properties"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PNPConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -267,17 +308,18 @@ class PNP(nnx.Module):
     def __init__(self, config: PNPConfig, *, rngs: nnx.Rngs):
         c = config
         H, P, Z = c.hidden, c.n_properties, c.latent_dim
+        A = action_feature_dim(c.action_dim)
         self.config = c
-        self.embed = MLP([_HISTORY_FEATURES + P] + [H] * c.embed_layers, rngs=rngs)
+        self.embed = MLP([A + OUTCOME_DIM + P] + [H] * c.embed_layers, rngs=rngs)
         self.blocks = nnx.List([AttentionBlock(H, c.heads, rngs=rngs) for _ in range(c.attention_layers)])
         self.norm = nnx.LayerNorm(H, rngs=rngs)
         self.latent_head = MLP([H + P + 1, H, 2 * Z], rngs=rngs)
-        decoder_in = Z + _ANGLE_FEATURES + P
+        decoder_in = Z + A + P
         if c.deterministic_path:
-            self.det_embed = MLP([_HISTORY_FEATURES + P] + [H] * c.embed_layers, rngs=rngs)
+            self.det_embed = MLP([A + OUTCOME_DIM + P] + [H] * c.embed_layers, rngs=rngs)
             self.det_blocks = nnx.List([AttentionBlock(H, c.heads, rngs=rngs) for _ in range(c.attention_layers)])
             self.det_norm = nnx.LayerNorm(H, rngs=rngs)
-            self.query_embed = MLP([_ANGLE_FEATURES + P, H, H], rngs=rngs)
+            self.query_embed = MLP([A + P, H, H], rngs=rngs)
             self.cross_attention = nnx.MultiHeadAttention(c.heads, H, decode=False, keep_rngs=False, rngs=rngs)
             decoder_in += H
         self.decoder = MLP([decoder_in] + [H] * c.decoder_layers + [2 * OUTCOME_DIM], rngs=rngs)
@@ -312,7 +354,8 @@ class PNP(nnx.Module):
         props_q = jnp.broadcast_to(props[..., None, :], (*query.shape[:-1], props.shape[-1]))
         q = self.query_embed(jnp.concatenate([query, props_q], axis=-1))
         props_k = jnp.broadcast_to(props[..., None, :], (*feats.shape[:-1], props.shape[-1]))
-        k = self.query_embed(jnp.concatenate([jnp.where(mask[..., None], feats[..., :2], 0.0), props_k], -1))
+        a = action_feature_dim(self.config.action_dim)
+        k = self.query_embed(jnp.concatenate([jnp.where(mask[..., None], feats[..., :a], 0.0), props_k], -1))
         r = self.cross_attention(q, k, values, mask=mask[..., None, None, :])
         return r * (jnp.sum(mask, axis=-1) > 0)[..., None, None].astype(r.dtype)
 
@@ -344,7 +387,9 @@ def elbo_terms(model: PNP, batch: PushBatch, context: jax.Array, key: jax.Array)
     stats, (B, K) = model.config.stats, batch.valid.shape
     valid = batch.valid.astype(bool)
     context = context.astype(bool) & valid
-    feats = history_features(stats, make_history(batch.angles, batch.outcomes))
+    A = model.config.action_dim
+    offsets = batch_offsets(batch, A)
+    feats = history_features(stats, make_history(batch.angles, batch.outcomes, offsets), A)
     props = property_features(stats, batch.properties)
     # One encoder call for both D_T and D_t.
     q = model.latent(
@@ -354,7 +399,7 @@ def elbo_terms(model: PNP, batch: PushBatch, context: jax.Array, key: jax.Array)
     q_context = Gaussian(q.mean[B:], q.std[B:])
     z = q_full.sample(key)  # [B, Z]
 
-    action = angle_features(batch.angles)  # [B, K, 2]
+    action = action_features(stats, batch_actions(batch, A))  # [B, K, 2 (+1)]
     r = model.deterministic(feats, context, props, action) if model.config.deterministic_path else None
     pred = model.outcome(
         jnp.broadcast_to(z[:, None], (B, K, z.shape[-1])),
@@ -364,6 +409,22 @@ def elbo_terms(model: PNP, batch: PushBatch, context: jax.Array, key: jax.Array)
     )
     log_lik = jnp.where(valid, pred.log_prob(normalize_outcome(stats, batch.outcomes)), 0.0)  # [B, K]
     return jnp.sum(log_lik, axis=1), kl_divergence(q_full, q_context)
+
+
+def batch_offsets(batch: PushBatch, action_dim: int) -> jax.Array | None:
+    """The batch's contact offsets [B, K] a model with ``action_dim`` reads (None for 1)."""
+    if action_dim == 1:
+        return None
+    if batch.offsets is None:
+        raise ValueError("a model with action_dim 2 needs the pushes' contact offsets (PushBatch.offsets)")
+    return batch.offsets
+
+
+def batch_actions(batch: PushBatch, action_dim: int) -> jax.Array:
+    """The batch's actions as rows [B, K, action_dim]: (angle,) or (angle, offset)."""
+    offsets = batch_offsets(batch, action_dim)
+    parts = [batch.angles[..., None]] + ([] if offsets is None else [offsets[..., None]])
+    return jnp.concatenate(parts, axis=-1)
 
 
 def sample_context(key: jax.Array, valid: jax.Array) -> jax.Array:
@@ -469,9 +530,9 @@ class PNPInference(InferenceBundle):
         return sample_outcome(self, key, history, mask, action, properties)
 
 
-def _check_history(history: jax.Array, mask: jax.Array) -> None:
+def _check_history(history: jax.Array, mask: jax.Array, action_dim: int = ACTION_DIM) -> None:
     chex.assert_rank([history, mask], [3, 2])
-    chex.assert_axis_dimension(history, 2, HISTORY_DIM)
+    chex.assert_axis_dimension(history, 2, history_dim(action_dim))
     chex.assert_equal_shape_prefix([history, mask], 2)
 
 
@@ -481,18 +542,21 @@ def encode(pnp: PNPInference, history: jax.Array, mask: jax.Array, properties: j
 
     Args:
       pnp: the model.
-      history: [B, T, 4] rows (angle, dx, dy, dyaw) in raw units (see the module docstring).
+      history: [B, T, 4] rows (angle, dx, dy, dyaw) in raw units (see the module docstring);
+        [B, T, 5] (angle, offset, dx, dy, dyaw) for a model with ``action_dim`` 2.
       mask: [B, T] True for real pushes. Any T >= 0; an all-False row gives the learned prior.
       properties: [B, P] observable x, or None for the training mean.
     Returns:
       Gaussian(mean [B, Z], std [B, Z]).
     """
-    _check_history(history, mask)
+    A = pnp.config.action_dim
+    _check_history(history, mask, A)
     stats = pnp.config.stats
     props = default_properties(stats, properties, history.shape[:1])
     chex.assert_shape(props, (history.shape[0], pnp.config.n_properties))
     return pnp.model().latent(
-        history_features(stats, jnp.asarray(history, jnp.float32)), mask.astype(bool), property_features(stats, props)
+        history_features(stats, jnp.asarray(history, jnp.float32), A), mask.astype(bool),
+        property_features(stats, props)
     )
 
 
@@ -508,28 +572,30 @@ def decode_targets(
 
     Args:
       z: [B, S, Z] latent samples.
-      actions: [B, M, 1] relative push angles [rad].
+      actions: [B, M, A] actions: relative push angles [rad] (A = 1), with contact offsets [m]
+        for a model with ``action_dim`` 2.
       properties: [B, P] or None.
-      context: (history [B, T, 4], mask [B, T]); required iff the config has a deterministic path.
+      context: (history [B, T, A + 3], mask [B, T]); required iff the config has a deterministic path.
     Returns:
       Gaussian(mean [B, S, M, 3], std [B, S, M, 3]) over raw outcomes (the std times
       ``pnp.std_scale`` where set).
     """
     chex.assert_rank([z, actions], [3, 3])
-    chex.assert_axis_dimension(actions, 2, ACTION_DIM)
+    A = pnp.config.action_dim
+    chex.assert_axis_dimension(actions, 2, A)
     chex.assert_axis_dimension(z, 2, pnp.config.latent_dim)
     chex.assert_equal_shape_prefix([z, actions], 1)
     stats, model = pnp.config.stats, pnp.model()
     (B, S, _), M = z.shape, actions.shape[1]
     props = property_features(stats, default_properties(stats, properties, (B,)))
-    act = angle_features(jnp.asarray(actions[..., 0], jnp.float32))  # [B, M, 2]
+    act = action_features(stats, jnp.asarray(actions, jnp.float32))  # [B, M, 2 (+1)]
     r = None
     if pnp.config.deterministic_path:
         if context is None:
             raise ValueError("this PNP has a deterministic path: pass context=(history, mask) to decode")
         history, mask = context
-        _check_history(history, mask)
-        r = model.deterministic(history_features(stats, history), mask.astype(bool), props, act)
+        _check_history(history, mask, A)
+        r = model.deterministic(history_features(stats, history, A), mask.astype(bool), props, act)
         r = jnp.broadcast_to(r[:, None], (B, S, M, r.shape[-1]))
     pred = model.outcome(
         jnp.broadcast_to(z[:, :, None], (B, S, M, z.shape[-1])),
@@ -631,7 +697,9 @@ def load_pnp(path: str | os.PathLike, config: PNPConfig | None = None) -> PNPInf
     if header.get("kind") != KIND:
         raise checkpoint.CheckpointError(f"checkpoint {file} holds a '{header.get('kind')}' model, expected '{KIND}'")
     stored = checkpoint.config_from_dict(PNPConfig, header.get("config"), where="config")
-    expected = checkpoint.config_to_dict(config if config is not None else stored)
+    expected = checkpoint.without_later_defaults(  # fields added since (action_dim, offset_std)
+        checkpoint.config_to_dict(config if config is not None else stored), header.get("config"),
+        checkpoint.config_to_dict(PNPConfig()))
     graphdef, template = abstract_params(stored)
     tree, _ = checkpoint.load_tree(file, {"params": template}, kind=KIND, expected_config=expected)
     return PNPInference(graphdef, tree["params"], stored)

@@ -27,7 +27,7 @@ from flax import nnx, struct
 from npdpw import checkpoint
 from npdpw.pnp import (
     ACTION_DIM,
-    HISTORY_DIM,
+    ACTION_DIMS,
     MLP,
     OUTCOME_DIM,
     FeatureStats,
@@ -35,9 +35,12 @@ from npdpw.pnp import (
     InferenceBundle,
     PushBatch,
     _const,
-    angle_features,
+    action_feature_dim,
+    action_features,
+    batch_actions,
     default_properties,
     denormalize_outcome,
+    history_dim,
     module_abstract_params,
     normalize_outcome,
     property_features,
@@ -56,8 +59,13 @@ class SupervisedConfig:
     n_properties: int = 3  # P, length of x
     stats: FeatureStats = FeatureStats()
     n_hidden: int = 2  # H, length of the hidden label: 2 (COM) or 4 (COM, friction, mass)
+    # 1: the paper's action, a push angle; 2: (angle, contact offset [m]) (issue 20); absent in
+    # checkpoints from before, which means 1.
+    action_dim: int = ACTION_DIM
 
     def __post_init__(self):
+        if self.action_dim not in ACTION_DIMS:
+            raise ValueError(f"SupervisedConfig.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
         for name in ("hidden", "layers", "n_properties", "n_hidden"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SupervisedConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -75,15 +83,16 @@ class SupervisedConfig:
 
 
 class ObservationModel(nnx.Module):
-    """MLP (cos a, sin a, normalised COM, normalised x) -> Gaussian over normalised outcomes."""
+    """MLP (cos a, sin a[, normalised offset], normalised COM, normalised x) -> Gaussian over
+    normalised outcomes."""
 
     def __init__(self, config: SupervisedConfig, *, rngs: nnx.Rngs):
         self.config = config
-        sizes = [2 + config.n_hidden + config.n_properties] + [config.hidden] * config.layers + [2 * OUTCOME_DIM]
+        sizes = [action_feature_dim(config.action_dim) + config.n_hidden + config.n_properties] + [config.hidden] * config.layers + [2 * OUTCOME_DIM]
         self.net = MLP(sizes, rngs=rngs)
 
     def __call__(self, com: jax.Array, action: jax.Array, props: jax.Array) -> Gaussian:
-        """com [..., H], angle features [..., 2], props [..., P] (normalised, same leading shape)
+        """com [..., H], action features [..., 2 (+1)], props [..., P] (normalised, same leading shape)
         -> Gaussian [..., 3] over normalised outcomes."""
         stats = self.config.stats
         com_n = (com - _const(stats.com_mean)) / _const(stats.com_std)
@@ -100,7 +109,7 @@ def nll_loss(model: ObservationModel, batch: PushBatch, key: jax.Array) -> tuple
     stats, (B, K) = model.config.stats, batch.valid.shape
     pred = model(
         jnp.broadcast_to(batch.coms[:, None], (B, K, batch.coms.shape[-1])),
-        angle_features(batch.angles),
+        action_features(stats, batch_actions(batch, model.config.action_dim)),
         jnp.broadcast_to(property_features(stats, batch.properties)[:, None], (B, K, batch.properties.shape[-1])),
     )
     valid = batch.valid.astype(bool)
@@ -137,20 +146,22 @@ def predict(
 
     Args:
       coms: [..., H] hidden-value hypotheses: COM [m] (H = 2), or COM, friction, mass (H = 4).
-      action: [..., 1] relative push angles [rad], broadcastable against coms[..., :1].
+      action: [..., A] relative push angles [rad] (A = 1), with contact offsets [m] for a model
+        with ``action_dim`` 2; broadcastable against coms[..., :1].
       properties: [..., P] broadcastable, or None for the training mean.
     Returns:
       Gaussian(mean [..., 3], std [..., 3]) over raw outcomes; ... is the broadcast leading shape.
     """
     chex.assert_axis_dimension(coms, -1, sup.config.n_hidden)
-    chex.assert_axis_dimension(action, -1, ACTION_DIM)
+    chex.assert_axis_dimension(action, -1, sup.config.action_dim)
     stats = sup.config.stats
     h = sup.config.n_hidden
     props = default_properties(stats, properties, ())
     lead = jnp.broadcast_shapes(coms.shape[:-1], action.shape[:-1], props.shape[:-1])
     pred = sup.model()(
         jnp.broadcast_to(jnp.asarray(coms, jnp.float32), (*lead, h)),
-        jnp.broadcast_to(angle_features(jnp.asarray(action[..., 0], jnp.float32)), (*lead, 2)),
+        jnp.broadcast_to(action_features(stats, jnp.asarray(action, jnp.float32)),
+                         (*lead, action_feature_dim(sup.config.action_dim))),
         jnp.broadcast_to(property_features(stats, props), (*lead, props.shape[-1])),
     )
     return denormalize_outcome(stats, pred)
@@ -166,7 +177,7 @@ def log_likelihood(
 ) -> jax.Array:
     """log p(outcome | action, x, com_i) for each of P particles.
 
-    coms [P, H], action [1], outcome [3], properties [P_x] or None -> [P] (raw units, nats).
+    coms [P, H], action [A], outcome [3], properties [P_x] or None -> [P] (raw units, nats).
     """
     chex.assert_rank([coms, action, outcome], [2, 1, 1])
     chex.assert_shape(outcome, (OUTCOME_DIM,))
@@ -183,7 +194,7 @@ def log_likelihood_batch(
 ) -> jax.Array:
     """`log_likelihood` for B independent filters at once.
 
-    coms [B, P, H], action [B, 1], outcome [B, 3], properties [B, P_x] or None -> [B, P].
+    coms [B, P, H], action [B, A], outcome [B, 3], properties [B, P_x] or None -> [B, P].
     """
     chex.assert_rank([coms, action, outcome], [3, 2, 2])
     chex.assert_equal_shape_prefix([coms, action, outcome], 1)
@@ -201,13 +212,15 @@ def history_log_likelihood(
 ) -> jax.Array:
     """sum_t mask_t log p(o_t | a_t, x, com_i): the log importance weight of each particle.
 
-    coms [P, H], history [T, 4] (angle, dx, dy, dyaw), mask [T], properties [P_x] or None -> [P].
+    coms [P, H], history [T, A + 3] (angle[, offset], dx, dy, dyaw), mask [T], properties [P_x]
+    or None -> [P].
     """
+    A = sup.config.action_dim
     chex.assert_rank([coms, history, mask], [2, 2, 1])
-    chex.assert_axis_dimension(history, 1, HISTORY_DIM)
+    chex.assert_axis_dimension(history, 1, history_dim(A))
     history = jnp.where(mask[:, None], history, 0.0)  # padded rows may hold anything
-    pred = predict(sup, coms[:, None], history[None, :, :1], properties)  # [P, T, 3]
-    ll = pred.log_prob(history[None, :, 1:])
+    pred = predict(sup, coms[:, None], history[None, :, :A], properties)  # [P, T, 3]
+    ll = pred.log_prob(history[None, :, A:])
     return jnp.sum(jnp.where(mask[None, :], ll, 0.0), axis=-1)
 
 
@@ -219,7 +232,7 @@ def sample(
     action: jax.Array,
     properties: jax.Array | None = None,
 ) -> jax.Array:
-    """One outcome per particle: coms [P, H], action [1], properties [P_x] or None -> [P, 3]."""
+    """One outcome per particle: coms [P, H], action [A], properties [P_x] or None -> [P, 3]."""
     chex.assert_rank([coms, action], [2, 1])
     return predict(sup, coms, action[None], properties).sample(key)
 
@@ -249,9 +262,11 @@ def load_supervised(path: str | os.PathLike, config: SupervisedConfig | None = N
     if header.get("kind") != KIND:
         raise checkpoint.CheckpointError(f"checkpoint {file} holds a '{header.get('kind')}' model, expected '{KIND}'")
     stored = checkpoint.config_from_dict(SupervisedConfig, header.get("config"), where="config")
-    expected = checkpoint.config_to_dict(config if config is not None else stored)
-    if "n_hidden" not in (header.get("config") or {}) and expected.get("n_hidden") == 2:
-        expected.pop("n_hidden")  # checkpoints from before the object family: the COM only
+    # Fields added since: n_hidden (the object family; 2, the COM only), action_dim and offset_std
+    # (the contact offset; 1 and 1.0, the paper's angle-only pushes).
+    expected = checkpoint.without_later_defaults(
+        checkpoint.config_to_dict(config if config is not None else stored), header.get("config"),
+        checkpoint.config_to_dict(SupervisedConfig()))
     graphdef, template = abstract_params(stored)
     tree, _ = checkpoint.load_tree(file, {"params": template}, kind=KIND, expected_config=expected)
     return SupervisedInference(graphdef, tree["params"], stored)

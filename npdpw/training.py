@@ -87,6 +87,9 @@ class DataConfig:
     seed: int = 0  # simulator seed when generating
     val_fraction: float = 0.1  # held-out objects for validation (and `evaluate.py context`)
     sim_preset: str = "default"  # `sim.config.PRESETS` name the data is generated with
+    # Commanded contact offsets (issue 20): uniform in [-f, f] x `sim.push.offset_bound` per push
+    # (`sim.datagen.generate`'s offset_fraction); 0: the paper's pushes through the centre.
+    offset_fraction: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,6 +141,28 @@ PRESETS: dict[str, Preset] = {
         # PFT-DPW's model, so it gets 5x the steps (about 2.5 min).
         supervised_train=TrainConfig(steps=30000, batch_size=32, learning_rate=1e-3, warmup_steps=200),
     ),
+    # The action with a contact offset (issue 20): both models read (angle, offset); the default
+    # block, architecture and schedule, on pushes whose line runs up to 0.8 of the contacted
+    # face's reach off the centre (`sim.push.offset_bound`).
+    "offset": Preset(
+        name="offset",
+        data=DataConfig(path="data/pushes_offset.npz", offset_fraction=0.8),
+        pnp=pnp.PNPConfig(action_dim=2),
+        supervised=supervised.SupervisedConfig(action_dim=2),
+        pnp_train=TrainConfig(steps=12000, batch_size=32, learning_rate=1e-3, warmup_steps=300),
+        supervised_train=TrainConfig(steps=6000, batch_size=32, learning_rate=1e-3, warmup_steps=200),
+    ),
+    # For tests and smoke runs of the offset action: "tiny" with (angle, offset) actions.
+    "tiny_offset": Preset(
+        name="tiny_offset",
+        data=DataConfig(path="data/pushes_tiny_offset.npz", n_objects=48, n_pushes=10, val_fraction=0.25,
+                        offset_fraction=0.8),
+        pnp=pnp.PNPConfig(latent_dim=3, hidden=16, embed_layers=1, attention_layers=1, heads=2, decoder_layers=2,
+                          action_dim=2),
+        supervised=supervised.SupervisedConfig(hidden=16, layers=2, action_dim=2),
+        pnp_train=TrainConfig(steps=30, batch_size=8, learning_rate=3e-3, warmup_steps=5),
+        supervised_train=TrainConfig(steps=30, batch_size=8, learning_rate=3e-3, warmup_steps=5),
+    ),
 }
 
 
@@ -188,10 +213,16 @@ def split_objects(n_objects: int, val_fraction: float, seed: int) -> tuple[np.nd
 def dataset_fingerprint(ds) -> str:
     """sha256 over the dataset's arrays (not its config): identifies the data a model saw. The
     hidden dynamics (friction, mass) count only for an object family (they are constant otherwise,
-    and fingerprints from before the family existed stay valid)."""
+    and fingerprints from before the family existed stay valid), the contact offsets only where
+    some are non-zero."""
     h = hashlib.sha256()
     family = isinstance(ds.config, dict) and ds.config.get("sim", {}).get("family") is not None
-    for name in ("angles", "outcomes", "valid", "coms", "properties") + (("dynamics",) if family else ()):
+    # The commanded contact offsets (issue 20) count only where some are non-zero, so angle-only
+    # datasets keep their fingerprints.
+    offsets = getattr(ds, "offsets", None)
+    with_offsets = offsets is not None and bool(np.any(np.asarray(offsets) != 0))
+    for name in (("angles", "outcomes", "valid", "coms", "properties") + (("dynamics",) if family else ())
+                 + (("offsets",) if with_offsets else ())):
         a = np.ascontiguousarray(getattr(ds, name))
         h.update(f"{name}{a.dtype.str}{a.shape}".encode())
         h.update(a.tobytes())
@@ -200,8 +231,17 @@ def dataset_fingerprint(ds) -> str:
 
 def check_data_for_preset(ds, preset: Preset) -> None:
     """ValueError when a preset whose supervised model reads all hidden values (the object family)
-    is given a dataset without a family, whose friction and mass never vary."""
+    is given a dataset without a family, whose friction and mass never vary, or when the preset's
+    action (angle, or angle and contact offset) is not the data's."""
     family = isinstance(ds.config, dict) and ds.config.get("sim", {}).get("family") is not None
+    has_offsets = bool(getattr(ds, "has_offsets", False))
+    if preset.pnp.action_dim == 2 and not has_offsets:
+        raise ValueError(f"preset {preset.name!r} learns from (angle, contact offset) actions, but every push of this "
+                         f"dataset runs through the centre (generate one with `python -m sim.datagen "
+                         f"--offset-fraction 0.8`)")
+    if preset.pnp.action_dim == 1 and has_offsets:
+        raise ValueError(f"preset {preset.name!r} learns from push angles alone, but this dataset's pushes have "
+                         f"contact offsets (train it with --preset offset)")
     if preset.supervised.n_hidden > 2 and not family:
         raise ValueError(f"preset {preset.name!r} learns from friction and mass as well as the COM, but this "
                          f"dataset's objects have no family (generate one with `python -m sim.datagen --preset "
@@ -217,6 +257,7 @@ def to_batch(ds, n_hidden: int = 2) -> pnp.PushBatch:
         valid=jnp.asarray(ds.valid, bool),
         coms=jnp.asarray(ds.hidden(n_hidden), jnp.float32),
         properties=jnp.asarray(ds.properties, jnp.float32),
+        offsets=None if getattr(ds, "offsets", None) is None else jnp.asarray(ds.offsets, jnp.float32),
     )
 
 
