@@ -66,8 +66,8 @@ class ContextEvalConfig:
 class EvalData(NamedTuple):
     """N objects, C context pushes and M target pushes each (raw units)."""
 
-    history: jax.Array  # [N, C, 4] context pool rows (angle, dx, dy, dyaw)
-    actions: jax.Array  # [N, M, 1] target push angles
+    history: jax.Array  # [N, C, 4] context pool rows (angle, dx, dy, dyaw); [N, C, 5] with offsets
+    actions: jax.Array  # [N, M, 1] target push angles; [N, M, 2] (angle, offset) with offsets
     outcomes: jax.Array  # [N, M, 3] target outcomes
     target_mask: jax.Array  # [N, M] bool
     properties: jax.Array  # [N, P]
@@ -78,7 +78,9 @@ def prepare(ds, objects: np.ndarray, max_context: int, seed: int, max_objects: i
             n_hidden: int = 2) -> EvalData:
     """Context pools and targets of `objects` of a `PushDataset` (see the module docstring).
 
-    Objects with fewer than max_context + 1 valid pushes are left out.
+    Objects with fewer than max_context + 1 valid pushes are left out. A dataset with contact
+    offsets (`PushDataset.has_offsets`, issue 20) gives rows and actions with the offset after the
+    angle, for models with ``action_dim`` 2.
     """
     rng = np.random.default_rng([seed, 0xC0])
     rows, masks, keep = [], [], []
@@ -99,13 +101,15 @@ def prepare(ds, objects: np.ndarray, max_context: int, seed: int, max_objects: i
     if not keep:
         raise ValueError(f"no object has more than {max_context} valid pushes")
     keep, order, valid = np.asarray(keep), np.stack(rows), np.stack(masks)
-    angles = np.take_along_axis(ds.angles[keep], order, 1)
+    angles = np.take_along_axis(ds.angles[keep], order, 1)[..., None]  # [N, K, 1]
+    if getattr(ds, "has_offsets", False):  # (angle, offset)
+        angles = np.concatenate([angles, np.take_along_axis(ds.offsets[keep], order, 1)[..., None]], -1)
     outcomes = np.take_along_axis(ds.outcomes[keep], order[..., None], 1)
     c = max_context
     f = lambda a: jnp.asarray(a, jnp.float32)
     return EvalData(
-        history=f(np.concatenate([angles[:, :c, None], outcomes[:, :c]], -1)),
-        actions=f(angles[:, c:, None]),
+        history=f(np.concatenate([angles[:, :c], outcomes[:, :c]], -1)),
+        actions=f(angles[:, c:]),
         outcomes=f(outcomes[:, c:]),
         target_mask=jnp.asarray(valid[:, c:]),
         properties=f(ds.properties[keep]),
@@ -199,7 +203,8 @@ def particle_filter_metrics(
     def one(args):
         history, actions, outcomes, tm, props, parts = args
         # log p(o_t | a_t, com_i) of each context push: [P, C]; log weights after n pushes: [C + 1, P].
-        ctx = sup_lib.predict(sup, parts[:, None], history[None, :, :1], props).log_prob(history[None, :, 1:])
+        a = sup.config.action_dim
+        ctx = sup_lib.predict(sup, parts[:, None], history[None, :, :a], props).log_prob(history[None, :, a:])
         logw = jnp.concatenate([jnp.zeros((1, parts.shape[0])), jnp.cumsum(ctx, axis=1).T], axis=0)
         logw = jax.nn.log_softmax(logw, axis=-1)  # [C + 1, P]
         pred = sup_lib.predict(sup, parts[:, None], actions[None], props)  # [P, M, 3]

@@ -120,3 +120,11 @@ def test_the_offset_preset_trains_on_offset_data_and_refuses_angle_only_data(tmp
     assert net.config.action_dim == 2 and sup.config.action_dim == 2
     valid = ds.valid
     assert net.config.stats.offset_std == pytest.approx(float(np.sqrt(np.mean(ds.offsets[valid] ** 2))), rel=0.5)
+    # the context study runs on offset data: rows and actions carry the offset
+    from npdpw import context_eval
+
+    data = context_eval.prepare(ds, np.arange(6), 2, 0)
+    assert data.history.shape[-1] == 5 and data.actions.shape[-1] == 2
+    cfg = context_eval.ContextEvalConfig(max_context=2, latent_samples=2, particles=8, goal_context=2)
+    res = context_eval.evaluate_context(net, sup, ds, np.arange(6), cfg)
+    assert all(np.isfinite(res["curves"][k]["nll"]).all() for k in ("pnp_mean", "true_com", "pf"))
