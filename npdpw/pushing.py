@@ -2,7 +2,12 @@
 
 The problem (paper Section IV): a block at pose (x, y, yaw) on a `sim.tables.Table`; an action is
 one push, a *world-frame* angle in [0, 2 pi) (the paper samples actions uniformly in world
-coordinates); the models see the angle relative to the block, ``angle_wrap(action - yaw)``. A push
+coordinates); the models see the angle relative to the block, ``angle_wrap(action - yaw)``. With
+models trained on the contact-offset action (``action_dim`` 2, issue 20) an action is (world
+angle, offset [m]): the push line runs ``offset`` across itself from the block's centre
+(`sim.push`), sampled uniform in [-f, f] x `sim.push.offset_bound` at the belief's yaw with f =
+``PushProblem.offset_fraction``; the models read (relative angle, offset). The action's size
+follows the models (`Models.action_dim`); angle-only models plan exactly as before. A push
 observation is the new world pose, composed from the block-frame outcome (dx, dy, dyaw) a model
 predicts (`sim.push.compose`). The reward of a transition is Eq. 1 at the new pose
 (`Table.reward`); a belief is terminal when the block is off the table or in the goal.
@@ -14,23 +19,25 @@ Belief models (each implements `npdpw.search.BeliefModel`; ``params`` is the net
     from the cached q, one outcome from the decoder and appends the push to the history.
   * `pft_model` (PFT-DPW): a weighted particle set over (pose, COM) with the supervised model as
     generative model and likelihood (`npdpw.search.particles`), the same filter on real pushes.
-    The oracle is the same model with one particle at the true COM.
+    The oracle is the same model with one particle at the true COM; ``centred`` (the baseline of
+    what a belief is worth) the same with one particle at the centred COM (0, 0), whatever the
+    block: the search assuming a uniform block.
 For an object family (`sim.config.FamilyConfig`) each trial has its own object: the agents
 condition on its observable properties x (half extents) through ``params`` = `Conditioned(network,
 x)`, and PFT-DPW's particles span every hidden value (COM, friction, mass) with a uniform prior
 (`sim.objects.hidden_prior_box`). With one block, ``params`` is the bare network, as before.
 Rollouts (Algorithm 1's Rollout at a new node) run ``rollout_depth`` pushes from the new belief
 under the same model (NPT: with one z drawn from the child's q; PFT: from one sampled particle),
-either greedy (the best of ``rollout_candidates`` random angles by predicted mean reward) or
+either greedy (the best of ``rollout_candidates`` random actions by predicted mean reward) or
 uniformly random.
 
 Agents (what the closed-loop experiment calls) share one small interface::
 
-  agent = make_agent("npt", table, models, budget=1.0)     # or pft10/pft30/pft100/oracle/greedy/random
+  agent = make_agent("npt", table, models, budget=1.0)     # or pft10/pft30/pft100/oracle/centred/greedy/random
   state = agent.reset(key, pose, true_com)                 # true_com is read by the oracle only
                                                            # (an object family: the object row [7])
-  decision = agent.act(key, state)                         # Decision: action, simulations, time
-  state = agent.observe(key, state, decision.action, observed_pose)
+  decision = agent.act(key, state)                         # Decision: action, offset, simulations, time
+  state = agent.observe(key, state, decision.action, observed_pose, decision.offset)
 """
 
 from __future__ import annotations
@@ -53,10 +60,11 @@ from npdpw.search import particles as pf
 from npdpw.search.base import Transition
 from sim import objects as sim_objects
 from sim.config import SimConfig, angle_wrap
-from sim.push import block_frame_outcome, compose
+from sim.push import block_frame_outcome, compose, offset_bound
 from sim.tables import DISTANCE_WEIGHT, GOAL_REWARD, Table
 
 TWO_PI = 2.0 * math.pi
+ACTION_DIMS = (1, 2)  # (world angle,) as the paper; (world angle, contact offset [m]), issue 20
 ROLLOUT_POLICIES = ("greedy", "random")
 LEAF_VALUES = ("none", "euclidean", "geodesic")
 
@@ -97,6 +105,14 @@ class PushProblem:
         outcome sd by the factor fitted on closed-loop pushes and stored with the checkpoint
         (`npdpw.pnp.load_calibration`; `make_agent` applies it, `Models.pnp_std_scale`). False, or
         a checkpoint without one: the decoder as trained (every sweep before issue 18's fix).
+      offset_fraction: f in [0, 1]: with 2-D actions a sampled offset is uniform in
+        [-f, f] x `offset_bound` at the belief pose's yaw (``com_range`` as the block's half
+        extents). 0.8, the data's (`sim.datagen --offset-fraction`): the models saw no offset beyond
+        it, and 20% of the reach is the slack that keeps an offset planned at the observed yaw
+        within the face at the true one (a yaw error under about 0.14 rad for a square block).
+        Unused with 1-D actions.
+      action_dim: 1: an action is a world angle [1] (the paper); 2: (world angle, offset [m])
+        [2]. `make_agent` sets it from the models (`Models.action_dim`).
     """
 
     table: Table
@@ -110,20 +126,26 @@ class PushProblem:
     leaf_speed: float = 0.1
     observed_start: bool = False
     decoder_calibration: bool = False
+    offset_fraction: float = 0.8
+    action_dim: int = 1
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
             raise TypeError(f"PushProblem.table must be a sim.tables.Table, got {type(self.table).__name__}")
         self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra,
-                           self.leaf_value, self.leaf_speed, self.observed_start, self.decoder_calibration)
+                           self.leaf_value, self.leaf_speed, self.observed_start, self.decoder_calibration,
+                           self.offset_fraction)
+        if self.action_dim not in ACTION_DIMS:
+            raise ValueError(f"PushProblem.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
         object.__setattr__(self, "leaf_speed", float(self.leaf_speed))
+        object.__setattr__(self, "offset_fraction", float(self.offset_fraction))
         if not (0.0 < self.discount <= 1.0):
             raise ValueError(f"PushProblem.discount must be in (0, 1], got {self.discount!r}")
         object.__setattr__(self, "com_range", tuple(float(v) for v in self.com_range))
 
     @staticmethod
     def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
-                      leaf_speed=0.1, observed_start=False, decoder_calibration=False) -> None:
+                      leaf_speed=0.1, observed_start=False, decoder_calibration=False, offset_fraction=0.8) -> None:
         """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
         if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
             raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
@@ -142,6 +164,10 @@ class PushProblem:
             raise ValueError(f"PushProblem.observed_start must be true or false, got {observed_start!r}")
         if not isinstance(decoder_calibration, bool):
             raise ValueError(f"PushProblem.decoder_calibration must be true or false, got {decoder_calibration!r}")
+        if not (isinstance(offset_fraction, (int, float)) and not isinstance(offset_fraction, bool)
+                and 0.0 <= offset_fraction <= 1.0):
+            raise ValueError(f"PushProblem.offset_fraction must be a number in [0, 1] (of the contacted face's reach), "
+                             f"got {offset_fraction!r}")
 
     def reward(self, pose: jax.Array) -> jax.Array:
         """Eq. 1 at poses [..., 3] -> [...]."""
@@ -155,6 +181,26 @@ class PushProblem:
     def random_angles(self, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
         """World push angles uniform in [0, 2 pi)."""
         return jax.random.uniform(key, shape, jnp.float32, 0.0, TWO_PI)
+
+    def offset_bound(self, rel: jax.Array) -> jax.Array:
+        """The contacted face's reach [...] at relative angles ``rel`` [...]: `sim.push.offset_bound`
+        of the block's half extents ``com_range``."""
+        return offset_bound(jnp.asarray(self.com_range, jnp.float32), rel)
+
+    def random_actions(self, key: jax.Array, yaw: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+        """World actions [*shape, A] for a block at yaw ``yaw`` (broadcast against ``shape``).
+
+        A = 1: ``random_angles(key, (*shape, 1))``, the paper's draw, bit for bit. A = 2: (angle
+        uniform in [0, 2 pi), offset uniform in [-f, f] x `offset_bound` (angle - yaw)) with f =
+        ``offset_fraction``, angle and offset from two keys split from ``key``.
+        """
+        if self.action_dim == 1:
+            return self.random_angles(key, (*shape, 1))
+        k_a, k_o = jax.random.split(key)
+        angles = self.random_angles(k_a, shape)
+        u = jax.random.uniform(k_o, shape, jnp.float32, -1.0, 1.0)
+        offsets = self.offset_fraction * u * self.offset_bound(angles - yaw)  # the bound has period pi: no wrap
+        return jnp.stack([angles, offsets], axis=-1)
 
     def leaf(self, pose: jax.Array) -> jax.Array:
         """Cost-to-go heuristic V(pose) at poses [..., 3] -> [...] (0 with ``leaf_value`` "none").
@@ -193,10 +239,11 @@ class PushProblem:
         ``pose`` [3] (one belief, no batch); it stops at a terminal pose, and where it stops short
         of one it adds gamma^pushes `leaf` (pose).
 
-        ``predict(pose [3], angles [K]) -> Gaussian(mean [K, 3], std [K, 3])`` gives the model's
-        block-frame outcomes of K world-angle pushes from ``pose``. The greedy policy picks the
-        angle whose mean outcome has the best Eq. 1 reward (plus gamma `leaf` with a leaf value),
-        then samples that outcome.
+        ``predict(pose [3], actions) -> Gaussian(mean [K, 3], std [K, 3])`` gives the model's
+        block-frame outcomes of K pushes from ``pose``: world angles [K] (``action_dim`` 1) or
+        world actions [K, 2] (angle, offset; `random_actions` at the pose's yaw). The greedy policy
+        picks the action whose mean outcome has the best Eq. 1 reward (plus gamma `leaf` with a
+        leaf value), then samples that outcome.
         """
         live0 = ~self.terminal(pose)
         if self.rollout_depth == 0:
@@ -209,7 +256,10 @@ class PushProblem:
             key, i = xs
             active = live if steps is None else live & (i < steps)
             k_a, k_o = jax.random.split(key)
-            g = predict(pose, self.random_angles(k_a, (k,)))
+            if self.action_dim == 1:
+                g = predict(pose, self.random_angles(k_a, (k,)))
+            else:
+                g = predict(pose, self.random_actions(k_a, pose[2], (k,)))
             if k > 1:  # one-hot select (cheaper than a gather under vmap on CPU)
                 score = self.greedy_score(compose(pose[None], g.mean))
                 pick = jax.nn.one_hot(jnp.argmax(score), k, dtype=g.mean.dtype)
@@ -274,6 +324,29 @@ def conditioned(net, properties):
     return net if properties is None else Conditioned(net, properties)
 
 
+def relative_actions(actions: jax.Array, yaw: jax.Array) -> jax.Array:
+    """What the models read of world actions [..., 2] (angle, offset) at yaws [...]: (relative
+    angle ``angle_wrap(angle - yaw)``, offset) [..., 2]. (Angle-only actions keep their own,
+    older expression at each call site, so their computation is unchanged.)"""
+    return jnp.stack([angle_wrap(actions[..., 0] - yaw), actions[..., 1]], axis=-1)
+
+
+def _action_dim(model) -> int:
+    """``action_dim`` of a network or a `Conditioned` one."""
+    return split_params(model)[0].config.action_dim
+
+
+def _offset_arg(action_dim: int, offset) -> float | None:
+    """The offset an observed push passes on: None for angle-only actions (ValueError if it is not
+    0: an angle-only model cannot read it), a float for 2-D ones."""
+    if action_dim == 1:
+        if offset is not None and float(offset) != 0.0:
+            raise ValueError(f"an angle-only planner (action_dim 1) was given a push with offset {float(offset):g} m; "
+                             "its models read the angle only (train them with train.py --preset offset)")
+        return None
+    return 0.0 if offset is None else float(offset)
+
+
 # ----------------------------------------------------------------------------------------------
 # NPT-DPW: the belief is the history, q(z | history) cached per node.
 
@@ -281,31 +354,34 @@ def conditioned(net, properties):
 class NPTBelief(NamedTuple):
     """One NPT-DPW belief (a batch adds a leading [B] axis to every field).
 
-    ``history`` rows are (relative angle, dx, dy, dyaw) as the PNP reads them (`npdpw.pnp`).
+    ``history`` rows are (relative angle, dx, dy, dyaw) as the PNP reads them (`npdpw.pnp`), or
+    (relative angle, offset, dx, dy, dyaw) for a PNP with ``action_dim`` 2 (`npdpw.pnp.history_dim`).
     """
 
     pose: jax.Array  # [3] world pose (x, y, yaw) of the block
-    history: jax.Array  # [H, 4] pushes so far (the first H; rows past the mask are zeros)
+    history: jax.Array  # [H, 4 or 5] pushes so far (the first H; rows past the mask are zeros)
     mask: jax.Array  # [H] bool real rows
     z_mean: jax.Array  # [Z] q(z | history) from the PNP encoder, cached at node creation
     z_std: jax.Array  # [Z]
 
 
 def _append(history: jax.Array, mask: jax.Array, row: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Write ``row`` [4] at the first free slot of one history [H, 4] (dropped when it is full)."""
+    """Write ``row`` [R] at the first free slot of one history [H, R] (dropped when it is full)."""
     slot = jnp.arange(mask.shape[0]) == jnp.sum(mask)
     return jnp.where(slot[:, None], row[None], history), mask | slot
 
 
 def empty_belief(pnp: pnp_lib.PNPInference, pose, capacity: int) -> NPTBelief:
-    """An `NPTBelief` at ``pose`` [3] with no pushes yet and room for ``capacity`` of them."""
-    return npt_belief(pnp, jnp.asarray(pose, jnp.float32), jnp.zeros((capacity, 4), jnp.float32),
+    """An `NPTBelief` at ``pose`` [3] with no pushes yet and room for ``capacity`` of them (rows of
+    `npdpw.pnp.history_dim` of the PNP's ``action_dim``: 4, or 5 with the offset)."""
+    rows = pnp_lib.history_dim(_action_dim(pnp))
+    return npt_belief(pnp, jnp.asarray(pose, jnp.float32), jnp.zeros((capacity, rows), jnp.float32),
                       jnp.zeros((capacity,), bool))
 
 
 @jax.jit
 def npt_belief(pnp: pnp_lib.PNPInference, pose: jax.Array, history: jax.Array, mask: jax.Array) -> NPTBelief:
-    """An `NPTBelief` from a pose [3] and a history [H, 4] with mask [H] (encodes q(z | history));
+    """An `NPTBelief` from a pose [3] and a history [H, 4 or 5] with mask [H] (encodes q(z | history));
     ``pnp`` is a `PNPInference` or a `Conditioned` one."""
     net, x = split_params(pnp)
     q = pnp_lib.encode(net, history[None], mask[None], _rows(x, 1))
@@ -321,7 +397,8 @@ class NPTBeliefModel:
     just before the node's first expansion, so leaves (most nodes) never pay for the encoder.
     ``step`` draws one z from the parent's cached q, one outcome from the decoder, appends the
     push to the history, and rolls out with the same z. The PNP must not have a deterministic
-    path (the step uses z alone, as Algorithm 1).
+    path (the step uses z alone, as Algorithm 1). Actions are world angles [B, 1], or (angle,
+    offset) [B, 2] with ``problem.action_dim`` 2 (the PNP's ``action_dim``).
     """
 
     problem: PushProblem
@@ -333,9 +410,9 @@ class NPTBeliefModel:
         return belief._replace(z_mean=q.mean, z_std=q.std)
 
     def step(self, pnp, key, belief: NPTBelief, action, depth=None) -> Transition:
-        """B prepared beliefs (leaves [B, ...]), actions [B, 1] world angles, remaining depths [B]
-        of the new beliefs (None: 0) -> `Transition` (observation [B, 3]: the new pose). The
-        child's q is the parent's until it is prepared."""
+        """B prepared beliefs (leaves [B, ...]), actions [B, A] (world angle[, offset]), remaining
+        depths [B] of the new beliefs (None: 0) -> `Transition` (observation [B, 3]: the new pose).
+        The child's q is the parent's until it is prepared."""
         net, x = split_params(pnp)
         if net.config.deterministic_path:
             raise ValueError("NPT-DPW needs a PNP without a deterministic path")
@@ -343,9 +420,10 @@ class NPTBeliefModel:
         k_z, k_o, k_r = jax.random.split(key, 3)
         z = belief.z_mean + belief.z_std * jax.random.normal(k_z, belief.z_mean.shape)  # one z ~ q(z | h)
         rel = angle_wrap(action[:, 0] - belief.pose[:, 2])
-        outcome = pnp_lib.decode(net, z, rel[:, None], _rows(x, b)).sample(k_o)  # o ~ p(o | a, z)
+        act = rel[:, None] if self.problem.action_dim == 1 else jnp.concatenate([rel[:, None], action[:, 1:]], axis=1)
+        outcome = pnp_lib.decode(net, z, act, _rows(x, b)).sample(k_o)  # o ~ p(o | a, z)
         pose = compose(belief.pose, outcome)
-        row = jnp.concatenate([rel[:, None], outcome], axis=1)
+        row = jnp.concatenate([act, outcome], axis=1)
         history, mask = jax.vmap(_append)(belief.history, belief.mask, row)
         new = belief._replace(pose=pose, history=history, mask=mask)
         steps = pf.rollout_steps(self.problem.rollout_depth, self.problem.rollout_extra, depth, b)
@@ -353,8 +431,12 @@ class NPTBeliefModel:
         return Transition(pose, self.problem.reward(pose), new, self.problem.terminal(pose), value)
 
     def sample_actions(self, pnp, key, belief: NPTBelief, num: int):
-        """[B, num, 1] world angles uniform in [0, 2 pi) (the paper's action sampling)."""
-        return self.problem.random_angles(key, (belief.pose.shape[0], num, 1))
+        """[B, num, A] actions: world angles uniform in [0, 2 pi) (the paper's action sampling), with
+        offsets uniform in the face's reach at each belief's yaw for A = 2 (`PushProblem.random_actions`)."""
+        b = belief.pose.shape[0]
+        if self.problem.action_dim == 1:
+            return self.problem.random_angles(key, (b, num, 1))
+        return self.problem.random_actions(key, belief.pose[:, 2:3], (b, num))
 
     def _rollout(self, pnp, key, z, pose, steps):
         """Rollout of ``steps`` pushes from one pose [3] with latent z [Z] (the sample that
@@ -362,8 +444,12 @@ class NPTBeliefModel:
 
         net, x = split_params(pnp)
 
-        def predict(pose, angles):
-            g = pnp_lib.decode_targets(net, z[None, None], angle_wrap(angles - pose[2])[None, :, None], _rows(x, 1))
+        def predict(pose, actions):  # world angles [K], or actions [K, 2]
+            if self.problem.action_dim == 1:
+                rel = angle_wrap(actions - pose[2])[None, :, None]
+            else:
+                rel = relative_actions(actions, pose[2])[None]
+            g = pnp_lib.decode_targets(net, z[None, None], rel, _rows(x, 1))
             return pnp_lib.Gaussian(g.mean[0, 0], g.std[0, 0])
 
         return self.problem.rollout(key, pose, predict, steps)
@@ -384,16 +470,26 @@ class NPTRootBeliefModel(NPTBeliefModel):
 
 def _sup_predict(sup, com, rel):
     """p(o | a, x, com) for one hidden vector [H] (the COM, or COM, friction, mass) and relative
-    angles [K] -> Gaussian [K, 3]; ``sup`` is a `SupervisedInference` or a `Conditioned` one."""
+    angles [K] (or relative actions [K, 2]: angle, offset) -> Gaussian [K, 3]; ``sup`` is a
+    `SupervisedInference` or a `Conditioned` one."""
     net, x = split_params(sup)
-    return sup_lib.predict(net, com[None], rel[:, None], x)
+    return sup_lib.predict(net, com[None], rel[:, None] if rel.ndim == 1 else rel, x)
+
+
+def _model_action(problem: PushProblem, a: jax.Array, yaw: jax.Array) -> jax.Array:
+    """The models' input [1] or [1, 2] of one world action ``a`` [A] at ``yaw``: the relative angle
+    [1] (``action_dim`` 1, `_sup_predict` adds the action axis) or (relative angle, offset) [1, 2]."""
+    rel = angle_wrap(a[0] - yaw)
+    return rel[None] if problem.action_dim == 1 else jnp.stack([rel, a[1]])[None]
 
 
 def pft_model(problem: PushProblem) -> ParticleModel:
     """The `ParticleModel` of PFT-DPW: state (x, y, yaw, com_x, com_y), params a `SupervisedInference`.
 
     The observed pose fixes a particle's pose (``propagate``); its COM never changes, and its weight
-    is the supervised likelihood of the block-frame outcome the observation implies.
+    is the supervised likelihood of the block-frame outcome the observation implies. Actions are
+    [A]: a world angle, or (world angle, offset) with ``problem.action_dim`` 2; every particle of
+    a belief is at the same pose, so proposals take the first particle's yaw.
     """
     return _pft_model(problem)
 
@@ -401,14 +497,13 @@ def pft_model(problem: PushProblem) -> ParticleModel:
 @functools.lru_cache(maxsize=None)
 def _pft_model(problem: PushProblem) -> ParticleModel:
     def generate(sup, key, s, a):
-        rel = angle_wrap(a[0] - s[2])
-        out = _sup_predict(sup, s[3:], rel[None]).sample(key)[0]
+        out = _sup_predict(sup, s[3:], _model_action(problem, a, s[2])).sample(key)[0]
         pose = compose(s[:3], out)
         return jnp.concatenate([pose, s[3:]]), pose
 
     def log_likelihood(sup, s, a, s2, o):
-        rel = angle_wrap(a[0] - s[2])
-        return _sup_predict(sup, s[3:], rel[None]).log_prob(block_frame_outcome(s[:3], o)[None])[0]
+        act = _model_action(problem, a, s[2])
+        return _sup_predict(sup, s[3:], act).log_prob(block_frame_outcome(s[:3], o)[None])[0]
 
     def propagate(sup, key, s, a, o):
         return jnp.concatenate([o.astype(s.dtype), s[3:]])
@@ -420,14 +515,20 @@ def _pft_model(problem: PushProblem) -> ParticleModel:
         return problem.terminal(s[:3])
 
     def sample_action(sup, key, belief):
-        return problem.random_angles(key, (1,))
+        if problem.action_dim == 1:
+            return problem.random_angles(key, (1,))
+        return problem.random_actions(key, belief.particles[0, 2], ())
 
     def rollout_action(sup, key, s):
         if problem.rollout_policy == "random" or problem.rollout_candidates == 1:
-            return problem.random_angles(key, (1,))
-        angles = problem.random_angles(key, (problem.rollout_candidates,))
-        mean = _sup_predict(sup, s[3:], angle_wrap(angles - s[2])).mean
-        return angles[jnp.argmax(problem.greedy_score(compose(s[None, :3], mean)))][None]
+            return problem.random_angles(key, (1,)) if problem.action_dim == 1 else problem.random_actions(key, s[2], ())
+        if problem.action_dim == 1:
+            angles = problem.random_angles(key, (problem.rollout_candidates,))
+            mean = _sup_predict(sup, s[3:], angle_wrap(angles - s[2])).mean
+            return angles[jnp.argmax(problem.greedy_score(compose(s[None, :3], mean)))][None]
+        actions = problem.random_actions(key, s[2], (problem.rollout_candidates,))  # [K, 2]
+        mean = _sup_predict(sup, s[3:], relative_actions(actions, s[2])).mean
+        return actions[jnp.argmax(problem.greedy_score(compose(s[None, :3], mean)))]
 
     def leaf_value(sup, s):
         return problem.leaf(s[:3])
@@ -465,12 +566,21 @@ def pft_observation_model(problem: PushProblem, obs_xy_std: float, obs_yaw_std: 
     """`pft_model` whose likelihood is that of a real, closed-loop transition: the supervised
     Gaussian widened by the start pose's observation noise (`start_noise_variance`). PFT-DPW's
     update on a real push uses it (``PushProblem.observed_start``); the tree keeps `pft_model`,
-    whose simulated pushes start from the particle's exact pose."""
+    whose simulated pushes start from the particle's exact pose. With 2-D actions the derivative
+    is in the relative angle only, at the commanded offset: the start's yaw noise turns the push's
+    angle in the block frame, while the offset is commanded across the push line from the
+    observed centre, whose position noise (1 mm) the dx, dy terms already count."""
 
     def log_likelihood(sup, s, a, s2, o):
         rel = angle_wrap(a[0] - s[2])
+        if problem.action_dim == 1:
+            def predict(r):
+                return _sup_predict(sup, s[3:], r[None])
+        else:
+            def predict(r):
+                return _sup_predict(sup, s[3:], jnp.stack([r, a[1]])[None])
         # one prediction and its derivative in the relative angle (only the mean's is used)
-        pred, dpred = jax.jvp(lambda r: _sup_predict(sup, s[3:], r[None]), (rel,), (jnp.ones_like(rel),))
+        pred, dpred = jax.jvp(predict, (rel,), (jnp.ones_like(rel),))
         mean, std = pred.mean[0], pred.std[0]
         var = std * std + start_noise_variance(mean, dpred.mean[0], obs_xy_std, obs_yaw_std)
         return pnp_lib.Gaussian(mean, jnp.sqrt(var)).log_prob(block_frame_outcome(s[:3], o))
@@ -514,6 +624,16 @@ class Models(NamedTuple):
     sim: SimConfig
     pnp_std_scale: tuple[float, float, float] | None = None  # the run's decoder calibration, if any
 
+    @property
+    def action_dim(self) -> int:
+        """The push action the models read: 1 (angle) or 2 (angle, offset; issue 20). ValueError
+        when the PNP and the supervised model read different ones."""
+        dims = sorted({m.config.action_dim for m in (self.pnp, self.sup) if m is not None})
+        if len(dims) > 1:
+            raise ValueError(f"the run's PNP and supervised models read different push actions (action_dim "
+                             f"{self.pnp.config.action_dim} and {self.sup.config.action_dim}); train both on one dataset")
+        return dims[0] if dims else 1
+
     def planner_pnp(self, problem: "PushProblem") -> pnp_lib.PNPInference | None:
         """The PNP a planner on ``problem`` uses: with the decoder sd factor where
         ``problem.decoder_calibration`` is set and the run has one."""
@@ -548,6 +668,13 @@ class Decision(NamedTuple):
     num_simulations: int  # search simulations run (0 for the baselines without search)
     elapsed: float  # planning wall-clock seconds
     plan: PlanResult | None = None  # the search's result (None for the baselines)
+    offset: float = 0.0  # commanded contact offset [m] (`sim.push`); 0 for angle-only planners
+
+
+def _decision(action, num_simulations: int, elapsed: float, plan: PlanResult | None = None) -> Decision:
+    """A `Decision` from a planned action [A] (world angle[, offset]) or a scalar angle."""
+    a = np.ravel(np.asarray(action))
+    return Decision(float(a[0]), num_simulations, elapsed, plan, float(a[1]) if a.shape[0] > 1 else 0.0)
 
 
 # The planners draw their randomness from XLA's RngBitGenerator ("unsafe_rbg") instead of the
@@ -595,12 +722,15 @@ ALG1_DPW = DPWConfig(
     final_action="visits", batch_size=64, pad_to_batch_size=True,
 )
 ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0,
-                    leaf_value="none", leaf_speed=0.1, observed_start=True, decoder_calibration=True)
+                    leaf_value="none", leaf_speed=0.1, observed_start=True, decoder_calibration=True,
+                    offset_fraction=0.8)
 # observed_start (issue 18): both presets widen PFT-DPW's closed-loop likelihood by the start
 # pose's observation noise; sweeps before issue 18 ran without (``--search observed_start=false``).
 # decoder_calibration (issue 18): both presets widen the PNP decoder's sd by the checkpoint's
 # closed-loop factor (checkpoints/default: 1.07 / 1.10 / 1.08, fitted on seed 1's sweeps);
 # sweeps before ran without (``--search decoder_calibration=false``).
+# offset_fraction (issue 20): the share of the face's reach 2-D actions sample offsets in (the
+# offset data's 0.8); angle-only planners do not read it.
 # "lookahead" (issue 17; tuned on seed 1, judged on seeds 0 and 2, README "A planner that looks
 # further"): the same search with a table-aware cost-to-go where a rollout stops (the geodesic
 # leaf value, `PushProblem.leaf`), which the search also returns at its depth limit; a 5-push
@@ -653,24 +783,33 @@ class NPTAgent:
             self._compiled = True
         return belief
 
+    @property
+    def action_dim(self) -> int:
+        return self.problem.action_dim
+
     def act(self, key, belief: NPTBelief) -> Decision:
         res = self.planner.plan(self.params, planner_key(key), belief)
-        return Decision(float(res.action[0]), res.num_simulations, res.elapsed, res)
+        return _decision(res.action, res.num_simulations, res.elapsed, res)
 
-    def observe(self, key, belief: NPTBelief, action: float, pose) -> NPTBelief:
+    def observe(self, key, belief: NPTBelief, action: float, pose, offset: float = 0.0) -> NPTBelief:
         """Add the real push (if fewer than ``max_history`` are kept) and move to the observed pose."""
-        return npt_observe(self.params, belief, action, pose, self.max_history)
+        return npt_observe(self.params, belief, action, pose, self.max_history, offset)
 
 
-def npt_observe(pnp, belief: NPTBelief, action: float, pose, max_history: int) -> NPTBelief:
-    """The history belief after a real push: kept if fewer than ``max_history`` are, then re-encoded."""
-    return _npt_observe(pnp, belief, jnp.float32(action), jnp.asarray(pose, jnp.float32), max_history)
+def npt_observe(pnp, belief: NPTBelief, action: float, pose, max_history: int, offset: float | None = None) -> NPTBelief:
+    """The history belief after a real push: kept if fewer than ``max_history`` are, then re-encoded.
+    ``offset`` [m]: the push's commanded offset, read by a PNP with ``action_dim`` 2 (None: 0);
+    an angle-only PNP refuses a non-zero one."""
+    off = _offset_arg(_action_dim(pnp), offset)
+    return _npt_observe(pnp, belief, jnp.float32(action), jnp.asarray(pose, jnp.float32), max_history,
+                        None if off is None else jnp.float32(off))
 
 
 @functools.partial(jax.jit, static_argnames="max_history")
-def _npt_observe(pnp, belief: NPTBelief, action, pose, max_history: int) -> NPTBelief:
+def _npt_observe(pnp, belief: NPTBelief, action, pose, max_history: int, offset=None) -> NPTBelief:
     rel = angle_wrap(action - belief.pose[2])
-    row = jnp.concatenate([rel[None], block_frame_outcome(belief.pose, pose)])
+    act = rel[None] if offset is None else jnp.stack([rel, offset])
+    row = jnp.concatenate([act, block_frame_outcome(belief.pose, pose)])
     keep = jnp.sum(belief.mask) < max_history
     history, mask = _append(belief.history, belief.mask, row)
     history = jnp.where(keep, history, belief.history)
@@ -679,7 +818,9 @@ def _npt_observe(pnp, belief: NPTBelief, action, pose, max_history: int) -> NPTB
 
 
 class PFTAgent:
-    """PFT-DPW with ``num_particles`` COM particles (or the oracle: one particle at the true COM).
+    """PFT-DPW with ``num_particles`` COM particles (or the oracle: one particle at the true COM;
+    or ``centred``: one particle at the centred COM (0, 0) whatever the true one, the search that
+    assumes a uniform block; for an object family COM 0 and the prior's mid friction and mass).
 
     Between plans the belief is compacted to the active particles, rounded up to a power of four
     (each size compiles once per table: at most 5 sizes for 100 particles), so switched-off
@@ -689,14 +830,16 @@ class PFTAgent:
     def __init__(self, problem: PushProblem, sup: sup_lib.SupervisedInference, num_particles: int = 100,
                  dpw: DPWConfig | None = None, budget: float | None = None,
                  filter_config: ParticleFilterConfig = ParticleFilterConfig(), oracle: bool = False,
-                 compact: bool = True, sim: SimConfig | None = None):
+                 compact: bool = True, sim: SimConfig | None = None, centred: bool = False):
         if num_particles < 1:
             raise ValueError(f"num_particles must be >= 1, got {num_particles}")
+        if oracle and centred:
+            raise ValueError("a PFTAgent is the oracle (the true COM) or centred (COM 0), not both")
         self.problem, self.sup = problem, sup
         self.sim = sim or SimConfig()
         self.params = sup  # Conditioned on the trial's object for a family (reset)
-        self.num_particles = 1 if oracle else int(num_particles)
-        self.oracle, self.compact = oracle, compact
+        self.num_particles = 1 if oracle or centred else int(num_particles)
+        self.oracle, self.centred, self.compact = oracle, centred, compact
         self.filter_config = filter_config
         self.config = _planner_config(dpw, budget)
         self.belief_model = pft_belief_model(problem, filter_config)
@@ -704,8 +847,12 @@ class PFTAgent:
         self.observation_model = (pft_observation_model(problem, float(noise.obs_xy_std), float(noise.obs_yaw_std))
                                   if problem.observed_start else self.belief_model.model)  # the real push's likelihood
         self.planner = DPWPlanner(self.belief_model, self.config)
-        self.name = "oracle" if oracle else f"pft{self.num_particles}"
+        self.name = "oracle" if oracle else "centred" if centred else f"pft{self.num_particles}"
         self._compiled: set[int] = set()
+
+    @property
+    def action_dim(self) -> int:
+        return self.problem.action_dim
 
     def reset(self, key, pose, true_com=None) -> pf.ParticleBelief:
         x = object_properties(self.sim, true_com)
@@ -715,6 +862,13 @@ class PFTAgent:
                 raise ValueError("the oracle needs the true COM")
             hidden = np.ravel(np.asarray(true_com, np.float64))
             coms = jnp.asarray(hidden if x is None else hidden[sim_objects.HIDDEN], jnp.float32).reshape(1, -1)
+        elif self.centred:  # a uniform block: COM (0, 0); a family's friction and mass at the prior's middle
+            coms = jnp.zeros((1, 2), jnp.float32)
+            if x is not None:
+                lo, hi = sim_objects.hidden_prior_box(self.sim, np.asarray(x))
+                mid = 0.5 * (lo + hi)
+                mid[:2] = 0.0
+                coms = jnp.asarray(mid, jnp.float32).reshape(1, -1)
         elif x is not None:
             coms = uniform_hidden(key, self.num_particles, self.sim, x)
         else:
@@ -735,23 +889,31 @@ class PFTAgent:
 
     def act(self, key, belief: pf.ParticleBelief) -> Decision:
         res = self.planner.plan(self.params, planner_key(key), belief)
-        return Decision(float(res.action[0]), res.num_simulations, res.elapsed, res)
+        return _decision(res.action, res.num_simulations, res.elapsed, res)
 
-    def observe(self, key, belief: pf.ParticleBelief, action: float, pose) -> pf.ParticleBelief:
-        """The filter update on the real push: every particle moves to the observed pose, reweighted."""
-        new = pf.update(self.params, key, belief, jnp.asarray([action], jnp.float32), jnp.asarray(pose, jnp.float32),
+    def observe(self, key, belief: pf.ParticleBelief, action: float, pose, offset: float = 0.0) -> pf.ParticleBelief:
+        """The filter update on the real push (world angle ``action``, commanded ``offset`` [m] with
+        2-D actions): every particle moves to the observed pose, reweighted."""
+        off = _offset_arg(self.problem.action_dim, offset)
+        a = [action] if off is None else [action, off]
+        new = pf.update(self.params, key, belief, jnp.asarray(a, jnp.float32), jnp.asarray(pose, jnp.float32),
                         model=self.observation_model, config=self.filter_config)
         return self._ready(new)
 
 
 class RandomAgent:
-    """Uniformly random world push angles: the floor of the comparison."""
+    """Uniformly random world push angles: the floor of the comparison (with 2-D actions each with
+    an offset uniform in [-f, f] x the face's reach at the pose's yaw, drawn after the angle)."""
 
     name = "random"
 
     def __init__(self, problem: PushProblem):
         self.problem = problem
         self._rng = np.random.default_rng(0)
+
+    @property
+    def action_dim(self) -> int:
+        return self.problem.action_dim
 
     def reset(self, key, pose, true_com=None):
         seed = 0 if key is None else int(np.asarray(jax.random.key_data(planner_key(key))).view(np.uint32)[1])
@@ -761,15 +923,20 @@ class RandomAgent:
     def act(self, key, pose) -> Decision:
         t0 = time.perf_counter()
         a = float(self._rng.uniform(0.0, TWO_PI))
-        return Decision(a, 0, time.perf_counter() - t0)
+        if self.problem.action_dim == 1:
+            return Decision(a, 0, time.perf_counter() - t0)
+        bound = float(offset_bound(np.asarray(self.problem.com_range), a - float(pose[2])))
+        off = self.problem.offset_fraction * bound * float(self._rng.uniform(-1.0, 1.0))
+        return Decision(a, 0, time.perf_counter() - t0, offset=off)
 
-    def observe(self, key, pose, action, new_pose):
+    def observe(self, key, pose, action, new_pose, offset: float = 0.0):
         return np.asarray(new_pose, np.float32)
 
 
 class GreedyAgent:
-    """One-step greedy on the PNP belief: the best of ``candidates`` random angles by the Eq. 1
-    reward averaged over ``samples`` (z, outcome) draws; the same history belief as NPT-DPW."""
+    """One-step greedy on the PNP belief: the best of ``candidates`` random actions (angles, or
+    (angle, offset) with 2-D actions, `PushProblem.random_actions`) by the Eq. 1 reward averaged
+    over ``samples`` (z, outcome) draws; the same history belief as NPT-DPW."""
 
     name = "greedy"
 
@@ -784,29 +951,40 @@ class GreedyAgent:
         self.params = conditioned(self.pnp, object_properties(self.sim, true_com))
         return empty_belief(self.params, pose, self.max_history)
 
+    @property
+    def action_dim(self) -> int:
+        return self.problem.action_dim
+
     def act(self, key, belief: NPTBelief) -> Decision:
         t0 = time.perf_counter()
-        a = float(_greedy(self.problem, self.params, key, belief, self.candidates, self.samples))
-        return Decision(a, 0, time.perf_counter() - t0)
+        a = np.asarray(_greedy(self.problem, self.params, key, belief, self.candidates, self.samples))
+        return _decision(a, 0, time.perf_counter() - t0)
 
-    def observe(self, key, belief, action, pose) -> NPTBelief:
-        return npt_observe(self.params, belief, action, pose, self.max_history)
+    def observe(self, key, belief, action, pose, offset: float = 0.0) -> NPTBelief:
+        return npt_observe(self.params, belief, action, pose, self.max_history, offset)
 
 
 @functools.partial(jax.jit, static_argnames=("problem", "candidates", "samples"))
 def _greedy(problem: PushProblem, pnp, key, belief: NPTBelief, candidates: int, samples: int):
+    """The best world angle [] (or action [2] with 2-D actions) of ``candidates`` random ones."""
     k_a, k_z, k_o = jax.random.split(key, 3)
-    angles = problem.random_angles(k_a, (candidates,))
+    if problem.action_dim == 1:
+        angles = problem.random_angles(k_a, (candidates,))
+    else:
+        angles = problem.random_actions(k_a, belief.pose[2], (candidates,))  # [K, 2] actions
     z = belief.z_mean + belief.z_std * jax.random.normal(k_z, (samples, belief.z_mean.shape[0]))
-    rel = angle_wrap(angles - belief.pose[2])
+    if problem.action_dim == 1:
+        rel = angle_wrap(angles - belief.pose[2])[None, :, None]
+    else:
+        rel = relative_actions(angles, belief.pose[2])[None]
     net, x = split_params(pnp)
-    g = pnp_lib.decode_targets(net, z[None], rel[None, :, None], _rows(x, 1))  # [1, S, K, 3]
+    g = pnp_lib.decode_targets(net, z[None], rel, _rows(x, 1))  # [1, S, K, 3]
     out = g.sample(k_o)[0]
     poses = compose(jnp.broadcast_to(belief.pose, out.shape), out)
     return angles[jnp.argmax(jnp.mean(problem.reward(poses), axis=0))]
 
 
-PLANNERS = ("npt", "pft10", "pft30", "pft100", "oracle", "greedy", "random", "nptroot")
+PLANNERS = ("npt", "pft10", "pft30", "pft100", "oracle", "centred", "greedy", "random", "nptroot")
 # `pft<N>rs`: PFT-DPW whose filter resamples (ESS < P/2) with 3 mm COM jitter, in the tree and on
 # real pushes. Held-out filter accuracy (benchmarks/bench_resampling.py): after 10 pushes the
 # posterior-mean COM error falls from 22 to 10 mm with 10 particles, 12 to 5 mm with 30 and 6 to
@@ -860,12 +1038,18 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                *, search: str | None = None, rollout_depth: int = _UNSET, rollout_policy: str = _UNSET,
                rollout_candidates: int = _UNSET, rollout_extra: int | None = _UNSET, leaf_value: str = _UNSET,
                leaf_speed: float = _UNSET, observed_start: bool = _UNSET, decoder_calibration: bool = _UNSET,
-               max_history: int = 10,
+               offset_fraction: float = _UNSET, max_history: int = 10,
                filter_config: ParticleFilterConfig = ParticleFilterConfig()):
     """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
-    ``oracle``, ``greedy``, ``random``, ``nptroot`` (NPT-DPW with the root's q(z | h) at every
-    depth: the ablation of the in-tree belief update), or ``<npt|oracle|pft<N>>cem``: that
-    planner's belief with open-loop CEM over push sequences instead of the tree (`npdpw.shooting`).
+    ``oracle``, ``centred`` (the oracle's search with its one particle at COM (0, 0): a planner
+    that assumes a uniform block, the baseline of what a belief is worth), ``greedy``, ``random``,
+    ``nptroot`` (NPT-DPW with the root's q(z | h) at every depth: the ablation of the in-tree
+    belief update), or ``<npt|oracle|pft<N>>cem``: that planner's belief with open-loop CEM over
+    push sequences instead of the tree (`npdpw.shooting`; angle-only actions).
+
+    The action follows the models (`Models.action_dim`): world angles, or (world angle, offset)
+    for models trained on contact offsets (``offset_fraction``: the share of the face's reach the
+    offsets are sampled in); an object family with offsets is refused.
 
     ``search`` names the search settings (`SEARCH_PRESETS`: "lookahead", the default, or "alg1",
     the paper's Algorithm 1); ``dpw`` replaces its `DPWConfig` and the rollout keywords
@@ -877,15 +1061,20 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
     given = {k: v for k, v in dict(rollout_depth=rollout_depth, rollout_policy=rollout_policy,
                                    rollout_candidates=rollout_candidates, rollout_extra=rollout_extra,
                                    leaf_value=leaf_value, leaf_speed=leaf_speed,
-                                   observed_start=observed_start,
-                                   decoder_calibration=decoder_calibration).items() if v is not _UNSET}
+                                   observed_start=observed_start, decoder_calibration=decoder_calibration,
+                                   offset_fraction=offset_fraction).items() if v is not _UNSET}
     base = shooting.base_name(name)
     if base is not None:  # <tree planner>cem: the same belief, CEM over push sequences instead of the tree
         return shooting.CEMAgent(make_agent(base, table, models, budget, dpw, search=search, **given,
                                             max_history=max_history, filter_config=filter_config))
     base_dpw, base_rollout = search_settings(None if search is None else {"preset": search})
     dpw = base_dpw if dpw is None else dpw
-    problem = PushProblem(table, models.sim.com_range, discount=dpw.discount, **{**base_rollout, **given})
+    action_dim = models.action_dim
+    if action_dim == 2 and models.sim.family is not None:
+        raise ValueError(f"planner {name!r}: contact-offset actions (action_dim 2) are not supported for an object "
+                         "family (each object's face reach differs); use a single-block run")
+    problem = PushProblem(table, models.sim.com_range, discount=dpw.discount, action_dim=action_dim,
+                          **{**base_rollout, **given})
 
     def need(model, what):
         if model is None:
@@ -899,6 +1088,8 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                         update_in_tree=name == "npt")
     if name == "oracle":
         return PFTAgent(problem, need(models.sup, "supervised"), 1, dpw, budget, filter_config, oracle=True, sim=sim)
+    if name == "centred":
+        return PFTAgent(problem, need(models.sup, "supervised"), 1, dpw, budget, filter_config, sim=sim, centred=True)
     n = parse_pft(name)
     if n is not None:
         fcfg = RESAMPLING_FILTER if name.endswith("rs") else filter_config

@@ -12,7 +12,9 @@ Every iteration is one jitted, vmapped call over the population; a simulation is
 
 It is open loop: a sequence does not react to the outcomes of its own pushes (the tree does), and
 the belief is not updated along it. The agents keep their beliefs: `CEMAgent` wraps an NPT-DPW or
-PFT-DPW agent and replaces only its ``act``.
+PFT-DPW agent and replaces only its ``act``. It plans angle-only pushes: a base agent on
+contact-offset models (``action_dim`` 2, issue 20) is refused (the per-push distribution would
+need an offset dimension bounded by the face's reach at each simulated yaw).
 """
 
 from __future__ import annotations
@@ -139,6 +141,9 @@ class CEMAgent:
             raise TypeError(f"config must be a CEMConfig, got {type(config).__name__}")
         from npdpw.pushing import NPTAgent
 
+        if base.problem.action_dim != 1:
+            raise ValueError(f"planner {base.name}cem: CEM plans angle-only pushes, but these models read "
+                             "(angle, offset) actions (action_dim 2); use the tree planners")
         self.base, self.cem = base, config
         self.kind = "npt" if isinstance(base, NPTAgent) else "pft"
         self.name = f"{base.name}cem"
@@ -161,8 +166,12 @@ class CEMAgent:
             self._compiled = True
         return belief
 
-    def observe(self, key, belief, action, pose):
-        return self.base.observe(key, belief, action, pose)
+    @property
+    def action_dim(self) -> int:
+        return 1
+
+    def observe(self, key, belief, action, pose, offset: float = 0.0):
+        return self.base.observe(key, belief, action, pose, offset)
 
     def _iterate(self, key, belief, first, mean=None, std=None):
         h = self.cem.horizon
