@@ -177,10 +177,19 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "1 and 5 s, 30 trials, about 25 min; all three plan with the paper's Algorithm 1, search "
                         "preset alg1; lookahead: the default planners, search preset lookahead, on strip, ring and "
                         "sim/tables_json/bend.json, npt pft30 oracle greedy, 1000 simulations per push in the "
-                        "MuJoCo C world, 16 trials, about 3 min); the flags below override it")
+                        "MuJoCo C world, 16 trials, about 3 min; offset: the action (angle, contact offset), the "
+                        "models of checkpoints/offset (train.py --preset offset), open strip ring bend, oracle npt "
+                        "pft30 pft100 centred greedy, search preset lookahead, 1000 simulations per push in the "
+                        "MuJoCo C world, 16 trials). The action follows the checkpoint: models trained on contact "
+                        "offsets plan (world angle, offset [m]), the offset sampled uniform in +-0.8 (search setting "
+                        "offset_fraction) of the contacted face's reach hx|sin r| + hy|cos r| at the block's relative "
+                        "angle r, and results.jsonl records each push's offset; the paper's checkpoints plan the "
+                        "angle only. The flags below override the preset")
     p.add_argument("--maps", nargs="+", metavar="TABLE", help=f"tables ({', '.join(TABLE_NAMES)} or a JSON file)")
     p.add_argument("--planners", nargs="+", metavar="NAME",
-                   help="planners: npt, pft<N> (e.g. pft10 pft30 pft100; pft<N>rs resamples), oracle, greedy, random")
+                   help="planners: npt, pft<N> (e.g. pft10 pft30 pft100; pft<N>rs resamples), oracle, centred (the "
+                        "oracle's search with its one particle at COM (0, 0): a planner that assumes a uniform block), "
+                        "greedy, random")
     p.add_argument("--budgets", nargs="+", type=_positive_float, metavar="B",
                    help="planning budgets per push, in --budget-unit, which must be given with them (the presets "
                         "count in paper-s: quick, paper, family, or simulations: lookahead)")
@@ -200,7 +209,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "rollout_extra=0 leaf_value=geodesic (DPWConfig fields and rollout_depth / rollout_policy / "
                         "rollout_candidates / rollout_extra / leaf_value / leaf_speed / observed_start / "
                         "decoder_calibration (false: the PNP decoder's sd as trained, as every sweep before issue 18's "
-                        "fix; true, the presets': times the checkpoint's pnp/calibration.json); values are "
+                        "fix; true, the presets': times the checkpoint's pnp/calibration.json) / offset_fraction (with "
+                        "offset models: the share of the face's reach offsets are sampled in, default 0.8); values are "
                         "JSON: numbers, true/false, null, or text; repeated --search options add up)")
     p.add_argument("--fall-test", choices=FALL_TESTS,
                    help="when the block fell off: com (default: its centre of mass left the table, so it tips over "
@@ -257,6 +267,7 @@ def run_run(args: argparse.Namespace) -> int:
                             budget_unit=args.budget_unit, trials=args.trials, seed=args.seed,
                             max_steps=args.max_steps, engine=args.engine, checkpoint=args.checkpoint,
                             search=dict(args.search) if args.search else None, fall_test=args.fall_test)
+    experiment.check_preset_checkpoint(args.preset, cfg)  # a preset's own models not trained yet: say how
     out = args.out or os.path.join("out", args.preset)
     workers = experiment.default_workers(args.preset) if args.workers is None and not args.ray else (args.workers or 0)
     prepared = experiment.prepare_sweep(cfg, out)  # checkpoint and folder checked before anything is written

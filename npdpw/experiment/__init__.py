@@ -41,7 +41,8 @@ Everything public is importable from ``npdpw.experiment``.
 """
 
 from npdpw.experiment.config import (BUDGET_UNITS, DEFAULT_CHECKPOINT, ENGINES, FALL_TESTS, PAPER_TABLE_I, PRESET_WORKERS,
-                                     PRESETS, TABLE_NAMES, ExperimentConfig, TrialSpec, checkpoint_fingerprint,
+                                     PRESETS, TABLE_NAMES, ExperimentConfig, TrialSpec, check_preset_checkpoint,
+                                     checkpoint_fingerprint,
                                      default_workers, paper_batch_size, paper_simulations, preset, record_key,
                                      resolve_engine)
 from npdpw.experiment.folder import (CONFIG, RESULTS, VERSION, FolderError, ResultsFolder, config_document,

@@ -26,7 +26,9 @@ class ExperimentConfig:
       tables: what `sim.tables.get_table` loads: open, strip, ring, or a JSON file's path. Trials
         and records use each table's name (`table_names`); two entries with one name (the same
         table twice, or two tables sharing a name) are refused.
-      planners: agent names (`npdpw.pushing.make_agent`: npt, pft<N>, oracle, greedy, random).
+      planners: agent names (`npdpw.pushing.make_agent`: npt, pft<N>, oracle, centred, greedy,
+        random). The push action they plan follows the checkpoint's models: world angles, or
+        (angle, contact offset) for a run trained on offsets (config.json's ``action_dim``).
       budgets: planning budget per push, in ``budget_unit`` (seconds of the planner's clock, or
         search simulations).
       trials: trials per table x planner x budget (trial i of a table is the same block for all).
@@ -162,10 +164,16 @@ class ExperimentConfig:
 # floor), budgets and trial count, in paper-equivalent budgets; `--budget-unit seconds` for
 # real time on this machine. family: the object family (`sim.config.box_family`, checkpoints
 # trained by `train.py --preset box_family`): every trial a new box with hidden COM, friction and
-# mass; NPT-DPW against PFT-DPW(10 / 30 / 100) at paper budgets 1 and 5 s.
+# mass; NPT-DPW against PFT-DPW(10 / 30 / 100) at paper budgets 1 and 5 s. offset (issue 20): the
+# action (angle, contact offset) with the models of checkpoints/offset (`train.py --preset
+# offset`), the lookahead search at 1,000 simulations per push in the MuJoCo C world on the four
+# tables, 16 blocks each; beside the oracle and greedy, ``centred`` (the same search on the
+# supervised model at COM (0, 0)) shows what a belief over the COM is worth when the planner can
+# choose where to push. The other presets keep the paper's action: their checkpoints are angle-only.
 # Worker processes a preset runs on by default (capped at the usable cores; 0: in this process).
-PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2, "lookahead": 2}
+PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2, "lookahead": 2, "offset": 2}
 FAMILY_CHECKPOINT = "checkpoints/box_family"
+OFFSET_CHECKPOINT = "checkpoints/offset"
 BEND_TABLE = "sim/tables_json/bend.json"
 ALG1 = {"preset": "alg1"}
 PRESETS: dict[str, dict[str, Any]] = {
@@ -178,7 +186,25 @@ PRESETS: dict[str, dict[str, Any]] = {
                    search=ALG1),
     "lookahead": dict(tables=("strip", "ring", BEND_TABLE), planners=("npt", "pft30", "oracle", "greedy"),
                       budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco"),
+    "offset": dict(tables=("open", "strip", "ring", BEND_TABLE),
+                   planners=("oracle", "npt", "pft30", "pft100", "centred", "greedy"),
+                   budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
+                   checkpoint=OFFSET_CHECKPOINT, search={"preset": "lookahead"}),
 }
+
+
+# How a preset's own checkpoint is made, for the error when it is not there yet.
+PRESET_TRAINING = {"family": f"python train.py --preset box_family --out {FAMILY_CHECKPOINT}",
+                   "offset": f"python train.py --preset offset --out {OFFSET_CHECKPOINT}"}
+
+
+def check_preset_checkpoint(name: str, config: ExperimentConfig) -> None:
+    """ValueError (one line) when preset ``name`` runs on its own checkpoint and that folder does not
+    exist yet, saying how to train it."""
+    if name in PRESET_TRAINING and config.checkpoint == PRESETS[name].get("checkpoint") and not os.path.isdir(
+            config.checkpoint):
+        raise ValueError(f"the {name} preset plans with the models of {config.checkpoint}, which does not exist yet: "
+                         f"train them with `{PRESET_TRAINING[name]}`, or pass --run RUN")
 
 
 def parse_setting(s: str) -> tuple[str, Any]:
@@ -266,8 +292,9 @@ PAPER_TABLE_I = {
     "pft100": (30.2, 322.2, 977.1),
 }
 # Planners the paper did not run: the oracle gets NPT-DPW's count (the most any planner got, so the
-# oracle stays the ceiling at equal compute); greedy and random do not search.
-PAPER_SAME_AS = {"oracle": "npt", "nptroot": "npt"}
+# oracle stays the ceiling at equal compute), and so does ``centred`` (the oracle's one-particle
+# search); greedy and random do not search.
+PAPER_SAME_AS = {"oracle": "npt", "nptroot": "npt", "centred": "npt"}
 PAPER_NO_SEARCH = ("greedy", "random")
 
 
@@ -277,7 +304,7 @@ def paper_simulations(planner: str, seconds: float) -> int:
     Piecewise linear in the budget through (0 s, 0) and Table I's points at 1, 5 and 10 s, the
     5-10 s segment extended beyond 10 s; rounded, at least 1 (0 for greedy and random, which do not
     search). 0.5 / 2 / 3 s give NPT-DPW 163 / 817 / 1,308, PFT-DPW(100) 15 / 103 / 176.
-    ``pft<N>rs`` is priced as ``pft<N>``; the oracle as NPT-DPW. ValueError for other planners.
+    ``pft<N>rs`` is priced as ``pft<N>``; the oracle and centred as NPT-DPW. ValueError for other planners.
     """
     if planner in PAPER_NO_SEARCH:
         return 0
@@ -285,7 +312,7 @@ def paper_simulations(planner: str, seconds: float) -> int:
     base = PAPER_SAME_AS.get(base, base)
     if base not in PAPER_TABLE_I:
         raise ValueError(f"the paper budget unit has no simulation count for planner {planner!r}: "
-                         f"its Table I has {', '.join(PAPER_TABLE_I)} (and oracle, greedy, random)")
+                         f"its Table I has {', '.join(PAPER_TABLE_I)} (and oracle, centred, greedy, random)")
     if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
         raise ValueError(f"a paper budget must be seconds > 0, got {seconds!r}")
     xs, ys = (0.0, *PAPER_SECONDS), (0.0, *PAPER_TABLE_I[base])

@@ -21,7 +21,14 @@ class FolderError(ValueError):
 
 
 # Rollout keywords added after folders were written, at the values that reproduce those folders.
-LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": False, "decoder_calibration": False}
+LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": False, "decoder_calibration": False,
+                  "offset_fraction": 0.8}
+
+
+def action_dim(config_doc: dict[str, Any]) -> int:
+    """The push action a folder's planners ran: 1 (world angle) or 2 (angle, contact offset);
+    config.json's ``action_dim``, absent (1) in folders from before issue 20."""
+    return int(config_doc.get("action_dim", 1))
 
 
 def _filters_real_pushes(planner: str) -> bool:
@@ -78,6 +85,11 @@ class ResultsFolder:
         theirs = read_config(self.path)
         theirs_exp = {**LEGACY_EXPERIMENT, **theirs.get("experiment", {})}  # folders from before `search`, `fall_test`
         mine_exp = config_doc["experiment"]
+        if action_dim(theirs) != action_dim(config_doc):
+            names = {1: "world angle", 2: "angle and contact offset"}
+            raise FolderError(f"{self.path} holds another experiment (action_dim, the push action: "
+                              f"{action_dim(config_doc)} ({names.get(action_dim(config_doc), '?')}) here, {action_dim(theirs)} "
+                              f"({names.get(action_dim(theirs), '?')}) in the folder); use another --out")
         if "dpw" in theirs and "rollout" in theirs:
             # The search settings that ran, not how they were named: {} in a folder from before the
             # defaults changed means that day's defaults, which its config.json resolved.
@@ -90,6 +102,8 @@ class ResultsFolder:
                     d.pop("observed_start", None)
             for d in (theirs_rollout, mine_rollout):  # what counts is the factor it resolved to, below
                 d.pop("decoder_calibration", None)
+                if action_dim(config_doc) == 1:  # angle-only planners sample no offsets
+                    d.pop("offset_fraction", None)
             diff = diff or _first_difference(theirs_rollout, mine_rollout)
             if diff is None and any(_reads_decoder(p) for p in mine_exp.get("planners", ())):
                 theirs_scale, mine_scale = decoder_std_scale(theirs), decoder_std_scale(config_doc)
@@ -178,8 +192,9 @@ def latest_by_trial(records: Iterable[dict[str, Any]]) -> dict[tuple, dict[str, 
 
 
 def config_document(config: ExperimentConfig) -> dict[str, Any]:
-    """What config.json holds: the experiment (compared on resume), checkpoint fingerprint, and
-    for the record the simulator config of the models and the search settings."""
+    """What config.json holds: the experiment (compared on resume), checkpoint fingerprint, the push
+    action (``action_dim``, compared on resume), and for the record the simulator config of the
+    models and the search settings."""
     from npdpw import pushing
 
     models = pushing.load_models(config.checkpoint)
@@ -195,6 +210,9 @@ def config_document(config: ExperimentConfig) -> dict[str, Any]:
         "version": VERSION,
         "experiment": config.to_dict(),
         "checkpoint_fingerprint": checkpoint_fingerprint(config.checkpoint),
+        # The push action the models read and the planners plan (compared on resume): 1 the world
+        # angle (the paper), 2 (angle, contact offset [m]) with offsets recorded per push.
+        "action_dim": models.action_dim,
         "sim": models_sim.to_dict(),
         "dpw": dpw.to_dict(),
         "rollout": rollout,

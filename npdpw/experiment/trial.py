@@ -51,7 +51,7 @@ class World:
         self.cfg, self.engine = sim_cfg, engine
         self._engine = None  # the MuJoCo C engine (its native rollout threads), closed by `close`
         if engine == "mjx":
-            self._push = lambda *a: push.push_batch(sim_cfg, *a[:3], noise=a[3])
+            self._push = lambda *a, offsets=None: push.push_batch(sim_cfg, *a[:3], noise=a[3], offsets=offsets)
         else:
             self._engine = push.CEngine(sim_cfg, nthread=1)
             self._push = self._engine.push
@@ -63,14 +63,29 @@ class World:
             self._engine = None
             self._push = None
 
-    def push(self, key, pose: np.ndarray, angle: float, com: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    def push(self, key, pose: np.ndarray, angle: float, com: np.ndarray,
+             offset: float | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
         """(true pose [3], observed pose [3], valid) after pushing the block at ``pose`` along ``angle``;
-        ``com`` is the true COM [2] or, for an object family, the object row [7]."""
+        ``com`` is the true COM [2] or, for an object family, the object row [7].
+
+        ``offset`` [m]: the commanded contact offset of a 2-D action (None: the angle-only push, the
+        old code path). A planner bounds it by the face's reach at the yaw it observed; the world
+        clips it to the reach at the true yaw (`sim.push.offset_bound`), which only differs for a
+        yaw error beyond the planner's slack (`PushProblem.offset_fraction`). Not for families."""
         from sim import push
 
         noise = push.sample_noise(self.cfg, key, 1)
         f = np.float32 if self.engine == "mjx" else np.float64
-        res = self._push(np.asarray(pose, f)[None], np.asarray([angle], f), np.asarray(com, f)[None], noise)
+        args = (np.asarray(pose, f)[None], np.asarray([angle], f), np.asarray(com, f)[None], noise)
+        if offset is None:
+            res = self._push(*args)
+        else:
+            if np.size(com) != 2:
+                raise ValueError("the world pushes with a contact offset only for a single block (a COM [2]), "
+                                 f"not an object row [{np.size(com)}]")
+            bound = float(push.offset_bound(np.asarray(self.cfg.block.half, np.float64),
+                                            float(args[1][0]) - float(args[0][0, 2])))
+            res = self._push(*args, offsets=np.asarray([np.clip(offset, -bound, bound)], f))
         return (np.asarray(res.pose[0], np.float64), np.asarray(res.observed[0], np.float64), bool(res.valid[0]))
 
 
@@ -98,7 +113,9 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
     the world get its row [7] and the record its ``object``.
 
     Per step: the pose before and after (``poses`` [steps + 1, 3], the true pose), the observation
-    (``observed``), the world push angle (``actions``), Eq. 1 reward at the new pose, planning time
+    (``observed``), the world push angle (``actions``), with 2-D actions (an agent whose
+    ``action_dim`` is 2) the commanded contact offset [m] (``offsets``; angle-only records have no
+    such key, as before), Eq. 1 reward at the new pose, planning time
     (the planner's own clock), wall time of the step (planning, simulation and belief update),
     search simulations and what the search built (``tree``: `npdpw.search.TreeStats` as a dict per
     push; empty for greedy and random). Per trial: progress, fell, goal, tipped, steps.
@@ -124,12 +141,18 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
     state = agent.reset(k_reset, pose, truth)
     reset_s = time.perf_counter() - t0
     poses, observed, actions, rewards, plan_t, wall_t, sims = [_floats(pose)], [], [], [], [], [], []
+    offsets = []  # per push, the commanded contact offset [m] (2-D actions only)
+    two_d = getattr(agent, "action_dim", 1) == 2
     trees = []  # per push, what the search built (`TreeStats`); empty for planners without search
     fell = goal = tipped = False
     for step in range(config.max_steps):
         t0 = time.perf_counter()
         d = agent.act(jax.random.fold_in(k_act, step), state)
-        new_pose, obs, valid = world.push(jax.random.fold_in(k_world, step), pose, d.action, truth)
+        if two_d:
+            new_pose, obs, valid = world.push(jax.random.fold_in(k_world, step), pose, d.action, truth, offset=d.offset)
+            offsets.append(round(float(d.offset), 6))
+        else:
+            new_pose, obs, valid = world.push(jax.random.fold_in(k_world, step), pose, d.action, truth)
         actions.append(round(float(d.action), 6))
         plan_t.append(round(float(d.elapsed), 6))
         sims.append(int(d.num_simulations))
@@ -147,7 +170,10 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
         goal = not fell and bool(table.in_goal(xy))
         rewards.append(round(float(table.reward(xy, fallen=fell)), 4))
         if not (fell or goal) and step + 1 < config.max_steps:
-            state = agent.observe(jax.random.fold_in(k_obs, step), state, d.action, obs)
+            if two_d:
+                state = agent.observe(jax.random.fold_in(k_obs, step), state, d.action, obs, d.offset)
+            else:
+                state = agent.observe(jax.random.fold_in(k_obs, step), state, d.action, obs)
         wall_t.append(round(time.perf_counter() - t0, 6))
         if fell or goal:
             break
@@ -158,6 +184,7 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
         "steps": len(actions),
         "progress": round(float(table.progress(np.asarray(pose[:2]))), 6), "fell": fell, "goal": goal,
         "tipped": tipped, "final_pose": _floats(pose), "poses": poses, "observed": observed, "actions": actions,
+        **({"offsets": offsets} if two_d else {}),
         "rewards": rewards, "plan_time": plan_t, "wall_time": wall_t, "simulations": sims, "tree": trees,
         "reset_s": round(reset_s, 4), "trial_s": round(time.perf_counter() - t_start, 4),
     }
