@@ -1,7 +1,7 @@
 """Evaluate trained models and planners. Subcommands:
 
     python evaluate.py                       the quick closed-loop experiment (= run --preset quick)
-    python evaluate.py run [--preset quick|paper] [--maps ...] [--planners ...] [--budgets ...]
+    python evaluate.py run [--preset quick|paper|family|lookahead|offset] [--maps ...] [--planners ...] [--budgets ...]
                            [--trials N] [--seed S] [--out DIR] [--workers N | --ray ADDRESS] ...
                                              planners push blocks to the goal in the simulated world
     python evaluate.py report DIR            one markdown page (report.md) of a results folder
@@ -10,7 +10,9 @@
 
 `run` writes one JSON line per finished trial to DIR/results.jsonl, DIR/config.json, the summary
 (DIR/summary.md, .csv) and the figures (results.png, example_plan.png, episode.gif); re-running
-the same command on the same folder resumes (see `npdpw/experiment/`). `context` reproduces the
+the same command on the same folder resumes (see `npdpw/experiment/`). The push action follows the
+checkpoint: the paper's world angle, or (angle, contact offset) for models trained on offsets
+(`train.py --preset offset`; the offset preset), whose records hold each push's offset. `context` reproduces the
 paper's figure "error vs context pushes" on the run's held-out objects (see
 `npdpw/context_eval.py`), writes a PNG and, with --json, prints the results as the last line.
 Bad input (unknown names, budgets <= 0, missing or mismatched checkpoint, dataset or results
