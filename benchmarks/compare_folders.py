@@ -1,0 +1,105 @@
+"""Paired differences between two results folders of the same blocks: folder A minus folder B.
+
+For each planner in both folders (or ``--planners``), per block (table, trial), A minus B in
+progress, fall and goal points, averaged over the budgets both share that are at least
+``--min-budget`` (the claim's "1-10 s"; ``--budgets`` picks them instead), with the summaries'
+95% interval (`npdpw.experiment.summary.mean_interval`: bootstrap-t and Student's t, the wider)
+over the blocks; also the mean progress in each folder, the median simulations per push and how
+many trials pushed exactly the same angles. ``--within`` compares two planners inside folder A
+instead (A's planner minus B's planner, e.g. npt:oracle).
+
+The folders must hold the same seed's blocks (trial i of a table is the same block in each):
+they are refused otherwise.
+
+  python benchmarks/compare_folders.py docs/paper_equiv_cal_seed0 docs/paper_equiv_com_seed0 --planners npt greedy
+  python benchmarks/compare_folders.py docs/paper_1s_cal_seed0 docs/paper_1s_fair_seed0
+  python benchmarks/compare_folders.py docs/paper_equiv_cal_seed0 --within npt:oracle npt:greedy
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from npdpw.experiment.folder import read_config, read_records  # noqa: E402
+from npdpw.experiment.summary import mean_interval  # noqa: E402
+
+METRICS = ("progress", "fell", "goal")
+
+
+def index(folder: str) -> dict[tuple, dict]:
+    return {(r["table"], r["planner"], float(r["budget"]), int(r["trial"])): r
+            for r in read_records(folder) if not r.get("failed")}
+
+
+def paired(ra: dict, rb: dict, pa: str, pb: str, budgets: list[float]) -> np.ndarray:
+    """[blocks, 3] per-block A - B in points, averaged over ``budgets`` (blocks in both only)."""
+    blocks = sorted({(t, i) for (t, p, b, i) in ra if p == pa} & {(t, i) for (t, p, b, i) in rb if p == pb})
+    rows = []
+    for t, i in blocks:
+        d = [[100.0 * (float(ra[(t, pa, b, i)][m]) - float(rb[(t, pb, b, i)][m])) for m in METRICS]
+             for b in budgets if (t, pa, b, i) in ra and (t, pb, b, i) in rb]
+        if d:
+            rows.append(np.mean(d, axis=0))
+    return np.asarray(rows, np.float64).reshape(-1, len(METRICS))
+
+
+def fmt(d: np.ndarray, k: int) -> str:
+    lo, hi, _ = mean_interval(d)
+    return f"{d[:, k].mean():+.1f} [{lo[k]:+.1f}, {hi[k]:+.1f}]"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("a", help="results folder A")
+    p.add_argument("b", nargs="?", help="results folder B (omit with --within)")
+    p.add_argument("--planners", nargs="+", help="planners to compare (default: those in both folders)")
+    p.add_argument("--within", nargs="+", metavar="P:Q", help="compare planner P minus planner Q inside folder A")
+    p.add_argument("--min-budget", type=float, default=1.0, help="average over budgets >= this (default 1)")
+    p.add_argument("--budgets", type=float, nargs="+", help="average over exactly these budgets instead")
+    p.add_argument("--json", action="store_true", help="also print the rows as JSON")
+    args = p.parse_args(argv)
+    if (args.b is None) == (args.within is None):
+        p.error("give folder B, or --within P:Q pairs (not both)")
+    b_folder = args.a if args.b is None else args.b
+    if args.b is not None and read_config(args.a)["experiment"]["seed"] != read_config(args.b)["experiment"]["seed"]:
+        p.error(f"{args.a} and {args.b} hold different seeds' blocks: they are not paired")
+    ra, rb = index(args.a), index(b_folder)
+    shared = sorted({k[2] for k in ra} & {k[2] for k in rb})
+    budgets = args.budgets or [b for b in shared if b >= args.min_budget] or shared
+    if args.within:
+        pairs = [tuple(x.split(":", 1)) for x in args.within]
+    else:
+        names = args.planners or sorted({k[1] for k in ra} & {k[1] for k in rb})
+        pairs = [(n, n) for n in names]
+    out = []
+    print(f"A = {args.a}" + (f", B = {b_folder}" if args.b else "") + f"; budgets {', '.join(f'{b:g}' for b in budgets)}")
+    print("| A - B | blocks | progress points | fell points | goal points | progress A / B % | median sims / push A / B | same angles |")
+    print("|---|---|---|---|---|---|---|---|")
+    for pa, pb in pairs:
+        d = paired(ra, rb, pa, pb, budgets)
+        if len(d) < 2:
+            print(f"| {pa} - {pb} | {len(d)} | (fewer than 2 paired blocks) | | | | | |")
+            continue
+        ka = [k for k in ra if k[1] == pa and k[2] in budgets]
+        kb = [k for k in rb if k[1] == pb and k[2] in budgets]
+        prog = lambda r, ks: 100.0 * np.mean([r[k]["progress"] for k in ks])
+        sims = lambda r, ks: np.median([np.median(r[k]["simulations"]) for k in ks if r[k]["simulations"]] or [0])
+        same = sum(1 for k in ka if (k[0], pb, k[2], k[3]) in rb and ra[k]["actions"] == rb[(k[0], pb, k[2], k[3])]["actions"])
+        label = f"{pa} - {pb}" if args.within or pa != pb else pa
+        print(f"| {label} | {len(d)} | {fmt(d, 0)} | {fmt(d, 1)} | {fmt(d, 2)} | {prog(ra, ka):.1f} / {prog(rb, kb):.1f} "
+              f"| {sims(ra, ka):.0f} / {sims(rb, kb):.0f} | {same} of {len(ka)} |")
+        out.append({"a": pa, "b": pb, "blocks": len(d), "mean": d.mean(0).tolist()})
+    if args.json:
+        print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
