@@ -64,7 +64,7 @@ from sim.push import block_frame_outcome, compose, offset_bound
 from sim.tables import DISTANCE_WEIGHT, GOAL_REWARD, Table
 
 TWO_PI = 2.0 * math.pi
-ACTION_DIMS = (1, 2)  # (world angle,) as the paper; (world angle, contact offset [m]), issue 20
+ACTION_DIMS = pnp_lib.ACTION_DIMS  # (world angle,) as the paper; (world angle, contact offset [m]), issue 20
 ROLLOUT_POLICIES = ("greedy", "random")
 LEAF_VALUES = ("none", "euclidean", "geodesic")
 
@@ -433,10 +433,7 @@ class NPTBeliefModel:
     def sample_actions(self, pnp, key, belief: NPTBelief, num: int):
         """[B, num, A] actions: world angles uniform in [0, 2 pi) (the paper's action sampling), with
         offsets uniform in the face's reach at each belief's yaw for A = 2 (`PushProblem.random_actions`)."""
-        b = belief.pose.shape[0]
-        if self.problem.action_dim == 1:
-            return self.problem.random_angles(key, (b, num, 1))
-        return self.problem.random_actions(key, belief.pose[:, 2:3], (b, num))
+        return self.problem.random_actions(key, belief.pose[:, 2:3], (belief.pose.shape[0], num))
 
     def _rollout(self, pnp, key, z, pose, steps):
         """Rollout of ``steps`` pushes from one pose [3] with latent z [Z] (the sample that
@@ -515,13 +512,11 @@ def _pft_model(problem: PushProblem) -> ParticleModel:
         return problem.terminal(s[:3])
 
     def sample_action(sup, key, belief):
-        if problem.action_dim == 1:
-            return problem.random_angles(key, (1,))
         return problem.random_actions(key, belief.particles[0, 2], ())
 
     def rollout_action(sup, key, s):
         if problem.rollout_policy == "random" or problem.rollout_candidates == 1:
-            return problem.random_angles(key, (1,)) if problem.action_dim == 1 else problem.random_actions(key, s[2], ())
+            return problem.random_actions(key, s[2], ())
         if problem.action_dim == 1:
             angles = problem.random_angles(key, (problem.rollout_candidates,))
             mean = _sup_predict(sup, s[3:], angle_wrap(angles - s[2])).mean
