@@ -458,8 +458,8 @@ def main(argv=None) -> int:
         p.error("--max-history, --z-samples and --noise-draws must be >= 1")
     if args.save and not args.fit:
         p.error("--save needs --fit")
-    if args.save and os.path.exists(os.path.join(args.checkpoint, "pnp", pnp_lib.CALIBRATION)):
-        p.error(f"{os.path.join(args.checkpoint, 'pnp', pnp_lib.CALIBRATION)} exists; remove it first to refit")
+    if args.save and os.path.exists(pnp_lib.calibration_path(args.checkpoint)):
+        p.error(f"{pnp_lib.calibration_path(args.checkpoint)} exists; remove it first to refit")
     result = run(args)
     i = result["info"]
     print(f"{i['trials']} unique trials from {', '.join(i['folders'])} ({i['duplicates']} duplicate trials dropped, "

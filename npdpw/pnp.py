@@ -758,11 +758,15 @@ def fit_std_scale(mean: np.ndarray, std: np.ndarray, outcome: np.ndarray,
     return best, best_value
 
 
+def calibration_path(run: str | os.PathLike) -> str:
+    """Where a run's decoder calibration lives: ``calibration.json`` beside its PNP checkpoint."""
+    return os.path.join(os.path.dirname(checkpoint.resolve(run, KIND)), CALIBRATION)
+
+
 def load_calibration(run: str | os.PathLike) -> tuple[float, float, float] | None:
     """The decoder sd factor stored with a run's PNP (``<run>/pnp/calibration.json``), or None if
     it has none. Raises `npdpw.checkpoint.CheckpointError` for an unreadable file."""
-    folder = os.path.dirname(checkpoint.resolve(run, KIND))
-    path = os.path.join(folder, CALIBRATION)
+    path = calibration_path(run)
     if not os.path.exists(path):
         return None
     try:
@@ -779,8 +783,7 @@ def load_calibration(run: str | os.PathLike) -> tuple[float, float, float] | Non
 def save_calibration(run: str | os.PathLike, scale, **meta) -> str:
     """Write ``scale`` (and ``meta``: what it was fitted on) as ``<run>/pnp/calibration.json``;
     refuses to overwrite an existing one. Returns the path."""
-    folder = os.path.dirname(checkpoint.resolve(run, KIND))
-    path = os.path.join(folder, CALIBRATION)
+    path = calibration_path(run)
     if os.path.exists(path):
         raise FileExistsError(f"{path} exists; remove it first to refit")
     scale = with_std_scale(PNPInference(None, None, None), scale).std_scale
