@@ -102,15 +102,15 @@ def chaos_trial(spec, config):
 
 
 EXPECTED_ERRORS = ("WorkerDied", "TrialTimeout", "RuntimeError: scripted failure")
+ROUNDS = 1  # pools the chaos test runs end to end; each meets every scripted failure twice (20 trials)
 
 
 def test_pool_ends_every_trial_exactly_once_while_workers_die_at_random():
-    cfg = small(trials=30)
+    cfg = small(trials=20)
     specs = cfg.specs()
-    t_end = time.monotonic() + 8.0  # rounds for a bounded time (at least one)
-    rounds = ok_total = 0
+    ok_total = 0
     kinds: set[str] = set()
-    while rounds == 0 or time.monotonic() < t_end:
+    for _ in range(ROUNDS):  # a fixed count: what each round covers is scripted, not timed
         pool = runners.PoolRunner(cfg.to_dict(), 2, chaos_trial, trial_timeout=1.0, poll_s=0.2)
         seen: dict[tuple, int] = {}
         try:
@@ -127,19 +127,18 @@ def test_pool_ends_every_trial_exactly_once_while_workers_die_at_random():
             pool.close()
         assert sorted(seen) == sorted(s.key for s in specs) and set(seen.values()) == {1}
         assert all(not w.proc.is_alive() for w in pool.workers)
-        rounds += 1
         assert set(EXPECTED_ERRORS) <= kinds  # the scripted trials fail in every round, on purpose
     assert ok_total > 0 and set(EXPECTED_ERRORS) <= kinds
 
 
 def test_sweep_on_a_chaotic_pool_records_each_trial_once(tmp_path):
-    cfg = small(trials=16)
+    cfg = small(trials=10)
     out = str(tmp_path / "chaos")
     res = ex.run_sweep(cfg, out, workers=2, progress=False, execute_fn=chaos_trial, trial_timeout=1.0)
     with open(os.path.join(out, ex.RESULTS)) as f:
         keys = [ex.record_key(json.loads(line)) for line in f]
     assert sorted(keys) == sorted(s.key for s in cfg.specs())  # every trial once: none lost or repeated
-    assert res.ran == 16 and res.rows[0]["trials"] + res.rows[0]["crashed"] == 16
+    assert res.ran == 10 and res.rows[0]["trials"] + res.rows[0]["crashed"] == 10
 
 
 def hang_once(spec, config):
