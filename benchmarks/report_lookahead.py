@@ -53,8 +53,9 @@ def main(argv=None) -> int:
     p.add_argument("--pairs", nargs="*", default=[], metavar="A:B", help="paired differences to print, planner@folder")
     p.add_argument("--per-table", action="store_true", help="also print the per-table paired differences")
     p.add_argument("--json", action="store_true", help="print the rows as JSON on the last line")
-    p.add_argument("--figure", metavar="PNG", help="draw one block's trials side by side (with --block, --show)")
-    p.add_argument("--block", metavar="TABLE:TRIAL", help="the block drawn by --figure (default: the trial whose "
+    p.add_argument("--figure", metavar="PNG", help="draw blocks' trials side by side, one row per block (with --block, --show)")
+    p.add_argument("--block", nargs="+", metavar="TABLE:TRIAL", help="the blocks drawn by --figure, one row "
+                   "each (default: the trial whose "
                    "COM is nearest an edge among those the first --show planner misses and the last reaches)")
     p.add_argument("--show", nargs="+", default=[], metavar="PLANNER@FOLDER", help="the trials --figure draws")
     args = p.parse_args(argv)
@@ -117,27 +118,38 @@ def draw(records: list[dict], args, parser) -> None:
     if len(args.show) < 1:
         parser.error("--figure needs --show PLANNER@FOLDER ...")
     by = {(r["planner"], r["table"], int(r["trial"])): r for r in records}
-    if args.block:
-        table, _, trial = args.block.partition(":")
-        key = (table, int(trial))
-    else:
+    keys = []
+    for block in args.block or []:
+        table, _, trial = block.partition(":")
+        if not trial.isdigit():
+            parser.error(f"--block wants TABLE:TRIAL, got {block!r}")
+        keys.append((table, int(trial)))
+    if not keys:
         first, last = args.show[0], args.show[-1]
         cands = [(edge_mm(r["com"]), r["table"], int(r["trial"])) for r in records
                  if r["planner"] == first and not r["goal"] and by.get((last, r["table"], int(r["trial"])), {}).get("goal")]
         if not cands:
             parser.error(f"no block that {first} misses and {last} reaches; give --block")
-        _, *key = min(cands)
-    missing = [s for s in args.show if (s, *key) not in by]
-    if missing:
-        parser.error(f"no trial {key[0]}:{key[1]} for {missing}")
-    recs = [by[(s, *key)] for s in args.show]
+        keys.append(tuple(min(cands)[1:]))
     paths = {"bend": os.path.join("sim", "tables_json", "bend.json")}
-    table = get_table(paths.get(key[0], key[0]))
-    titles = [f"{s}: {'goal' if r['goal'] else 'fell' if r['fell'] else 'missed'} in {r['steps']} pushes, "
-              f"progress {100 * r['progress']:.0f}%" for s, r in zip(args.show, recs)]
-    report.plot_trajectories(recs, titles, args.figure, table)
-    print(f"\nwrote {args.figure}: {key[0]} trial {key[1]}, COM {edge_mm(recs[0]['com']):.1f} mm from the edge")
-
+    recs, titles, tables = [], [], []
+    for key in keys:
+        missing = [s for s in args.show if (s, *key) not in by]
+        if missing:
+            parser.error(f"no trial {key[0]}:{key[1]} for {missing}")
+        table = get_table(paths.get(key[0], key[0]))
+        for s in args.show:
+            r = by[(s, *key)]
+            end = "goal" if r["goal"] else "fell" if r["fell"] else "tipped" if r["tipped"] else "missed"
+            turn = np.degrees(np.mean(np.abs(np.diff(np.unwrap(np.asarray(r["poses"])[:, 2]))))) if r["steps"] else 0.0
+            recs.append(r)
+            tables.append(table)
+            titles.append(f"{s}: {end} in {r['steps']} pushes, progress {100 * r['progress']:.0f}%, "
+                          f"turn {turn:.0f}°/push")
+    report.plot_trajectories(recs, titles, args.figure, tables, ncols=len(args.show))
+    for key in keys:
+        r = by[(args.show[0], *key)]
+        print(f"wrote {args.figure}: {key[0]} trial {key[1]}, COM {edge_mm(r['com']):.1f} mm from the edge")
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -226,10 +226,13 @@ def _block(ax, pose, size=BLOCK, **kw):
     return rect
 
 
-def _push_arrow(ax, pose, angle, **kw):
-    """The push as an arrow ending at the block's edge, along the world angle through the centre."""
+def _push_arrow(ax, pose, angle, offset=0.0, **kw):
+    """The push as an arrow ending near the block's edge, along the world angle on the push line:
+    through the centre, or offset across it by the commanded ``offset`` [m] (positive to the left
+    of the push, as `sim.push`)."""
     d = np.array([math.cos(angle), math.sin(angle)])
-    tip = np.asarray(pose[:2]) - 0.055 * d
+    n = np.array([-d[1], d[0]])
+    tip = np.asarray(pose[:2]) + offset * n - 0.055 * d
     tail = tip - 0.09 * d
     return ax.annotate("", xy=tip, xytext=tail, arrowprops=dict(arrowstyle="->", lw=1.2, **kw))
 
@@ -279,20 +282,33 @@ def _draw_trajectory(ax, record: dict[str, Any], table, title: str | None = None
     for i, p in enumerate(poses[1:]):
         _block(ax, p, _footprint(record), facecolor="none", edgecolor="#b03030", lw=0.7,
                alpha=0.4 + 0.6 * (i + 1) / len(poses))
-    for p, a in zip(poses, record["actions"]):
-        _push_arrow(ax, p, a, color="k")
+    offsets = record.get("offsets") or [0.0] * len(record["actions"])
+    for p, a, o in zip(poses, record["actions"], offsets):
+        _push_arrow(ax, p, a, o, color="k")
     com = record.get("com")
+    if com is not None:  # the hidden COM, in the world, at every pose
+        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        ax.plot(poses[:, 0] + c * com[0] - s * com[1], poses[:, 1] + s * com[0] + c * com[1], ".", color="#2060c0",
+                ms=3, label="COM")
     ax.set_title((title or _title(record)) + (f"\nCOM ({1000 * com[0]:.0f}, {1000 * com[1]:.0f}) mm" if com else ""),
                  fontsize=9)
     ax.legend(loc="upper right", fontsize=8)
 
 
-def plot_trajectories(records: list[dict[str, Any]], titles: list[str], path: str, table=None) -> None:
-    """Trials side by side (e.g. one block under two planners): ``titles`` one per record."""
+def plot_trajectories(records: list[dict[str, Any]], titles: list[str], path: str, table=None,
+                      ncols: int | None = None) -> None:
+    """Trials side by side (e.g. one block under two planners): ``titles`` one per record, in rows
+    of ``ncols`` panels (default: one row). ``table``: one table for all, a list of one per record,
+    or None (each record's built-in table)."""
     plt = _plt()
-    fig, axes = plt.subplots(1, len(records), figsize=(5.2 * len(records), 4.6), squeeze=False)
-    for ax, r, t in zip(axes[0], records, titles):
-        _draw_trajectory(ax, r, _table(r, table), t)
+    ncols = ncols or len(records)
+    nrows = -(-len(records) // ncols)
+    tables = table if isinstance(table, (list, tuple)) else [table] * len(records)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 4.6 * nrows), squeeze=False)
+    for ax, r, t, tb in zip(axes.ravel(), records, titles, tables):
+        _draw_trajectory(ax, r, _table(r, tb), t)
+    for ax in axes.ravel()[len(records):]:
+        ax.set_visible(False)
     fig.tight_layout()
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
@@ -309,6 +325,7 @@ def animate_episode(record: dict[str, Any], path: str, fps: float = 2.0, table=N
     table = _table(record, table)
     poses = np.asarray(record["poses"])
     actions = record["actions"]
+    offsets = record.get("offsets") or [0.0] * len(actions)
     fig, ax = plt.subplots(figsize=(5.0, 4.2))
     draw_table(ax, table, BLOCK)
     ax.set_title(_title(record), fontsize=7)
@@ -322,7 +339,7 @@ def animate_episode(record: dict[str, Any], path: str, fps: float = 2.0, table=N
         trail.set_data(poses[: i + 1, 0], poses[: i + 1, 1])
         artists.append(_block(ax, poses[i], _footprint(record), facecolor="#b03030", edgecolor="k", lw=0.8, alpha=0.8))
         if i < len(actions):
-            artists.append(_push_arrow(ax, poses[i], actions[i], color="k"))
+            artists.append(_push_arrow(ax, poses[i], actions[i], offsets[i], color="k"))
         artists.append(ax.text(0.02, 0.02, f"push {i}/{len(actions)}", transform=ax.transAxes, fontsize=8))
         return [trail, *artists]
 
