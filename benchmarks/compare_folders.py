@@ -6,7 +6,9 @@ progress, fall and goal points, averaged over the budgets both share that are at
 95% interval (`npdpw.experiment.summary.mean_interval`: bootstrap-t and Student's t, the wider)
 over the blocks; also the mean progress in each folder, the median simulations per push and how
 many trials pushed exactly the same angles. ``--within`` compares two planners inside folder A
-instead (A's planner minus B's planner, e.g. npt:oracle).
+instead (A's planner minus B's planner, e.g. npt:oracle). ``--gap P:Q`` compares a gap between
+folders: per block, A's P minus Q, minus B's P minus Q (e.g. whether knowing the COM, oracle
+minus centred, pays more under one action than another).
 
 The folders must hold the same seed's blocks (trial i of a table is the same block in each):
 they are refused otherwise.
@@ -14,6 +16,7 @@ they are refused otherwise.
   python benchmarks/compare_folders.py docs/paper_equiv_cal_seed0 docs/paper_equiv_com_seed0 --planners npt greedy
   python benchmarks/compare_folders.py docs/paper_1s_cal_seed0 docs/paper_1s_fair_seed0
   python benchmarks/compare_folders.py docs/paper_equiv_cal_seed0 --within npt:oracle npt:greedy
+  python benchmarks/compare_folders.py docs/offset_seed0 docs/angle_centred_seed0 --gap oracle:centred
 """
 
 from __future__ import annotations
@@ -38,16 +41,27 @@ def index(folder: str) -> dict[tuple, dict]:
             for r in read_records(folder) if not r.get("failed")}
 
 
-def paired(ra: dict, rb: dict, pa: str, pb: str, budgets: list[float]) -> np.ndarray:
-    """[blocks, 3] per-block A - B in points, averaged over ``budgets`` (blocks in both only)."""
+def per_block(ra: dict, rb: dict, pa: str, pb: str, budgets: list[float]) -> dict[tuple, np.ndarray]:
+    """{(table, trial): [3] A - B in points, averaged over ``budgets``} for the blocks in both."""
     blocks = sorted({(t, i) for (t, p, b, i) in ra if p == pa} & {(t, i) for (t, p, b, i) in rb if p == pb})
-    rows = []
+    out = {}
     for t, i in blocks:
         d = [[100.0 * (float(ra[(t, pa, b, i)][m]) - float(rb[(t, pb, b, i)][m])) for m in METRICS]
              for b in budgets if (t, pa, b, i) in ra and (t, pb, b, i) in rb]
         if d:
-            rows.append(np.mean(d, axis=0))
-    return np.asarray(rows, np.float64).reshape(-1, len(METRICS))
+            out[(t, i)] = np.mean(d, axis=0)
+    return out
+
+
+def paired(ra: dict, rb: dict, pa: str, pb: str, budgets: list[float]) -> np.ndarray:
+    """[blocks, 3] per-block A - B in points, averaged over ``budgets`` (blocks in both only)."""
+    return np.asarray(list(per_block(ra, rb, pa, pb, budgets).values()), np.float64).reshape(-1, len(METRICS))
+
+
+def gap_difference(ra: dict, rb: dict, p: str, q: str, budgets: list[float]) -> np.ndarray:
+    """[blocks, 3] per block: folder A's P - Q minus folder B's P - Q (blocks in both gaps only)."""
+    ga, gb = per_block(ra, ra, p, q, budgets), per_block(rb, rb, p, q, budgets)
+    return np.asarray([ga[k] - gb[k] for k in sorted(set(ga) & set(gb))], np.float64).reshape(-1, len(METRICS))
 
 
 def fmt(d: np.ndarray, k: int) -> str:
@@ -61,18 +75,40 @@ def main(argv=None) -> int:
     p.add_argument("b", nargs="?", help="results folder B (omit with --within)")
     p.add_argument("--planners", nargs="+", help="planners to compare (default: those in both folders)")
     p.add_argument("--within", nargs="+", metavar="P:Q", help="compare planner P minus planner Q inside folder A")
+    p.add_argument("--gap", nargs="+", metavar="P:Q", help="with folder B: A's P minus Q, minus B's P minus Q, per block")
     p.add_argument("--min-budget", type=float, default=1.0, help="average over budgets >= this (default 1)")
     p.add_argument("--budgets", type=float, nargs="+", help="average over exactly these budgets instead")
     p.add_argument("--json", action="store_true", help="also print the rows as JSON")
     args = p.parse_args(argv)
     if (args.b is None) == (args.within is None):
         p.error("give folder B, or --within P:Q pairs (not both)")
+    if args.gap and args.b is None:
+        p.error("--gap compares two folders: give folder B")
+    for x in (args.within or []) + (args.gap or []):
+        if x.count(":") != 1 or not all(x.split(":")):
+            p.error(f"expected P:Q (two planners), got {x!r}")
     b_folder = args.a if args.b is None else args.b
     if args.b is not None and read_config(args.a)["experiment"]["seed"] != read_config(args.b)["experiment"]["seed"]:
         p.error(f"{args.a} and {args.b} hold different seeds' blocks: they are not paired")
     ra, rb = index(args.a), index(b_folder)
     shared = sorted({k[2] for k in ra} & {k[2] for k in rb})
     budgets = args.budgets or [b for b in shared if b >= args.min_budget] or shared
+    if args.gap:
+        print(f"A = {args.a}, B = {b_folder}; budgets {', '.join(f'{b:g}' for b in budgets)}")
+        print("| gap P - Q | blocks | A's gap minus B's: progress points | fell points | goal points |")
+        print("|---|---|---|---|---|")
+        out = []
+        for x in args.gap:
+            pp, qq = x.split(":")
+            d = gap_difference(ra, rb, pp, qq, budgets)
+            if len(d) < 2:
+                print(f"| {pp} - {qq} | {len(d)} | (fewer than 2 paired blocks) | | |")
+                continue
+            print(f"| {pp} - {qq} | {len(d)} | {fmt(d, 0)} | {fmt(d, 1)} | {fmt(d, 2)} |")
+            out.append({"p": pp, "q": qq, "blocks": len(d), "mean": d.mean(0).tolist()})
+        if args.json:
+            print(json.dumps(out))
+        return 0
     if args.within:
         pairs = [tuple(x.split(":", 1)) for x in args.within]
     else:
