@@ -476,8 +476,7 @@ def _sup_predict(sup, com, rel):
 def _model_action(problem: PushProblem, a: jax.Array, yaw: jax.Array) -> jax.Array:
     """The models' input [1] or [1, 2] of one world action ``a`` [A] at ``yaw``: the relative angle
     [1] (``action_dim`` 1, `_sup_predict` adds the action axis) or (relative angle, offset) [1, 2]."""
-    rel = angle_wrap(a[0] - yaw)
-    return rel[None] if problem.action_dim == 1 else jnp.stack([rel, a[1]])[None]
+    return angle_wrap(a[0] - yaw)[None] if problem.action_dim == 1 else relative_actions(a[None], yaw)
 
 
 def pft_model(problem: PushProblem) -> ParticleModel:
@@ -965,13 +964,11 @@ def _greedy(problem: PushProblem, pnp, key, belief: NPTBelief, candidates: int, 
     k_a, k_z, k_o = jax.random.split(key, 3)
     if problem.action_dim == 1:
         angles = problem.random_angles(k_a, (candidates,))
-    else:
-        angles = problem.random_actions(k_a, belief.pose[2], (candidates,))  # [K, 2] actions
-    z = belief.z_mean + belief.z_std * jax.random.normal(k_z, (samples, belief.z_mean.shape[0]))
-    if problem.action_dim == 1:
         rel = angle_wrap(angles - belief.pose[2])[None, :, None]
     else:
+        angles = problem.random_actions(k_a, belief.pose[2], (candidates,))  # [K, 2] actions
         rel = relative_actions(angles, belief.pose[2])[None]
+    z = belief.z_mean + belief.z_std * jax.random.normal(k_z, (samples, belief.z_mean.shape[0]))
     net, x = split_params(pnp)
     g = pnp_lib.decode_targets(net, z[None], rel, _rows(x, 1))  # [1, S, K, 3]
     out = g.sample(k_o)[0]

@@ -287,9 +287,10 @@ def _draw_trajectory(ax, record: dict[str, Any], table, title: str | None = None
         _push_arrow(ax, p, a, o, color="k")
     com = record.get("com")
     if com is not None:  # the hidden COM, in the world, at every pose
-        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-        ax.plot(poses[:, 0] + c * com[0] - s * com[1], poses[:, 1] + s * com[0] + c * com[1], ".", color="#2060c0",
-                ms=3, label="COM")
+        from sim.push import compose
+
+        xy = compose(poses, np.array([com[0], com[1], 0.0]))[:, :2]
+        ax.plot(xy[:, 0], xy[:, 1], ".", color="#2060c0", ms=3, label="COM")
     ax.set_title((title or _title(record)) + (f"\nCOM ({1000 * com[0]:.0f}, {1000 * com[1]:.0f}) mm" if com else ""),
                  fontsize=9)
     ax.legend(loc="upper right", fontsize=8)
