@@ -2,7 +2,7 @@
 
 Training outcomes run from the exact origin to a noisy end pose (`sim.datagen`): one observation
 noise. In closed loop a belief update scores the push from the previous *observed* pose to the new
-observed pose (`npdpw.pushing._npt_observe` for the PNP, `_pft_model`'s ``log_likelihood`` via
+observed pose (`npdpw.pushing.npt_observe` for the PNP, `_pft_model`'s ``log_likelihood`` via
 `block_frame_outcome` for PFT-DPW and the oracle), and the relative push angle is taken from the
 noisy yaw: two observation noises, and a block frame rotated by a noisy yaw.
 
@@ -203,10 +203,10 @@ def _pad(a: np.ndarray, n: int = PAD) -> np.ndarray:
 @jax.jit
 def _sup_trials(sup, coms, rels):
     """Supervised Gaussians at the true COM for T trials: coms [T, 2], rels [T, K] -> mean, std,
-    d mean / d angle [T, K, 3], through `pushing._sup_predict` (PFT-DPW's likelihood)."""
+    d mean / d angle [T, K, 3], through `pushing.sup_predict` (PFT-DPW's likelihood)."""
 
     def one(com, rel):
-        f = lambda r: pushing._sup_predict(sup, com, r)
+        f = lambda r: pushing.sup_predict(sup, com, r)
         g, dg = jax.jvp(f, (rel,), (jnp.ones_like(rel),))
         return g.mean, g.std, dg.mean
 
@@ -235,7 +235,7 @@ def check_pft_likelihood(sup, trial: dict, rel: np.ndarray, out: np.ndarray) -> 
         s = jnp.concatenate([jnp.asarray(prev[k], jnp.float32), com])
         ll = float(model.log_likelihood(sup, s, jnp.asarray([act[k]], jnp.float32), None,
                                         jnp.asarray(obs[k], jnp.float32)))
-        mine = float(pushing._sup_predict(sup, com, jnp.asarray([rel[k]], jnp.float32)).log_prob(
+        mine = float(pushing.sup_predict(sup, com, jnp.asarray([rel[k]], jnp.float32)).log_prob(
             jnp.asarray(out[k][None], jnp.float32))[0])
         worst = max(worst, abs(ll - mine))
     return worst

@@ -168,7 +168,9 @@ class FeatureStats:
         return cls.from_arrays(ds.outcomes, ds.valid, ds.properties, ds.hidden(n_hidden), getattr(ds, "offsets", None))
 
 
-def _const(values) -> jax.Array:
+def float32_constant(values) -> jax.Array:
+    """A float32 constant from stored statistics (a list or array; the models and the supervised model
+    normalise with it)."""
     return jnp.asarray(np.asarray(values, np.float32))
 
 
@@ -189,24 +191,24 @@ def action_features(stats: FeatureStats, action: jax.Array) -> jax.Array:
 def history_features(stats: FeatureStats, history: jax.Array, action_dim: int = ACTION_DIM) -> jax.Array:
     """Network input for history rows: [..., A + 3] raw -> [..., 2 + A - 1 + 3] (the action's
     features, normalised dx, dy, dyaw); the paper's rows [..., 4] -> [..., 5]."""
-    o = (history[..., action_dim:] - _const(stats.outcome_mean)) / _const(stats.outcome_std)
+    o = (history[..., action_dim:] - float32_constant(stats.outcome_mean)) / float32_constant(stats.outcome_std)
     return jnp.concatenate([action_features(stats, history[..., :action_dim]), o], axis=-1)
 
 
 def property_features(stats: FeatureStats, properties: jax.Array) -> jax.Array:
     """Normalised observable properties: [..., P] -> [..., P]."""
-    return (properties - _const(stats.property_mean)) / _const(stats.property_std)
+    return (properties - float32_constant(stats.property_mean)) / float32_constant(stats.property_std)
 
 
 def normalize_outcome(stats: FeatureStats, outcome: jax.Array) -> jax.Array:
     """[..., 3] raw -> [..., 3] normalised."""
-    return (outcome - _const(stats.outcome_mean)) / _const(stats.outcome_std)
+    return (outcome - float32_constant(stats.outcome_mean)) / float32_constant(stats.outcome_std)
 
 
 def denormalize_outcome(stats: FeatureStats, g: Gaussian) -> Gaussian:
     """A Gaussian over normalised outcomes [..., 3] as one over raw outcomes [..., 3]."""
-    scale = _const(stats.outcome_std)
-    return Gaussian(g.mean * scale + _const(stats.outcome_mean), g.std * scale)
+    scale = float32_constant(stats.outcome_std)
+    return Gaussian(g.mean * scale + float32_constant(stats.outcome_mean), g.std * scale)
 
 
 def make_history(angles: jax.Array, outcomes: jax.Array, offsets: jax.Array | None = None) -> jax.Array:
@@ -219,7 +221,7 @@ def make_history(angles: jax.Array, outcomes: jax.Array, offsets: jax.Array | No
 def default_properties(stats: FeatureStats, properties: jax.Array | None, batch_shape) -> jax.Array:
     """`properties` [..., P], or the training mean broadcast to batch_shape + [P] when None."""
     if properties is None:
-        return jnp.broadcast_to(_const(stats.property_mean), (*batch_shape, len(stats.property_mean)))
+        return jnp.broadcast_to(float32_constant(stats.property_mean), (*batch_shape, len(stats.property_mean)))
     return jnp.asarray(properties, jnp.float32)
 
 
@@ -605,7 +607,7 @@ def decode_targets(
     )
     g = denormalize_outcome(stats, pred)
     if pnp.std_scale is not None:
-        g = Gaussian(g.mean, g.std * _const(pnp.std_scale))
+        g = Gaussian(g.mean, g.std * float32_constant(pnp.std_scale))
     return g
 
 

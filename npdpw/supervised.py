@@ -34,7 +34,7 @@ from npdpw.pnp import (
     Gaussian,
     InferenceBundle,
     PushBatch,
-    _const,
+    float32_constant,
     action_feature_dim,
     action_features,
     batch_actions,
@@ -95,7 +95,7 @@ class ObservationModel(nnx.Module):
         """com [..., H], action features [..., 2 (+1)], props [..., P] (normalised, same leading shape)
         -> Gaussian [..., 3] over normalised outcomes."""
         stats = self.config.stats
-        com_n = (com - _const(stats.com_mean)) / _const(stats.com_std)
+        com_n = (com - float32_constant(stats.com_mean)) / float32_constant(stats.com_std)
         mean, raw = jnp.split(self.net(jnp.concatenate([action, com_n, props], axis=-1)), 2, axis=-1)
         return Gaussian(mean, self.config.min_outcome_std + jax.nn.softplus(raw))
 

@@ -80,13 +80,13 @@ def test_pft_dpw_scores_a_real_push_with_the_widened_likelihood():
     s = jnp.asarray([0.1, -0.2, 0.7, 0.02, -0.03], jnp.float32)  # pose, COM
     a = jnp.asarray([1.9], jnp.float32)
     rel, h = float(angle_wrap(1.9 - 0.7)), 1e-3
-    pred = pushing._sup_predict(models.sup, s[3:], jnp.asarray([rel], jnp.float32))
+    pred = pushing.sup_predict(models.sup, s[3:], jnp.asarray([rel], jnp.float32))
     mean, std = np.asarray(pred.mean[0], np.float64), np.asarray(pred.std[0], np.float64)
     o = jnp.asarray(compose(np.asarray(s[:3], np.float64), mean + 1.5 * std * np.asarray([1.0, -1.0, 1.0])),
                     jnp.float32)  # an observed end pose 1.5 sd off in each component
     ll = float(agent.observation_model.log_likelihood(models.sup, s, a, s, o))
     ll_trained = float(agent.belief_model.model.log_likelihood(models.sup, s, a, s, o))
-    g = lambda r: np.asarray(pushing._sup_predict(models.sup, s[3:], jnp.asarray([r], jnp.float32)).mean[0], np.float64)
+    g = lambda r: np.asarray(pushing.sup_predict(models.sup, s[3:], jnp.asarray([r], jnp.float32)).mean[0], np.float64)
     dmean = (g(rel + h) - g(rel - h)) / (2 * h)
     noise = models.sim.noise
     var = std ** 2 + bench.start_noise_variance(mean, dmean, noise.obs_xy_std, noise.obs_yaw_std)

@@ -1,4 +1,4 @@
-"""Open-loop CEM over push sequences (`npdpw.shooting`) on the shipped checkpoints and a scripted model."""
+"""Open-loop CEM over push sequences (`npdpw.pushing.cem`) on the shipped checkpoints and a scripted model."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import pytest
 
 from npdpw import pnp as pnp_lib
 from npdpw import pushing, shooting
+from npdpw.pushing import cem
 from sim.tables import get_table
 
 RUN = "checkpoints/default"
@@ -27,7 +28,7 @@ def test_returns_are_the_discounted_eq1_return_plus_the_leaf_value():
     problem = pushing.PushProblem(STRIP, discount=0.8, leaf_value="geodesic")
     pose = jnp.array([-0.75, 0.0, 0.0], jnp.float32)
     angles = jnp.array([[0.0, 0.0, 0.0], [math.pi / 2] * 3], jnp.float32)  # along the strip; off the pad's side
-    ret = jax.jit(lambda a: shooting._returns(problem, _forward, jax.random.key(0), pose, jnp.zeros((2, 1)), a))(angles)
+    ret = jax.jit(lambda a: cem._returns(problem, _forward, jax.random.key(0), pose, jnp.zeros((2, 1)), a))(angles)
     r = [float(problem.reward(jnp.array([x, 0.0]))) for x in (-0.65, -0.55, -0.45)]
     leaf = float(problem.leaf(jnp.array([-0.45, 0.0, 0.0])))
     assert float(ret[0]) == pytest.approx(r[0] + 0.8 * r[1] + 0.64 * r[2] + 0.512 * leaf, rel=1e-4)
@@ -40,9 +41,9 @@ def test_returns_are_the_discounted_eq1_return_plus_the_leaf_value():
 def test_refit_is_circular():
     """Elites around 0 / 2 pi average to 0, not pi; the spread is that of the elites, floored."""
     angles = jnp.array([[0.1], [2 * math.pi - 0.1], [math.pi], [math.pi + 0.1]], jnp.float32)
-    mean, std = shooting._refit(angles, jnp.array([3.0, 2.0, 0.0, -1.0]), 2, 0.05)
+    mean, std = cem._refit(angles, jnp.array([3.0, 2.0, 0.0, -1.0]), 2, 0.05)
     assert min(float(mean[0]), 2 * math.pi - float(mean[0])) < 1e-5 and 0.05 < float(std[0]) < 0.2
-    mean, std = shooting._refit(angles, jnp.array([3.0, 0.0, 0.0, 0.0]), 1, 0.05)
+    mean, std = cem._refit(angles, jnp.array([3.0, 0.0, 0.0, 0.0]), 1, 0.05)
     assert float(mean[0]) == pytest.approx(0.1, abs=1e-5) and float(std[0]) == pytest.approx(0.05)
 
 

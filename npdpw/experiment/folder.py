@@ -35,8 +35,7 @@ def _filters_real_pushes(planner: str) -> bool:
     """Whether ``planner``'s records depend on ``observed_start``: PFT-DPW with N particles (and its
     CEM variant) weighs particles by the likelihood of a real push; the oracle's one particle, NPT-DPW
     and greedy do not (the oracle's push angles were checked the same with and without)."""
-    from npdpw.pushing import parse_pft
-    from npdpw.shooting import base_name
+    from npdpw.pushing import base_name, parse_pft
 
     return parse_pft(base_name(planner) or planner) is not None
 
@@ -44,7 +43,7 @@ def _filters_real_pushes(planner: str) -> bool:
 def _reads_decoder(planner: str) -> bool:
     """Whether ``planner``'s records depend on the PNP decoder's sd (``decoder_calibration``): the
     PNP planners (NPT-DPW, its ablation and CEM variant, greedy) sample outcomes from it."""
-    from npdpw.shooting import base_name
+    from npdpw.pushing import base_name
 
     return (base_name(planner) or planner) in ("npt", "nptroot", "greedy")
 

@@ -1,0 +1,255 @@
+"""The pushing POMDP every planner searches (paper Section IV): `PushProblem`.
+
+The problem: a block at pose (x, y, yaw) on a `sim.tables.Table`; an action is one push, a
+*world-frame* angle in [0, 2 pi) (the paper samples actions uniformly in world coordinates); the
+models see the angle relative to the block, ``angle_wrap(action - yaw)``. With models trained on
+the contact-offset action (``action_dim`` 2, issue 20) an action is (world angle, offset [m]): the
+push line runs ``offset`` across itself from the block's centre (`sim.push`), sampled uniform in
+[-f, f] x `sim.push.offset_bound` at the belief's yaw with f = ``PushProblem.offset_fraction``;
+the models read (relative angle, offset). The action's size follows the models
+(`npdpw.pushing.Models.action_dim`); angle-only models plan exactly as before. A push observation
+is the new world pose, composed from the block-frame outcome (dx, dy, dyaw) a model predicts
+(`sim.push.compose`). The reward of a transition is Eq. 1 at the new pose (`Table.reward`); a
+belief is terminal when the block is off the table or in the goal (the fall test).
+
+Rollouts (Algorithm 1's Rollout at a new node) run ``rollout_depth`` pushes from the new belief
+under the planner's model (NPT: with one z drawn from the child's q; PFT: from one sampled
+particle), either greedy (the best of ``rollout_candidates`` random actions by predicted mean
+reward, plus the leaf value) or uniformly random; `PushProblem.leaf` is the cost-to-go where a
+rollout stops short of a terminal pose.
+
+Used by every planner of the package (`npt`, `pft`, `baselines`, `cem`) and by `registry`, which
+builds one `PushProblem` per agent from the search settings. It imports no other room of the
+package.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+
+from npdpw import pnp as pnp_lib
+from sim.push import compose, offset_bound
+from sim.tables import DISTANCE_WEIGHT, GOAL_REWARD, Table
+
+
+TWO_PI = 2.0 * math.pi
+ACTION_DIMS = pnp_lib.ACTION_DIMS  # (world angle,) as the paper; (world angle, contact offset [m]), issue 20
+ROLLOUT_POLICIES = ("greedy", "random")
+LEAF_VALUES = ("none", "euclidean", "geodesic")
+
+
+# ----------------------------------------------------------------------------------------------
+# The problem: geometry, reward, terminal test, rollouts.
+
+
+@dataclasses.dataclass(frozen=True)
+class PushProblem:
+    """The static (hashable) part of the pushing POMDP shared by every belief model.
+
+    Attributes:
+      table: the table (start, goal, Eq. 1 reward).
+      com_range: half extents (hx, hy) [m] of the box the COM lies in (the block's footprint).
+      rollout_depth: pushes of the rollout estimate at a new node (0: value 0, as Algorithm 1's
+        depth-0 return).
+      rollout_policy: "greedy" (best of ``rollout_candidates`` random angles by the model's mean
+        outcome) or "random" (uniform angle).
+      rollout_candidates: angles scored per greedy rollout step.
+      discount: gamma of the rollout return (the paper's 0.8; use the planner's).
+      rollout_extra: None: every rollout runs ``rollout_depth`` pushes; k >= 0: the new node's
+        remaining tree depth plus k pushes, at most ``rollout_depth`` (k = 0: Algorithm 1's
+        ``Rollout(hao, d - 1)``, every return spans the tree's depth).
+      leaf_value: the cost-to-go heuristic added where a rollout stops short of a terminal pose
+        (`leaf`): "none" (Algorithm 1: the return of the rollout's pushes only), "euclidean" or
+        "geodesic" (the Eq. 1 return of reaching the goal at ``leaf_speed``, over the straight or
+        the within-table distance, `Table.geodesic_distance`). With a leaf value the greedy
+        rollout policy also scores a candidate by reward + gamma * leaf value.
+      leaf_speed: progress per push [m] the leaf heuristic assumes (> 0; the default block moves
+        about 0.11 m per push).
+      observed_start: PFT-DPW's filter update on a real push (`PFTAgent.observe`) widens the
+        supervised likelihood by the observation noise of the pose the push started from
+        (`start_noise_variance`): the models were trained on pushes from an exact start, but a
+        closed-loop transition runs from one noisy observation to the next. False: the
+        likelihood as trained (every sweep before issue 18).
+      decoder_calibration: the PNP planners (NPT-DPW, its ablation, greedy) multiply the decoder's
+        outcome sd by the factor fitted on closed-loop pushes and stored with the checkpoint
+        (`npdpw.pnp.load_calibration`; `make_agent` applies it, `Models.pnp_std_scale`). False, or
+        a checkpoint without one: the decoder as trained (every sweep before issue 18's fix).
+      offset_fraction: f in [0, 1]: with 2-D actions a sampled offset is uniform in
+        [-f, f] x `offset_bound` at the belief pose's yaw (``com_range`` as the block's half
+        extents). 0.8, the data's (`sim.datagen --offset-fraction`): the models saw no offset beyond
+        it, and 20% of the reach is the slack that keeps an offset planned at the observed yaw
+        within the face at the true one (a yaw error under about 0.14 rad for a square block).
+        Unused with 1-D actions.
+      action_dim: 1: an action is a world angle [1] (the paper); 2: (world angle, offset [m])
+        [2]. `make_agent` sets it from the models (`Models.action_dim`).
+    """
+
+    table: Table
+    com_range: tuple[float, float] = (0.05, 0.05)
+    rollout_depth: int = 3
+    rollout_policy: str = "greedy"
+    rollout_candidates: int = 8
+    discount: float = 0.8
+    rollout_extra: int | None = None
+    leaf_value: str = "none"
+    leaf_speed: float = 0.1
+    observed_start: bool = False
+    decoder_calibration: bool = False
+    offset_fraction: float = 0.8
+    action_dim: int = 1
+
+    def __post_init__(self):
+        if not isinstance(self.table, Table):
+            raise TypeError(f"PushProblem.table must be a sim.tables.Table, got {type(self.table).__name__}")
+        self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra,
+                           self.leaf_value, self.leaf_speed, self.observed_start, self.decoder_calibration,
+                           self.offset_fraction)
+        if self.action_dim not in ACTION_DIMS:
+            raise ValueError(f"PushProblem.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
+        object.__setattr__(self, "leaf_speed", float(self.leaf_speed))
+        object.__setattr__(self, "offset_fraction", float(self.offset_fraction))
+        if not (0.0 < self.discount <= 1.0):
+            raise ValueError(f"PushProblem.discount must be in (0, 1], got {self.discount!r}")
+        object.__setattr__(self, "com_range", tuple(float(v) for v in self.com_range))
+
+    @staticmethod
+    def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
+                      leaf_speed=0.1, observed_start=False, decoder_calibration=False, offset_fraction=0.8) -> None:
+        """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
+        if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
+            raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
+        if rollout_policy not in ROLLOUT_POLICIES:
+            raise ValueError(f"PushProblem.rollout_policy must be one of {ROLLOUT_POLICIES}, got {rollout_policy!r}")
+        if not (isinstance(rollout_candidates, int) and rollout_candidates >= 1):
+            raise ValueError(f"PushProblem.rollout_candidates must be an int >= 1, got {rollout_candidates!r}")
+        if rollout_extra is not None and not (isinstance(rollout_extra, int) and rollout_extra >= 0):
+            raise ValueError(f"PushProblem.rollout_extra must be None or an int >= 0, got {rollout_extra!r}")
+        if leaf_value not in LEAF_VALUES:
+            raise ValueError(f"PushProblem.leaf_value must be one of {LEAF_VALUES}, got {leaf_value!r}")
+        if not (isinstance(leaf_speed, (int, float)) and not isinstance(leaf_speed, bool)
+                and math.isfinite(leaf_speed) and leaf_speed > 0):
+            raise ValueError(f"PushProblem.leaf_speed must be a number of metres per push > 0, got {leaf_speed!r}")
+        if not isinstance(observed_start, bool):
+            raise ValueError(f"PushProblem.observed_start must be true or false, got {observed_start!r}")
+        if not isinstance(decoder_calibration, bool):
+            raise ValueError(f"PushProblem.decoder_calibration must be true or false, got {decoder_calibration!r}")
+        if not (isinstance(offset_fraction, (int, float)) and not isinstance(offset_fraction, bool)
+                and 0.0 <= offset_fraction <= 1.0):
+            raise ValueError(f"PushProblem.offset_fraction must be a number in [0, 1] (of the contacted face's reach), "
+                             f"got {offset_fraction!r}")
+
+    def reward(self, pose: jax.Array) -> jax.Array:
+        """Eq. 1 at poses [..., 3] -> [...]."""
+        return self.table.reward(pose[..., :2])
+
+    def terminal(self, pose: jax.Array) -> jax.Array:
+        """[...] bool: off the table or in the goal, at poses [..., 3]."""
+        xy = pose[..., :2]
+        return ~self.table.on_table(xy) | self.table.in_goal(xy)
+
+    def random_angles(self, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+        """World push angles uniform in [0, 2 pi)."""
+        return jax.random.uniform(key, shape, jnp.float32, 0.0, TWO_PI)
+
+    def offset_bound(self, rel: jax.Array) -> jax.Array:
+        """The contacted face's reach [...] at relative angles ``rel`` [...]: `sim.push.offset_bound`
+        of the block's half extents ``com_range``."""
+        return offset_bound(jnp.asarray(self.com_range, jnp.float32), rel)
+
+    def random_actions(self, key: jax.Array, yaw: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+        """World actions [*shape, A] for a block at yaw ``yaw`` (broadcast against ``shape``).
+
+        A = 1: ``random_angles(key, (*shape, 1))``, the paper's draw, bit for bit. A = 2: (angle
+        uniform in [0, 2 pi), offset uniform in [-f, f] x `offset_bound` (angle - yaw)) with f =
+        ``offset_fraction``, angle and offset from two keys split from ``key``.
+        """
+        if self.action_dim == 1:
+            return self.random_angles(key, (*shape, 1))
+        k_a, k_o = jax.random.split(key)
+        angles = self.random_angles(k_a, shape)
+        u = jax.random.uniform(k_o, shape, jnp.float32, -1.0, 1.0)
+        offsets = self.offset_fraction * u * self.offset_bound(angles - yaw)  # the bound has period pi: no wrap
+        return jnp.stack([angles, offsets], axis=-1)
+
+    def leaf(self, pose: jax.Array) -> jax.Array:
+        """Cost-to-go heuristic V(pose) at poses [..., 3] -> [...] (0 with ``leaf_value`` "none").
+
+        The Eq. 1 return of a block that from here gains ``leaf_speed`` v per push towards the goal
+        along the ``leaf_value`` distance g: n = max(g - goal radius, 0) / v pushes (continuous),
+        V = GOAL gamma^max(n - 1, 0) - DIST sum_{k=1..n} gamma^(k-1) (g - v k). Eq. 1 stays the
+        objective (every reward in the tree is Eq. 1); V only values the pushes after the horizon,
+        so a pose across a hole is not near the goal (geodesic) and a fall forfeits the goal.
+        """
+        if self.leaf_value == "none":
+            return jnp.zeros(pose.shape[:-1], jnp.float32)
+        xy = pose[..., :2]
+        g = self.table.geodesic_distance(xy) if self.leaf_value == "geodesic" else self.table.goal_distance(xy)
+        v, gamma = self.leaf_speed, self.discount
+        n = jnp.maximum(g - self.table.goal_radius, 0.0) / v
+        if gamma < 1.0:
+            gn = gamma ** n
+            s0 = (1.0 - gn) / (1.0 - gamma)  # sum_{k=1..n} gamma^(k-1)
+            s1 = (1.0 - (n + 1.0) * gn + n * gn * gamma) / (1.0 - gamma) ** 2  # sum k gamma^(k-1)
+        else:
+            s0, s1 = n, n * (n + 1.0) / 2.0
+        goal = GOAL_REWARD * gamma ** jnp.maximum(n - 1.0, 0.0)
+        return (goal - DISTANCE_WEIGHT * (g * s0 - v * s1)).astype(jnp.float32)
+
+    def greedy_score(self, ahead: jax.Array) -> jax.Array:
+        """What the greedy rollout policy maximises over candidate poses [..., 3] -> [...]: the
+        Eq. 1 reward there, plus gamma `leaf` where the pose is not terminal (with a leaf value)."""
+        score = self.reward(ahead)
+        if self.leaf_value != "none":
+            score = score + self.discount * jnp.where(self.terminal(ahead), 0.0, self.leaf(ahead))
+        return score
+
+    def rollout(self, key: jax.Array, pose: jax.Array, predict, steps=None) -> jax.Array:
+        """Discounted return of ``steps`` (scalar int <= ``rollout_depth``; None: all) pushes from
+        ``pose`` [3] (one belief, no batch); it stops at a terminal pose, and where it stops short
+        of one it adds gamma^pushes `leaf` (pose).
+
+        ``predict(pose [3], actions) -> Gaussian(mean [K, 3], std [K, 3])`` gives the model's
+        block-frame outcomes of K pushes from ``pose``: world angles [K] (``action_dim`` 1) or
+        world actions [K, 2] (angle, offset; `random_actions` at the pose's yaw). The greedy policy
+        picks the action whose mean outcome has the best Eq. 1 reward (plus gamma `leaf` with a
+        leaf value), then samples that outcome.
+        """
+        live0 = ~self.terminal(pose)
+        if self.rollout_depth == 0:
+            return jnp.where(live0, self.leaf(pose), 0.0)
+        k = self.rollout_candidates if self.rollout_policy == "greedy" else 1
+        use_leaf = self.leaf_value != "none"
+
+        def body(carry, xs):
+            pose, ret, disc, live = carry
+            key, i = xs
+            active = live if steps is None else live & (i < steps)
+            k_a, k_o = jax.random.split(key)
+            if self.action_dim == 1:
+                g = predict(pose, self.random_angles(k_a, (k,)))
+            else:
+                g = predict(pose, self.random_actions(k_a, pose[2], (k,)))
+            if k > 1:  # one-hot select (cheaper than a gather under vmap on CPU)
+                score = self.greedy_score(compose(pose[None], g.mean))
+                pick = jax.nn.one_hot(jnp.argmax(score), k, dtype=g.mean.dtype)
+                mean, std = pick @ g.mean, pick @ g.std
+            else:
+                mean, std = g.mean[0], g.std[0]
+            new = compose(pose, mean + std * jax.random.normal(k_o, mean.shape, mean.dtype))
+            ret = ret + jnp.where(active, disc * self.reward(new), 0.0)
+            live = jnp.where(active, ~self.terminal(new), live)
+            pose = jnp.where(active, new, pose)
+            disc = jnp.where(active, disc * self.discount, disc)
+            return (pose, ret, disc, live), None
+
+        init = (pose, jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32), live0)
+        xs = (jax.random.split(key, self.rollout_depth), jnp.arange(self.rollout_depth))
+        (end, ret, disc, live), _ = jax.lax.scan(body, init, xs, unroll=True)
+        if use_leaf:  # where the rollout stopped short of a terminal pose: + gamma^pushes V(end)
+            ret = ret + jnp.where(live, disc * self.leaf(end), 0.0)
+        return ret
+

@@ -1,0 +1,194 @@
+"""The registry: planners by name (`make_agent`), the search settings they take
+(`search_settings`) and the trained models they plan with (`Models`, `load_models`).
+
+The top room of the package: it imports every agent and no agent imports it. Planner names and
+the file each lives in:
+
+  npt, nptroot             NPT-DPW and its root-belief ablation   `npdpw.pushing.npt`
+  pft<N>, pft<N>rs         PFT-DPW with N particles (resampling)  `npdpw.pushing.pft`
+  oracle, centred          the particle search at the true COM / at COM (0, 0)   `npdpw.pushing.pft`
+  greedy, random           no search                               `npdpw.pushing.baselines`
+  <npt|oracle|pft<N>>cem   that belief, open-loop CEM              `npdpw.pushing.cem`
+
+Used by the experiment (`npdpw.experiment`), `npdpw.throughput`, `evaluate.py` and the benchmarks,
+through the package (``from npdpw import pushing; pushing.make_agent(...)``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any, NamedTuple
+
+from npdpw import pnp as pnp_lib
+from npdpw import supervised as sup_lib
+from npdpw.pushing.baselines import GreedyAgent, RandomAgent
+from npdpw.pushing.cem import CEMAgent
+from npdpw.pushing.npt import NPTAgent
+from npdpw.pushing.pft import RESAMPLING_FILTER, PFTAgent
+from npdpw.pushing.presets import DEFAULT_SEARCH, SEARCH_PRESETS
+from npdpw.pushing.problem import PushProblem
+from npdpw.search import DPWConfig, ParticleFilterConfig
+from sim.config import SimConfig
+from sim.tables import Table
+
+
+class Models(NamedTuple):
+    """Trained models and the simulator config of the data they were trained on."""
+
+    pnp: pnp_lib.PNPInference | None  # as trained; `make_agent` applies pnp_std_scale
+    sup: sup_lib.SupervisedInference | None
+    sim: SimConfig
+    pnp_std_scale: tuple[float, float, float] | None = None  # the run's decoder calibration, if any
+
+    @property
+    def action_dim(self) -> int:
+        """The push action the models read: 1 (angle) or 2 (angle, offset; issue 20). ValueError
+        when the PNP and the supervised model read different ones."""
+        dims = sorted({m.config.action_dim for m in (self.pnp, self.sup) if m is not None})
+        if len(dims) > 1:
+            raise ValueError(f"the run's PNP and supervised models read different push actions (action_dim "
+                             f"{self.pnp.config.action_dim} and {self.sup.config.action_dim}); train both on one dataset")
+        return dims[0] if dims else 1
+
+    def planner_pnp(self, problem: "PushProblem") -> pnp_lib.PNPInference | None:
+        """The PNP a planner on ``problem`` uses: with the decoder sd factor where
+        ``problem.decoder_calibration`` is set and the run has one."""
+        if self.pnp is None or not problem.decoder_calibration:
+            return self.pnp
+        return pnp_lib.with_std_scale(self.pnp, self.pnp_std_scale)
+
+
+def load_models(run: str | os.PathLike) -> Models:
+    """The PNP, supervised model and training `SimConfig` of a training run folder (train.py's output).
+
+    Raises `npdpw.checkpoint.CheckpointError` (missing or mismatched files).
+    """
+    from npdpw.checkpoint import CheckpointError, load_run_split
+
+    data_cfg, _, _ = load_run_split(str(run))
+    try:
+        sim_cfg = SimConfig.from_dict(data_cfg["sim_config"]["sim"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{run}: data_config.json has no readable sim config ({e})") from None
+    return Models(pnp_lib.load_pnp(run), sup_lib.load_supervised(run), sim_cfg, pnp_lib.load_calibration(run))
+
+
+PLANNERS = ("npt", "pft10", "pft30", "pft100", "oracle", "centred", "greedy", "random", "nptroot")
+
+
+def parse_pft(name: str) -> int | None:
+    """N of a PFT-DPW planner name ``pft<N>`` or ``pft<N>rs`` (resampling), else None."""
+    core = name[:-2] if name.endswith("rs") else name
+    if core.startswith("pft") and core[3:].isdigit() and int(core[3:]) >= 1:
+        return int(core[3:])
+    return None
+
+
+def base_name(name: str) -> str | None:
+    """The tree planner a ``<base>cem`` name wraps (npt, oracle, pft<N>), else None."""
+    if not name.endswith("cem"):
+        return None
+    base = name[:-3]
+    return base if base in ("npt", "oracle") or (parse_pft(base) is not None and not base.endswith("rs")) else None
+
+
+def is_planner(name: str) -> bool:
+    """Whether `make_agent` accepts ``name`` (checked without building an agent)."""
+    return name in PLANNERS or parse_pft(name) is not None or base_name(name) is not None
+
+
+def search_settings(settings: dict[str, Any] | None) -> tuple[DPWConfig, dict[str, Any]]:
+    """The `DPWConfig` and `make_agent` rollout keywords of ``settings``: the named set
+    ``settings["preset"]`` (`SEARCH_PRESETS`; default `DEFAULT_SEARCH`) with the other fields
+    replaced. ValueError names a bad key or value.
+
+    Example: ``search_settings({"preset": "alg1", "k_action": 2.0})``.
+    """
+    settings = dict(settings or {})
+    name = settings.pop("preset", DEFAULT_SEARCH)
+    if name not in SEARCH_PRESETS:
+        raise ValueError(f"unknown search preset {name!r}; choose from {', '.join(SEARCH_PRESETS)}")
+    base_dpw, base_rollout = SEARCH_PRESETS[name]
+    dpw_fields = {f.name for f in dataclasses.fields(DPWConfig)} - {"num_simulations", "time_budget"}
+    unknown = set(settings) - dpw_fields - set(base_rollout)
+    if unknown:
+        raise ValueError(f"unknown search setting(s) {sorted(unknown)}; choose from "
+                         f"{sorted(dpw_fields | set(base_rollout) | {'preset'})}")
+    dpw = base_dpw.replace(**{k: v for k, v in settings.items() if k in dpw_fields})
+    rollout = {**base_rollout, **{k: v for k, v in settings.items() if k in base_rollout}}
+    PushProblem.check_rollout(**rollout)
+    return dpw, rollout
+
+
+_UNSET = object()  # a `make_agent` rollout keyword not given: the search preset's value
+
+
+def make_agent(name: str, table: Table, models: Models, budget: float | None = None, dpw: DPWConfig | None = None,
+               *, search: str | None = None, rollout_depth: int = _UNSET, rollout_policy: str = _UNSET,
+               rollout_candidates: int = _UNSET, rollout_extra: int | None = _UNSET, leaf_value: str = _UNSET,
+               leaf_speed: float = _UNSET, observed_start: bool = _UNSET, decoder_calibration: bool = _UNSET,
+               offset_fraction: float = _UNSET, max_history: int = 10,
+               filter_config: ParticleFilterConfig = ParticleFilterConfig()):
+    """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
+    ``oracle``, ``centred`` (the oracle's search with its one particle at COM (0, 0): a planner
+    that assumes a uniform block, the baseline of what a belief is worth), ``greedy``, ``random``,
+    ``nptroot`` (NPT-DPW with the root's q(z | h) at every depth: the ablation of the in-tree
+    belief update), or ``<npt|oracle|pft<N>>cem``: that planner's belief with open-loop CEM over
+    push sequences instead of the tree (`npdpw.pushing.cem`; angle-only actions).
+
+    The action follows the models (`Models.action_dim`): world angles, or (world angle, offset)
+    for models trained on contact offsets (``offset_fraction``: the share of the face's reach the
+    offsets are sampled in); an object family with offsets is refused.
+
+    ``search`` names the search settings (`SEARCH_PRESETS`: "lookahead", the default, or "alg1",
+    the paper's Algorithm 1); ``dpw`` replaces its `DPWConfig` and the rollout keywords
+    (`PushProblem`'s fields) its rollout. ``budget`` is the planning time per push [s] (overrides
+    the budget of ``dpw``). Raises ValueError for an unknown name or a model the planner needs but lacks.
+    """
+    given = {k: v for k, v in dict(rollout_depth=rollout_depth, rollout_policy=rollout_policy,
+                                   rollout_candidates=rollout_candidates, rollout_extra=rollout_extra,
+                                   leaf_value=leaf_value, leaf_speed=leaf_speed,
+                                   observed_start=observed_start, decoder_calibration=decoder_calibration,
+                                   offset_fraction=offset_fraction).items() if v is not _UNSET}
+    base = base_name(name)
+    if base is not None:  # <tree planner>cem: the same belief, CEM over push sequences instead of the tree
+        return CEMAgent(make_agent(base, table, models, budget, dpw, search=search, **given,
+                                            max_history=max_history, filter_config=filter_config))
+    base_dpw, base_rollout = search_settings(None if search is None else {"preset": search})
+    dpw = base_dpw if dpw is None else dpw
+    action_dim = models.action_dim
+    if action_dim == 2 and models.sim.family is not None:
+        raise ValueError(f"planner {name!r}: contact-offset actions (action_dim 2) are not supported for an object "
+                         "family (each object's face reach differs); use a single-block run")
+    problem = PushProblem(table, models.sim.com_range, discount=dpw.discount, action_dim=action_dim,
+                          **{**base_rollout, **given})
+
+    def need(model, what):
+        if model is None:
+            raise ValueError(f"planner {name!r} needs the {what} model")
+        return model
+
+    sim = models.sim
+    pnp = models.planner_pnp(problem)
+    if name in ("npt", "nptroot"):
+        return NPTAgent(problem, need(pnp, "PNP"), dpw, budget, max_history, sim=sim,
+                        update_in_tree=name == "npt")
+    if name == "oracle":
+        return PFTAgent(problem, need(models.sup, "supervised"), 1, dpw, budget, filter_config, oracle=True, sim=sim)
+    if name == "centred":
+        return PFTAgent(problem, need(models.sup, "supervised"), 1, dpw, budget, filter_config, sim=sim, centred=True)
+    n = parse_pft(name)
+    if n is not None:
+        fcfg = RESAMPLING_FILTER if name.endswith("rs") else filter_config
+        if name.endswith("rs") and sim.family is not None:
+            raise ValueError(f"planner {name!r}: the resampling filter's jitter is set for COM particles only, "
+                             "not an object family's (COM, friction, mass)")
+        agent = PFTAgent(problem, need(models.sup, "supervised"), n, dpw, budget, fcfg, sim=sim)
+        agent.name = name
+        return agent
+    if name == "greedy":
+        return GreedyAgent(problem, need(pnp, "PNP"), max_history=max_history, sim=sim)
+    if name == "random":
+        return RandomAgent(problem)
+    raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)} (or pft<N>, pft<N>rs for N particles; npt, oracle or pft<N> + cem for open-loop CEM)")
