@@ -1,13 +1,12 @@
-"""benchmarks/bench_physics_consistency.py (issue 18, item 4): the inertia bound, the physically
-possible inertias it builds and the fall re-judging, checked fast (no push is simulated)."""
+"""benchmarks/bench_physics_consistency.py (issue 18, item 4): the fall re-judging, checked fast (no
+push is simulated). The inertia bound and the inertias it builds are `sim.inertia`, tested in
+tests/test_inertia.py."""
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 
-import mujoco
 import numpy as np
 import pytest
 
@@ -15,42 +14,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 
 import bench_physics_consistency as bpc  # noqa: E402
-from sim import model as sim_model  # noqa: E402
-from sim.config import SimConfig  # noqa: E402
 from sim.tables import strip_table  # noqa: E402
-
-CFG = SimConfig()
-HALF = np.asarray(CFG.block.half)
-
-
-def test_uniform_inertia_is_possible_up_to_h_sqrt_two_thirds_on_each_axis():
-    assert bpc.exact_bound(0.05) == pytest.approx(0.05 * math.sqrt(2 / 3))
-    var = bpc.uniform_variances(HALF)
-    # the covariance the uniform box's inertia implies is the uniform box's, whatever the COM
-    np.testing.assert_allclose(np.diag(bpc.variances_from_inertia(sim_model.block_inertia(CFG), CFG.block.mass)), var)
-    for c, ok in ((0.040, True), (0.042, False)):
-        for com in ((c, 0.0, 0.0), (c, c, 0.0)):
-            assert bpc.lp_feasible(HALF, com, var, n=11) is ok
-            assert bool(np.all(bpc.bd_margin(sim_model.block_inertia(CFG), CFG.block.mass, HALF, com) >= 0)) is ok
-    # the issue's "about 45 mm" is the bound of I_yy alone (the z variance "compensating")
-    assert bpc.relaxed_bounds(HALF)["axis"] == pytest.approx(math.sqrt(2 * (0.05 ** 2 + 0.025 ** 2) / 3))
-    assert bpc.com_violates([[0.041, 0.0], [0.0, -0.041], [0.04, 0.04]], HALF[:2]).tolist() == [True, True, False]
-
-
-@pytest.mark.parametrize("com", [(0.045, 0.0), (0.048, 0.0), (0.045, 0.045), (0.03, -0.01)])
-def test_the_built_inertias_are_possible_and_compile_as_given(com):
-    c3 = (com[0], com[1], sim_model.COM_Z)
-    for inertia in (bpc.inertia_nearest(CFG, com), bpc.inertia_cube(CFG, com, 0.003)):
-        assert np.all(bpc.bd_margin(inertia, CFG.block.mass, HALF, c3) >= -1e-12)
-        m = mujoco.MjModel.from_xml_string(bpc.mjcf_with_inertia(CFG, com, inertia))
-        b = sim_model.block_body_id(m)
-        np.testing.assert_allclose(m.body_ipos[b], c3, atol=1e-12)
-        np.testing.assert_allclose(np.sort(m.body_inertia[b]), np.sort(np.linalg.eigvalsh(inertia)), rtol=1e-6)
-    w, p = bpc.cube_weight(CFG, com, 0.003)
-    np.testing.assert_allclose(w * p[:2], com)
-    assert np.all(np.abs(p[:2]) <= HALF[:2] - 0.0015 + 1e-12)
-    if max(abs(v) for v in com) < bpc.exact_bound(HALF[0]):
-        np.testing.assert_allclose(bpc.inertia_nearest(CFG, com), np.diag(sim_model.block_inertia(CFG)))
 
 
 def _record(poses, com, fell, goal, tipped=False):
