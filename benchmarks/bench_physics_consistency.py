@@ -21,12 +21,14 @@
   .venv/bin/python benchmarks/bench_physics_consistency.py --parts a c      # no simulation
   .venv/bin/python benchmarks/bench_physics_consistency.py --angles 32 --repeats 16 --json out.json
 
-The inertia checks are library code, tested beside it: the bound and the physically possible
-inertias are in `sim.inertia` (part a: `bound_study`; part b: `push_study`, which runs MuJoCo C
-through the project's own engine, `sim.push.CEngine.push`, the "mujoco" world of
-`npdpw.experiment.trial.World`: a subclass compiles the MJCF of `sim.model.mjcf` with its
-`<inertial diaginertia=...>` replaced by another inertia, `fullinertia` where the construction has
-products of inertia; the world's MJCF is not changed).
+The checks are library code, tested beside it; this script parses the arguments, counts the
+COMs of the committed folders and prints. The bound and the physically possible inertias are in
+`sim.inertia` (part a: `bound_study`; part b: `push_study`, which runs MuJoCo C through the
+project's own engine, `sim.push.CEngine.push`, the "mujoco" world of `npdpw.experiment.trial.World`:
+a subclass compiles the MJCF of `sim.model.mjcf` with its `<inertial diaginertia=...>` replaced by
+another inertia, `fullinertia` where the construction has products of inertia; the world's MJCF is
+not changed). The fall re-judging is in `sim.falls` (a record re-judged, a push's path at every
+physics step) and `npdpw.experiment.rejudge` (a folder re-judged, its pushes replayed; part c).
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from npdpw.experiment import latest_by_trial, read_records, trial_com  # noqa: E402
+from npdpw.experiment import latest_by_trial, read_records, rejudge, trial_com  # noqa: E402
 from sim import inertia  # noqa: E402
 from sim.config import SimConfig  # noqa: E402
 
@@ -201,334 +203,24 @@ def print_b(b: dict) -> None:
 # ------------------------------------------------------------------ (c) falls by the COM or centre
 
 
-def _rot(yaw):
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
-
-
-def boundary_distance(table, pts) -> np.ndarray:
-    """[N] distance [m] from points [N, 2] to the nearest edge of the table's polygons and holes."""
-    pts = np.asarray(pts, np.float64).reshape(-1, 2)
-    d = np.full(len(pts), np.inf)
-    for poly in (*table.polygons, *table.holes):
-        p = np.asarray(poly, np.float64)
-        e = np.roll(p, -1, axis=0) - p
-        t = np.clip(np.einsum("nek,ek->ne", pts[:, None] - p[None], e) / np.sum(e * e, 1), 0.0, 1.0)
-        proj = p[None] + t[..., None] * e[None]
-        d = np.minimum(d, np.min(np.linalg.norm(pts[:, None] - proj, axis=-1), axis=1))
-    return d
-
-
-def com_world(poses, com) -> np.ndarray:
-    """[..., 2] world position of the block-frame COM [2] at poses [..., 3]."""
-    poses = np.asarray(poses, np.float64)
-    return poses[..., :2] + np.einsum("...ij,j->...i", _rot(poses[..., 2]), np.asarray(com, np.float64))
-
-
-def near_edge_pushes(record: dict, table, margin: float) -> list[int]:
-    """Pushes k (pose k to pose k + 1) whose COM chord (start COM to end COM) comes within
-    `margin` of a table edge: the pushes whose COM path `replay` checks step by step."""
-    poses = np.asarray(record["poses"], np.float64)
-    if len(poses) < 2:
-        return []
-    c = com_world(poses, record["com"])
-    s = np.linspace(0.0, 1.0, 11)
-    pts = c[:-1, None] + (c[1:, None] - c[:-1, None]) * s[None, :, None]  # [n, 11, 2]
-    d = boundary_distance(table, pts.reshape(-1, 2)).reshape(len(poses) - 1, len(s)).min(1)
-    return [int(k) for k in np.flatnonzero(d < margin)]
-
-
-class _CaptureRollout:
-    """Stands in for a `sim.push.CEngine`'s `mujoco.rollout.Rollout`: runs it and keeps the
-    full-physics states of every physics step (so the engine's `push` is reused unchanged)."""
-
-    def __init__(self, inner):
-        self.inner, self.states = inner, []
-
-    def rollout(self, *args, **kw):
-        self.inner.rollout(*args, **kw)
-        self.states.append(np.array(kw["state"]))
-
-    def close(self):
-        self.inner.close()
-
-
-def replay_engine(sim_cfg: SimConfig):
-    """The "mujoco" world's engine (`World(sim_cfg, "mujoco")` builds the same one), recording
-    every physics step."""
-    from sim import push as push_lib
-
-    eng = push_lib.CEngine(sim_cfg, nthread=1)
-    eng._rollout = _CaptureRollout(eng._rollout)
-    return eng
-
-
-def replay(engine, sim_cfg: SimConfig, record: dict, pushes: list[int]) -> dict[int, dict]:
-    """Re-simulate pushes `pushes` of a MuJoCo C trial exactly as `run_trial` ran them (its truth
-    from `trial_com` / `trial_object`, the world noise from its key, the recorded start pose and
-    angle) and return per push k: the centre and COM world paths [T + 1, 2] at every physics step,
-    and the largest difference of the replayed end pose from the recorded one (`end_error`)."""
-    import jax
-
-    from npdpw.experiment import trial_com, trial_key, trial_object
-    from sim import push as push_lib
-
-    pushes = [k for k in pushes if k + 1 < len(record["poses"])]  # a tipped push has no recorded end
-    if not pushes:
-        return {}
-    seed, name, trial = int(record["seed"]), record["table"], int(record["trial"])
-    if sim_cfg.family is not None:
-        truth = trial_object(seed, name, trial, sim_cfg)
-        com = truth[3:5]
-    else:
-        truth = com = trial_com(seed, name, trial, sim_cfg.com_range)
-    if np.max(np.abs(np.asarray(com) - np.asarray(record["com"]))) > 2e-6:
-        raise RuntimeError(f"{name} trial {trial}: the drawn COM {com} is not the record's {record['com']}")
-    k_world = jax.random.fold_in(trial_key(seed, name, trial), 1)  # as `run_trial`
-    noises = [push_lib.sample_noise(sim_cfg, jax.random.fold_in(k_world, k), 1) for k in pushes]
-    noise = push_lib.PushNoise(*(np.concatenate([np.asarray(getattr(n, f), np.float64) for n in noises])
-                                 for f in push_lib.PushNoise._fields))
-    poses = np.asarray(record["poses"], np.float64)
-    start = poses[pushes]
-    angles = np.asarray(record["actions"], np.float64)[pushes]
-    engine._rollout.states.clear()
-    res = engine.push(start, angles, np.tile(np.asarray(truth, np.float64), (len(pushes), 1)), noise)
-    qpos = np.concatenate(engine._rollout.states)[:, :, 1:8]  # [B, T, 7], block frame of the start pose
-    local = np.concatenate([qpos[..., :2], push_lib.yaw_from_quat(qpos[..., 3:7])[..., None]], axis=-1)
-    local = np.concatenate([np.zeros((len(pushes), 1, 3)), local], axis=1)  # the start itself
-    world = np.asarray(push_lib.compose(start[:, None], local))
-    comw = com_world(world, com)
-    out = {}
-    for i, k in enumerate(pushes):
-        err = float(np.max(np.abs(np.asarray(res.pose[i]) - poses[k + 1]))) if bool(res.valid[i]) else float("nan")
-        out[k] = {"centre": world[i, :, :2], "com": comw[i], "end_error": err}
-    return out
-
-
-def rejudge(record: dict, table, rule: str, max_steps: int, mid: dict | None = None) -> dict:
-    """The trial's end, judged on its recorded true poses with the fall test on `rule`'s point:
-    "centre" (the geometric centre: `run_trial`'s test, reproduces the record) or "com" (the COM's
-    world position, the pose composed with the block-frame COM). A block is on the table where that
-    point is; it reached the goal where its centre is within the goal radius and it is on the table.
-
-    `mid` (rule "com"): per push k, the replayed COM and centre paths (`replay`): a COM that leaves
-    the table at any physics step of that push ends the trial there, scored where the centre was at
-    that step. Without it (or for pushes not in it) the test sees the poses after each push only:
-    approximate, as a COM that crosses the edge and comes back within one push is missed, and one
-    that leaves is scored where the push ended.
-
-    Returns end_step (pushes), fell, goal, progress (at the centre, as `run_trial`), censored: the
-    rule does not end the trial where the record ended by a fall or the goal, so the trial would
-    have gone on and its true end is unknown (its progress is left as at the recorded end), and
-    mid_push: the end was found inside a push.
-    """
-    poses = np.asarray(record["poses"], np.float64)  # [n + 1, 3], the start pose first
-    after = poses[1:]
-    n = len(after)
-    mid = mid or {}
-    for k in range(n):
-        centre = after[k, :2]
-        pt = centre if rule == "centre" else com_world(after[k], record["com"]) if rule == "com" else None
-        if pt is None:
-            raise ValueError(rule)
-        if rule == "com" and k in mid:
-            off = ~np.asarray(table.on_table(mid[k]["com"]), bool)
-            if off.any():
-                t = int(np.argmax(off))
-                return {"end_step": k + 1, "fell": True, "goal": False, "censored": False,
-                        "progress": float(table.progress(mid[k]["centre"][t])), "mid_push": t < len(off) - 1}
-        on = bool(table.on_table(pt))
-        goal = on and bool(table.goal_distance(centre) <= table.goal_radius)
-        if not on or goal:
-            return {"end_step": k + 1, "fell": not on, "goal": goal, "censored": False,
-                    "progress": float(table.progress(centre)), "mid_push": False}
-    ended_by_rule = (record["fell"] or record["goal"]) and not record["tipped"]
-    return {"end_step": n + int(record["tipped"]), "fell": False, "goal": False,
-            "progress": float(table.progress(poses[-1, :2])), "censored": bool(ended_by_rule and n < max_steps),
-            "mid_push": False}
-
-
-def _classify(rec: dict, new: dict) -> str:
-    if new["censored"]:
-        return "fell -> would go on" if rec["fell"] else "goal -> would go on"
-    if new["end_step"] < rec["steps"]:
-        return "ends earlier: fell" if new["fell"] else "ends earlier: goal"
-    if (new["fell"], new["goal"]) != (rec["fell"], rec["goal"]):
-        a = "fell" if rec["fell"] else "goal" if rec["goal"] else "neither"
-        b = "fell" if new["fell"] else "goal" if new["goal"] else "neither"
-        return f"{a} -> {b}"
-    return "unchanged"
-
-
-# A replayed push is trusted where it ends within this of its recorded pose [m, rad]. Nearly all end
-# within 1e-6 (the records' rounding); a few chaotic pushes amplify that rounding (the record keeps
-# poses and angles to 1e-6) into millimetres: those are judged on their end poses instead.
-REPLAY_TOL = 1e-3
-
-
-def _chord_deviation(path) -> float:
-    """Largest distance [m] of a path [T, 2] from the segment between its ends."""
-    a, b = path[0], path[-1]
-    e = b - a
-    t = np.clip((path - a) @ e / max(float(e @ e), 1e-18), 0.0, 1.0)
-    return float(np.max(np.linalg.norm(path - (a + t[:, None] * e), axis=1)))
-
-
-def rejudge_folder(path: str, replay_margin: float | None = None) -> dict:
-    """Re-judge one results folder by the COM; with `replay_margin`, the pushes whose COM chord comes
-    within that distance of an edge are re-simulated (`replay`) and their COM paths judged at every
-    physics step. Raises if the centre rule does not reproduce every record's end, fell, goal and
-    progress, or a replayed push does not reproduce its recorded end pose (to 1e-4 m / rad).
-
-    Returns {"records", "end_pose": re-judged copies on the end poses, "replayed": on the replayed
-    paths (None without a margin), "summary"}."""
-    from npdpw import experiment as ex
-
-    doc = ex.read_config(path)
-    cfg = ex.ExperimentConfig.from_dict(doc["experiment"])
-    tables = cfg.tables_by_name
-    records = list(ex.latest_by_trial(ex.read_records(path)).values())
-    engine = None
-    if replay_margin is not None:
-        if cfg.engine != "mujoco":
-            raise RuntimeError(f"{path}: its world is {cfg.engine!r}; only MuJoCo C trials replay exactly")
-        sim_cfg = SimConfig.from_dict(doc["sim"])
-        engine = replay_engine(sim_cfg)
-    mismatch = 0
-    variants = {"end_pose": [], "replayed": [] if engine else None}
-    counts = {"end_pose": {}, "replayed": {}}
-    dprog = {"end_pose": [], "replayed": []}
-    rep = {"pushes": 0, "pushes_total": 0, "end_error_max": 0.0, "off_1e-5": 0, "diverged": 0, "chord_dev": [],
-           "transient": 0,
-           "off_at_end": 0, "mid_push_ends": 0, "trials_differ": 0, "mid_push_shift_pp": []}
-    it = records if engine is None else _progress(records, len(records), f"(c) replaying {path}")
-    for r in it:
-        if r.get("failed"):
-            for v in variants.values():
-                if v is not None:
-                    v.append(r)
-            continue
-        t = tables[r["table"]]
-        same = rejudge(r, t, "centre", cfg.max_steps)
-        if (same["end_step"] != r["steps"] or same["fell"] != r["fell"] or same["goal"] != r["goal"]
-                or abs(same["progress"] - r["progress"]) > 2e-6):
-            mismatch += 1
-        judged = {"end_pose": rejudge(r, t, "com", cfg.max_steps)}
-        if engine is not None:
-            ks = near_edge_pushes(r, t, replay_margin)
-            mid = replay(engine, sim_cfg, r, ks)
-            rep["pushes"] += len(mid)
-            rep["pushes_total"] += len(r["poses"]) - 1
-            for k in list(mid):
-                err = mid[k]["end_error"]
-                rep["end_error_max"] = max(rep["end_error_max"], err)
-                rep["off_1e-5"] += err > 1e-5
-                if not err <= REPLAY_TOL:  # chaotic: the record's rounded pose and angle ran another push
-                    rep["diverged"] += 1
-                    del mid[k]
-            for k, m in mid.items():
-                rep["chord_dev"].append(_chord_deviation(m["com"]))
-                off = ~np.asarray(t.on_table(m["com"]), bool)
-                rep["transient"] += bool(off[:-1].any() and not off[-1])
-                rep["off_at_end"] += bool(off[-1])
-            judged["replayed"] = rejudge(r, t, "com", cfg.max_steps, mid)
-            rep["mid_push_ends"] += judged["replayed"]["mid_push"]
-            a, b = judged["end_pose"], judged["replayed"]
-            rep["trials_differ"] += (a["end_step"], a["fell"], a["goal"]) != (b["end_step"], b["fell"], b["goal"])
-            if b["mid_push"]:
-                rep["mid_push_shift_pp"].append(100 * (b["progress"] - a["progress"]))
-        for name, new in judged.items():
-            kind = _classify(r, new)
-            counts[name][kind] = counts[name].get(kind, 0) + 1
-            m = dict(r)
-            m.update(fell=new["fell"], goal=new["goal"], progress=round(new["progress"], 6),
-                     rejudged=kind, censored=new["censored"])
-            if kind != "unchanged":
-                dprog[name].append(100 * (new["progress"] - r["progress"]))
-            variants[name].append(m)
-    if engine is not None:
-        engine.close()
-        if rep["diverged"] > 0.05 * max(rep["pushes"], 1):
-            raise RuntimeError(f"{path}: {rep['diverged']} of {rep['pushes']} replayed pushes end more than "
-                               f"{REPLAY_TOL} from their recorded poses: the replay does not reproduce the trials")
-    if mismatch:
-        raise RuntimeError(f"{path}: the centre rule reproduces {len(records) - mismatch} of {len(records)} records")
-    finished = [r for r in records if not r.get("failed")]
-    summary = {"folder": path, "trials": len(finished), "fell_before": sum(r["fell"] for r in finished),
-               "goal_before": sum(r["goal"] for r in finished)}
-    for name, v in variants.items():
-        if v is None:
-            continue
-        ok = [m for m in v if not m.get("failed")]
-        summary[name] = {"counts": counts[name], "changed": sum(n for k, n in counts[name].items() if k != "unchanged"),
-                         "progress_changes_pp": dprog[name], "fell_after": sum(m["fell"] for m in ok),
-                         "goal_after": sum(m["goal"] for m in ok)}
-        per = {}
-        for r, m in zip(records, v):
-            if r.get("failed"):
-                continue
-            pp = per.setdefault(r["planner"], {"trials": 0, "changed": 0, "dprog": 0.0})
-            pp["trials"] += 1
-            pp["changed"] += m["rejudged"] != "unchanged"
-            pp["dprog"] += 100 * (m["progress"] - r["progress"])
-        summary[name]["per_planner"] = per
-    if engine is not None:
-        dev = np.asarray(rep.pop("chord_dev"))
-        rep.update(margin=replay_margin, chord_dev_max=float(dev.max()) if dev.size else None,
-                   chord_dev_p99=float(np.percentile(dev, 99)) if dev.size else None)
-        summary["replay"] = rep
-    return {"records": records, "end_pose": variants["end_pose"], "replayed": variants["replayed"],
-            "summary": summary}
-
-
-def _verdicts(summary_mod, records, path):
-    from npdpw import experiment as ex
-
-    cfg = ex.ExperimentConfig.from_dict(ex.read_config(path)["experiment"])
-    paired = summary_mod.paired_differences(records, cfg)
-    return summary_mod.claim_verdicts(records, cfg, paired=paired), paired
-
-
-def _censored_variant(records, how: str, treatment: str = "npt"):
-    """Copies of re-judged records with the trials that would have gone on ('censored') dropped
-    (marked failed), or set to progress 1 (the goal's centre: the most any continuation could reach)
-    for the baselines ("worst for npt") or for the treatment ("best for npt")."""
-    out = []
-    for r in records:
-        if not r.get("censored"):
-            out.append(r)
-        elif how == "dropped":
-            out.append({**r, "failed": True})
-        elif how == "worst for npt":
-            out.append(r if r["planner"] == treatment else {**r, "progress": 1.0})
-        elif how == "best for npt":
-            out.append({**r, "progress": 1.0} if r["planner"] == treatment else r)
-        else:
-            raise ValueError(how)
-    return out
-
-
-SENSITIVITY = ("dropped", "worst for npt", "best for npt")
-
-
 def part_c(folders, claim_folders, replay_folders, replay_margin: float) -> dict:
-    from npdpw.experiment import summary
-
+    """`npdpw.experiment.rejudge_folder` of every folder (replaying the near-edge pushes of
+    `replay_folders`), and the claim verdicts of `claim_folders` recomputed from the re-judged records."""
     folders_out, claims, paired_flips = [], [], []
     claim_set = {c.rstrip("/") for c in claim_folders}
     replay_set = {c.rstrip("/") for c in replay_folders}
     t0 = time.perf_counter()
     for path in _progress(folders, len(folders), "(c) folders"):
         key = path.rstrip("/")
-        res = rejudge_folder(path, replay_margin if key in replay_set else None)
+        res = rejudge.rejudge_folder(path, replay_margin if key in replay_set else None, progress=_progress)
         folders_out.append(res["summary"])
         if key not in claim_set:
             continue
         main_name = "replayed" if res["replayed"] is not None else "end_pose"
         main = res[main_name]
         sets = {"recorded": res["records"], "end_pose": res["end_pose"], main_name: main}
-        sets.update({how: _censored_variant(main, how) for how in SENSITIVITY})
-        got = {name: _verdicts(summary, recs, path) for name, recs in sets.items()}
+        sets.update({how: rejudge.censored_variant(main, how) for how in rejudge.CENSORED_VARIANTS})
+        got = {name: rejudge.folder_verdicts(recs, path) for name, recs in sets.items()}
         for i, x in enumerate(got["recorded"][0]):
             row = {"folder": path, "table": x["table"], "baseline": x["baseline"], "pairs": x["pairs"],
                    "main": main_name}
@@ -629,7 +321,7 @@ def print_c(c: dict) -> None:
               "above; 'end poses' repeats the verdict judged on the end poses only). The last three columns bound the "
               "trials that would have gone on: dropped, or set to progress 1 for the baselines (worst for npt) or "
               "for npt (best for npt). Bold: a verdict that differs from the recorded one.\n")
-        sens = [s for s in SENSITIVITY if s in rows[0]]
+        sens = [s for s in rejudge.CENSORED_VARIANTS if s in rows[0]]
         both = any(r["main"] != "end_pose" for r in rows)
         head = "| folder | table | baseline | blocks | recorded | verdict | re-judged by COM | verdict |"
         if both:

@@ -78,6 +78,17 @@ class Table:
         in_hole = xp.any(inside[..., n_poly:], axis=-1) if self.holes else xp.zeros_like(in_poly)
         return in_poly & ~in_hole
 
+    def edge_distance(self, xy) -> np.ndarray:
+        """[...] distance [m] from points [..., 2] to the nearest edge of the table's polygons and
+        holes (numpy only; `sim.falls.near_edge_pushes` reads it)."""
+        pts = np.asarray(xy, np.float64)
+        flat = pts.reshape(-1, 2)
+        edges, _, _ = self._edges()
+        p, e = edges[:, :2], edges[:, 2:] - edges[:, :2]
+        t = np.clip(np.einsum("nek,ek->ne", flat[:, None] - p[None], e) / np.sum(e * e, 1), 0.0, 1.0)
+        proj = p[None] + t[..., None] * e[None]
+        return np.min(np.linalg.norm(flat[:, None] - proj, axis=-1), axis=1).reshape(pts.shape[:-1])
+
     def goal_distance(self, xy):
         xp = array_module(xy)
         g = xp.asarray(self.goal, dtype=xy.dtype)

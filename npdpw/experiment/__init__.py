@@ -36,7 +36,8 @@ is retried once, then recorded as failed (``"failed": true`` with its error), ne
 The package's modules are those parts: `config` (`ExperimentConfig`, presets, `TrialSpec`, the
 paper-equivalent budgets), `trial` (keys, COM, `World`, `run_trial`, `execute`), `folder`
 (`ResultsFolder`, config.json, results.jsonl), `summary` (`summarize`, `paired_differences`,
-the claim's verdicts), `sweep` (`run_sweep`) and `runners` (in-process, worker pool, Ray).
+the claim's verdicts), `sweep` (`run_sweep`), `runners` (in-process, worker pool, Ray) and `rejudge`
+(a folder's trials re-judged with the fall test on the COM, `rejudge_folder`).
 Everything public is importable from ``npdpw.experiment``.
 """
 
@@ -52,6 +53,8 @@ from npdpw.experiment.summary import (BOOTSTRAP_RESAMPLES, CLAIM_FIELDS, PAIRED_
                                       mean_interval,
                                       oriented_progress, paired_differences, paired_markdown, summarize,
                                       summary_markdown, write_summary)
+from npdpw.experiment.rejudge import (CENSORED_VARIANTS, REPLAY_TOL, censored_variant, folder_verdicts, rejudge_folder,
+                                      replay_pushes)
 from npdpw.experiment.sweep import SweepOutcome, prepare_sweep, run_sweep
 from npdpw.experiment.trial import (TrialContext, World, execute, failed_record, run_trial, support_point, trial_com, trial_key,
                                     trial_object)
