@@ -347,9 +347,19 @@ def print_c(c: dict) -> None:
 
 
 def default_folders() -> list[str]:
+    """The committed folders judged by the centre rule: every ``docs/**/results.jsonl`` whose
+    config.json does not say ``"fall_test": "com"`` (folders recorded since issue 18 already judge
+    a fall by the COM, and the centre rule cannot replay them)."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    paths = sorted(glob.glob(os.path.join(root, "docs", "**", "results.jsonl"), recursive=True))
-    return [os.path.relpath(os.path.dirname(p), os.getcwd()) for p in paths]
+    out = []
+    for p in sorted(glob.glob(os.path.join(root, "docs", "**", "results.jsonl"), recursive=True)):
+        cfg = os.path.join(os.path.dirname(p), "config.json")
+        if os.path.exists(cfg):
+            with open(cfg) as f:
+                if json.load(f).get("experiment", {}).get("fall_test", "centre") == "com":
+                    continue
+        out.append(os.path.relpath(os.path.dirname(p), os.getcwd()))
+    return out
 
 
 def main(argv=None) -> int:
