@@ -1,7 +1,7 @@
 """Evaluate trained models and planners. Subcommands:
 
     python evaluate.py                       the quick closed-loop experiment (= run --preset quick)
-    python evaluate.py run [--preset quick|paper|family|lookahead|offset] [--maps ...] [--planners ...] [--budgets ...]
+    python evaluate.py run [--preset quick|paper|family|lookahead|offset|pose] [--maps ...] [--planners ...] [--budgets ...]
                            [--trials N] [--seed S] [--out DIR] [--workers N | --ray ADDRESS] ...
                                              planners push blocks to the goal in the simulated world
     python evaluate.py report DIR            one markdown page (report.md) of a results folder
@@ -182,7 +182,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "MuJoCo C world, 16 trials, about 3 min; offset: the action (angle, contact offset), the "
                         "models of checkpoints/offset (train.py --preset offset), open strip ring bend, oracle npt "
                         "pft30 pft100 centred greedy, search preset lookahead, 1000 simulations per push in the "
-                        "MuJoCo C world, 16 trials). The action follows the checkpoint: models trained on contact "
+                        "MuJoCo C world, 16 trials; pose: goal poses (yaw 45 degrees within 15, position within "
+                        "0.1 m; tables open_pose strip_pose ring_pose sim/tables_json/bend_pose.json), oracle npt "
+                        "pft30 centred greedy, search preset lookahead, 1000 simulations per push in the MuJoCo C "
+                        "world, 16 trials). The action follows the checkpoint: models trained on contact "
                         "offsets plan (world angle, offset [m]), the offset sampled uniform in +-0.8 (search setting "
                         "offset_fraction) of the contacted face's reach hx|sin r| + hy|cos r| at the block's relative "
                         "angle r, and results.jsonl records each push's offset; the paper's checkpoints plan the "

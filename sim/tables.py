@@ -9,7 +9,15 @@ file without touching code:
      "holes": [[[x, y], ...], ...],               # optional, subtracted
      "start": [x, y, yaw],                        # block pose at the start of a trial
      "goal": [x, y],
-     "goal_radius": 0.2}                          # optional, the paper's 0.2 m
+     "goal_radius": 0.2,                          # optional, the paper's 0.2 m
+     "goal_yaw": 0.785,                           # optional [rad]: a pose goal (issue 27)
+     "yaw_tolerance": 0.262,                      # optional [rad], with goal_yaw (15 degrees)
+     "fall_penalty": 100.0}                       # optional, what a fall costs (Eq. 1's 100)
+
+A goal with a yaw is a pose goal: the block must be within ``goal_radius`` of the goal *and* within
+``yaw_tolerance`` of ``goal_yaw``, its yaw counted modulo its symmetry (`yaw_symmetry`: a square's
+90 degrees, a rectangle's 180), and the reward adds an orientation term (`Table.reward`). A table
+without one keeps Eq. 1 bit for bit.
 
 Sizes: the default block is 10 cm wide and one push moves it about 11 cm, so the narrow parts are
 30 cm (3 block widths) wide and start to goal is about 1.2-1.5 m: some 12-15 well-aimed pushes.
@@ -30,8 +38,26 @@ from sim.config import array_module
 
 # Paper Eq. 1 weights
 DISTANCE_WEIGHT = 10.0
-FALL_PENALTY = 100.0
+FALL_PENALTY = 100.0  # the default of `Table.fall_penalty`
 GOAL_REWARD = 10000.0
+# The orientation term of a pose goal: the yaw error [rad] counts as the arc [m] a point YAW_ARM
+# from the centre travels (the default block's half width), priced as Eq. 1 prices distance.
+YAW_ARM = 0.05
+DEFAULT_YAW_TOLERANCE = math.radians(15.0)
+
+
+def yaw_symmetry(half_extents) -> float:
+    """The period [rad] a block's yaw counts modulo: pi / 2 for a square footprint (hx == hy), pi
+    for a rectangle. ``half_extents``: (hx, hy[, hz])."""
+    hx, hy = float(half_extents[0]), float(half_extents[1])
+    return math.pi / 2 if hx == hy else math.pi
+
+
+def yaw_error(yaw, goal_yaw: float, symmetry: float):
+    """|yaw - goal_yaw| modulo ``symmetry`` [...] in [0, symmetry / 2]. numpy or jax."""
+    xp = array_module(yaw)
+    d = (yaw - goal_yaw + 0.5 * symmetry) % symmetry - 0.5 * symmetry
+    return xp.abs(d)
 
 
 class TableError(ValueError):
@@ -46,9 +72,17 @@ class Table:
     start: tuple[float, float, float]
     goal: tuple[float, float]
     goal_radius: float = 0.2
+    goal_yaw: float | None = None  # [rad]; None: a position goal (Eq. 1)
+    yaw_tolerance: float = DEFAULT_YAW_TOLERANCE  # [rad], read with goal_yaw only
+    fall_penalty: float = FALL_PENALTY  # what a fall costs in the reward (Eq. 1: 100)
 
     def __post_init__(self):
         _validate(self)
+
+    @property
+    def pose_goal(self) -> bool:
+        """Whether the goal has a yaw (`goal_yaw`): then reward and in_goal need the block's yaw."""
+        return self.goal_yaw is not None
 
     # -------------------------------------------------------------- vectorised geometry
     def _edges(self):
@@ -94,25 +128,46 @@ class Table:
         g = xp.asarray(self.goal, dtype=xy.dtype)
         return xp.sqrt(xp.sum((xy - g) ** 2, axis=-1))
 
-    def reward(self, xy, fallen=None):
+    def reward(self, xy, fallen=None, yaw=None, symmetry: float = math.pi / 2):
         """Paper Eq. 1: -10 * distance - 100 * fallen + 10000 * inRange, for block centres [..., 2].
 
         inRange is `in_goal`: within the goal radius *and on the table*. The goal disc may overlap
         the table's edge (14% of it does on strip and ring); a block that fell there is fallen,
         not at the goal, and earns -100 - 10 d, never the goal reward. ``fallen`` [...] (bool)
         replaces "the centre is off the table" as the fall (the world's COM test,
-        `npdpw.experiment.ExperimentConfig.fall_test`); a fallen block is never in range.
+        `npdpw.experiment.ExperimentConfig.fall_test`); a fallen block is never in range. The
+        fall costs ``fall_penalty`` (100 in Eq. 1).
+
+        A pose goal (``goal_yaw``) reads the blocks' yaws [...] and their ``symmetry``
+        (`yaw_symmetry`): inRange also needs the yaw within ``yaw_tolerance`` of the goal's, and
+        the reward adds -10 * YAW_ARM * `yaw_error`, the yaw error priced as the arc a point
+        YAW_ARM from the centre travels, in Eq. 1's price of distance: a gradient towards the
+        goal yaw that never outweighs the position's (at most 0.4 against 10 per metre).
         """
         xp = array_module(xy)
         d = self.goal_distance(xy)
         on = self.on_table(xy)
         fell = ~on if fallen is None else xp.asarray(fallen, dtype=bool)
-        in_range = (d <= self.goal_radius) & on & ~fell
-        return -DISTANCE_WEIGHT * d - FALL_PENALTY * fell + GOAL_REWARD * in_range
+        if not self.pose_goal:
+            in_range = (d <= self.goal_radius) & on & ~fell
+            return -DISTANCE_WEIGHT * d - self.fall_penalty * fell + GOAL_REWARD * in_range
+        e = self._yaw_error(yaw, symmetry)
+        in_range = (d <= self.goal_radius) & (e <= self.yaw_tolerance) & on & ~fell
+        return (-DISTANCE_WEIGHT * d - DISTANCE_WEIGHT * YAW_ARM * e - self.fall_penalty * fell
+                + GOAL_REWARD * in_range)
 
-    def in_goal(self, xy):
-        """True where points [..., 2] are within the goal radius and on the table. numpy or jax."""
-        return (self.goal_distance(xy) <= self.goal_radius) & self.on_table(xy)
+    def in_goal(self, xy, yaw=None, symmetry: float = math.pi / 2):
+        """True where points [..., 2] are within the goal radius and on the table (with a pose
+        goal: and yaws [...] within ``yaw_tolerance`` modulo ``symmetry``). numpy or jax."""
+        inside = (self.goal_distance(xy) <= self.goal_radius) & self.on_table(xy)
+        if not self.pose_goal:
+            return inside
+        return inside & (self._yaw_error(yaw, symmetry) <= self.yaw_tolerance)
+
+    def _yaw_error(self, yaw, symmetry: float):
+        if yaw is None:
+            raise ValueError(f"table '{self.name}' has a pose goal (goal_yaw): pass the blocks' yaws")
+        return yaw_error(yaw, self.goal_yaw, symmetry)
 
     def geodesic_distance(self, xy):
         """Shortest distance [m] from block centres [..., 2] to the goal *within* the table (around
@@ -150,13 +205,17 @@ class Table:
             "start": list(self.start),
             "goal": list(self.goal),
             "goal_radius": self.goal_radius,
+            # written only where they differ from the defaults: older tables' dicts stay as they were
+            **({} if self.goal_yaw is None else {"goal_yaw": self.goal_yaw, "yaw_tolerance": self.yaw_tolerance}),
+            **({} if self.fall_penalty == FALL_PENALTY else {"fall_penalty": self.fall_penalty}),
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], source: str = "table") -> "Table":
         if not isinstance(d, dict):
             raise TableError(f"{source}: a table must be a JSON object")
-        known = {"name", "polygons", "holes", "start", "goal", "goal_radius"}
+        known = {"name", "polygons", "holes", "start", "goal", "goal_radius", "goal_yaw", "yaw_tolerance",
+                 "fall_penalty"}
         unknown = set(d) - known
         if unknown:
             raise TableError(f"{source}: unknown field(s) {sorted(unknown)}")
@@ -168,10 +227,13 @@ class Table:
             holes = tuple(_polygon(p, f"holes[{i}]") for i, p in enumerate(d.get("holes", [])))
             start = _floats(d["start"], 3, "start")
             goal = _floats(d["goal"], 2, "goal")
-            radius = d.get("goal_radius", 0.2)
-            if not isinstance(radius, (int, float)) or isinstance(radius, bool):
-                raise TableError("field 'goal_radius' must be a number")
-            return cls(str(d["name"]), polygons, holes, start, goal, float(radius))
+            radius = _number(d.get("goal_radius", 0.2), "goal_radius")
+            goal_yaw = None if d.get("goal_yaw") is None else _number(d["goal_yaw"], "goal_yaw")
+            if "yaw_tolerance" in d and goal_yaw is None:
+                raise TableError("field 'yaw_tolerance' needs a 'goal_yaw'")
+            tolerance = _number(d.get("yaw_tolerance", DEFAULT_YAW_TOLERANCE), "yaw_tolerance")
+            penalty = _number(d.get("fall_penalty", FALL_PENALTY), "fall_penalty")
+            return cls(str(d["name"]), polygons, holes, start, goal, radius, goal_yaw, tolerance, penalty)
         except TableError as e:
             raise TableError(f"{source}: {e}") from None
         except TypeError:
@@ -235,6 +297,12 @@ def _floats(v, n, field):
     return tuple(float(x) for x in v)
 
 
+def _number(v, field) -> float:
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+        raise TableError(f"field '{field}' must be a finite number")
+    return float(v)
+
+
 def _polygon(p, field):
     if not isinstance(p, (list, tuple)) or len(p) < 3:
         raise TableError(f"field '{field}' must be a list of at least 3 [x, y] vertices")
@@ -246,6 +314,12 @@ def _validate(t: Table):
         raise TableError(f"table '{t.name}': field 'polygons' must hold at least one polygon")
     if not t.goal_radius > 0:
         raise TableError(f"table '{t.name}': field 'goal_radius' must be positive, got {t.goal_radius}")
+    if t.goal_yaw is not None and not (isinstance(t.goal_yaw, (int, float)) and math.isfinite(t.goal_yaw)):
+        raise TableError(f"table '{t.name}': field 'goal_yaw' must be a finite angle [rad], got {t.goal_yaw!r}")
+    if not 0 < t.yaw_tolerance <= math.pi:
+        raise TableError(f"table '{t.name}': field 'yaw_tolerance' must be in (0, pi] rad, got {t.yaw_tolerance}")
+    if not (math.isfinite(t.fall_penalty) and t.fall_penalty >= 0):
+        raise TableError(f"table '{t.name}': field 'fall_penalty' must be a finite number >= 0, got {t.fall_penalty}")
     if not bool(t.on_table(np.asarray(t.start[:2]))):
         raise TableError(f"table '{t.name}': field 'start' {t.start[:2]} is not on the table")
     if not bool(t.on_table(np.asarray(t.goal))):
@@ -295,7 +369,19 @@ def ring_table() -> Table:
     return Table("ring", (outer, pad), (inner,), (-0.9, 0.0, 0.0), goal)
 
 
-TABLES = {"open": open_table, "strip": strip_table, "ring": ring_table}
+def with_goal_pose(table: Table, goal_yaw: float = math.pi / 4, goal_radius: float = 0.1,
+                   yaw_tolerance: float = DEFAULT_YAW_TOLERANCE, name: str | None = None) -> Table:
+    """``table`` with a pose goal: the same goal position within ``goal_radius`` and yaw
+    ``goal_yaw`` within ``yaw_tolerance``, named ``<name>_pose``. The defaults are the `pose`
+    preset's (issue 27): 45 degrees from the start yaw 0, as far as a square block's 90-degree
+    symmetry lets a goal yaw be, within 15 degrees and 0.1 m."""
+    return dataclasses.replace(table, name=name or f"{table.name}_pose", goal_radius=float(goal_radius),
+                               goal_yaw=float(goal_yaw), yaw_tolerance=float(yaw_tolerance))
+
+
+TABLES = {"open": open_table, "strip": strip_table, "ring": ring_table,
+          "open_pose": lambda: with_goal_pose(open_table()), "strip_pose": lambda: with_goal_pose(strip_table()),
+          "ring_pose": lambda: with_goal_pose(ring_table())}
 
 
 def get_table(name_or_path: str) -> Table:

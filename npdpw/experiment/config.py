@@ -170,11 +170,17 @@ class ExperimentConfig:
 # tables, 16 blocks each; beside the oracle and greedy, ``centred`` (the same search on the
 # supervised model at COM (0, 0)) shows what a belief over the COM is worth when the planner can
 # choose where to push. The other presets keep the paper's action: their checkpoints are angle-only.
+# pose (issue 27): the task a user sets, a goal pose: the lookahead planners at 1,000 simulations
+# on the four tables with goal yaw 45 degrees from the start's (the farthest a square block's
+# 90-degree symmetry allows) within 15 degrees and 0.1 m (`sim.tables.with_goal_pose`); centred
+# beside the oracle says what the COM is worth for turning. Angle-only models by default;
+# `--run checkpoints/offset` for the contact-offset action.
 # Worker processes a preset runs on by default (capped at the usable cores; 0: in this process).
-PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2, "lookahead": 2, "offset": 2}
+PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2, "lookahead": 2, "offset": 2, "pose": 2}
 FAMILY_CHECKPOINT = "checkpoints/box_family"
 OFFSET_CHECKPOINT = "checkpoints/offset"
 BEND_TABLE = "sim/tables_json/bend.json"
+BEND_POSE_TABLE = "sim/tables_json/bend_pose.json"
 ALG1 = {"preset": "alg1"}
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": dict(tables=("strip", "ring"), planners=("npt", "pft30", "pft100", "oracle", "greedy"),
@@ -190,6 +196,10 @@ PRESETS: dict[str, dict[str, Any]] = {
                    planners=("oracle", "npt", "pft30", "pft100", "centred", "greedy"),
                    budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
                    checkpoint=OFFSET_CHECKPOINT, search={"preset": "lookahead"}),
+    "pose": dict(tables=("open_pose", "strip_pose", "ring_pose", BEND_POSE_TABLE),
+                 planners=("oracle", "npt", "pft30", "centred", "greedy"),
+                 budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
+                 search={"preset": "lookahead"}),
 }
 
 

@@ -128,6 +128,7 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
     key = trial_key(config.seed, spec.table, spec.trial)
     k_world, k_reset, k_act, k_obs = (jax.random.fold_in(key, i) for i in (1, 2, 3, 4))
     from sim.config import SimConfig
+    from sim.tables import yaw_error, yaw_symmetry
 
     obj = None
     if isinstance(com_range, SimConfig):
@@ -137,6 +138,8 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
     com = trial_com(config.seed, spec.table, spec.trial, com_range) if obj is None else obj[3:5]
     truth = com if obj is None else obj
     pose = np.asarray(table.start, np.float64)
+    sym = yaw_symmetry(com_range if obj is None else obj[:2])  # the true block's: what its yaw counts modulo
+    yaw_goal = {}  # a pose goal's goal test and reward read the yaw (`Table.pose_goal`); Eq. 1 does not
     t0 = time.perf_counter()
     state = agent.reset(k_reset, pose, truth)
     reset_s = time.perf_counter() - t0
@@ -164,11 +167,13 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
             break
         pose = new_pose
         xy = pose[:2]
+        if table.pose_goal:
+            yaw_goal = {"yaw": float(pose[2]), "symmetry": sym}
         poses.append(_floats(pose))
         observed.append(_floats(obs))
         fell = not bool(table.on_table(support_point(pose, com, config.fall_test)))
-        goal = not fell and bool(table.in_goal(xy))
-        rewards.append(round(float(table.reward(xy, fallen=fell)), 4))
+        goal = not fell and bool(table.in_goal(xy, **yaw_goal))
+        rewards.append(round(float(table.reward(xy, fallen=fell, **yaw_goal)), 4))
         if not (fell or goal) and step + 1 < config.max_steps:
             if two_d:
                 state = agent.observe(jax.random.fold_in(k_obs, step), state, d.action, obs, d.offset)
@@ -183,6 +188,7 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
         "failed": False, "com": _floats(com), **({} if obj is None else {"object": _floats(obj)}),
         "steps": len(actions),
         "progress": round(float(table.progress(np.asarray(pose[:2]))), 6), "fell": fell, "goal": goal,
+        **({"yaw_error": round(float(yaw_error(pose[2], table.goal_yaw, sym)), 6)} if table.pose_goal else {}),
         "tipped": tipped, "final_pose": _floats(pose), "poses": poses, "observed": observed, "actions": actions,
         **({"offsets": offsets} if two_d else {}),
         "rewards": rewards, "plan_time": plan_t, "wall_time": wall_t, "simulations": sims, "tree": trees,

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 
 from npdpw import pnp as pnp_lib
 from sim.push import compose, offset_bound
-from sim.tables import DISTANCE_WEIGHT, GOAL_REWARD, Table
+from sim.tables import DISTANCE_WEIGHT, GOAL_REWARD, YAW_ARM, Table, yaw_error, yaw_symmetry
 
 
 TWO_PI = 2.0 * math.pi
@@ -86,6 +86,9 @@ class PushProblem:
         Unused with 1-D actions.
       action_dim: 1: an action is a world angle [1] (the paper); 2: (world angle, offset [m])
         [2]. `make_agent` sets it from the models (`Models.action_dim`).
+      leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic
+        assumes for the yaw error (> 0). Not a search preset's field: tables without a goal yaw
+        never read it.
     """
 
     table: Table
@@ -101,6 +104,7 @@ class PushProblem:
     decoder_calibration: bool = False
     offset_fraction: float = 0.8
     action_dim: int = 1
+    leaf_turn: float = 0.3
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
@@ -115,6 +119,15 @@ class PushProblem:
         if not (0.0 < self.discount <= 1.0):
             raise ValueError(f"PushProblem.discount must be in (0, 1], got {self.discount!r}")
         object.__setattr__(self, "com_range", tuple(float(v) for v in self.com_range))
+        if not (isinstance(self.leaf_turn, (int, float)) and math.isfinite(self.leaf_turn) and self.leaf_turn > 0):
+            raise ValueError(f"PushProblem.leaf_turn must be a turn [rad] per push > 0, got {self.leaf_turn!r}")
+        object.__setattr__(self, "leaf_turn", float(self.leaf_turn))
+
+    @property
+    def symmetry(self) -> float:
+        """The period [rad] the block's yaw counts modulo for a pose goal (`sim.tables.yaw_symmetry`
+        of the half extents ``com_range``: 90 degrees for a square block)."""
+        return yaw_symmetry(self.com_range)
 
     @staticmethod
     def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
@@ -143,12 +156,16 @@ class PushProblem:
                              f"got {offset_fraction!r}")
 
     def reward(self, pose: jax.Array) -> jax.Array:
-        """Eq. 1 at poses [..., 3] -> [...]."""
+        """Eq. 1 at poses [..., 3] -> [...] (with a pose goal its orientation term, `Table.reward`)."""
+        if self.table.pose_goal:
+            return self.table.reward(pose[..., :2], yaw=pose[..., 2], symmetry=self.symmetry)
         return self.table.reward(pose[..., :2])
 
     def terminal(self, pose: jax.Array) -> jax.Array:
-        """[...] bool: off the table or in the goal, at poses [..., 3]."""
+        """[...] bool: off the table or in the goal (a pose goal: position and yaw), at poses [..., 3]."""
         xy = pose[..., :2]
+        if self.table.pose_goal:
+            return ~self.table.on_table(xy) | self.table.in_goal(xy, yaw=pose[..., 2], symmetry=self.symmetry)
         return ~self.table.on_table(xy) | self.table.in_goal(xy)
 
     def random_angles(self, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
@@ -183,6 +200,10 @@ class PushProblem:
         V = GOAL gamma^max(n - 1, 0) - DIST sum_{k=1..n} gamma^(k-1) (g - v k). Eq. 1 stays the
         objective (every reward in the tree is Eq. 1); V only values the pushes after the horizon,
         so a pose across a hole is not near the goal (geodesic) and a fall forfeits the goal.
+        With a pose goal (`Table.goal_yaw`) turning takes pushes too: the yaw error e (modulo the
+        block's symmetry) closes at ``leaf_turn`` w per push, m = max(e - yaw tolerance, 0) / w,
+        the goal comes after max(n, m) pushes, and the orientation term of the reward adds
+        -DIST YAW_ARM sum_{k=1..m} gamma^(k-1) (e - w k). Tables without one keep the formula above.
         """
         if self.leaf_value == "none":
             return jnp.zeros(pose.shape[:-1], jnp.float32)
@@ -190,14 +211,18 @@ class PushProblem:
         g = self.table.geodesic_distance(xy) if self.leaf_value == "geodesic" else self.table.goal_distance(xy)
         v, gamma = self.leaf_speed, self.discount
         n = jnp.maximum(g - self.table.goal_radius, 0.0) / v
-        if gamma < 1.0:
-            gn = gamma ** n
-            s0 = (1.0 - gn) / (1.0 - gamma)  # sum_{k=1..n} gamma^(k-1)
-            s1 = (1.0 - (n + 1.0) * gn + n * gn * gamma) / (1.0 - gamma) ** 2  # sum k gamma^(k-1)
-        else:
-            s0, s1 = n, n * (n + 1.0) / 2.0
-        goal = GOAL_REWARD * gamma ** jnp.maximum(n - 1.0, 0.0)
-        return (goal - DISTANCE_WEIGHT * (g * s0 - v * s1)).astype(jnp.float32)
+        s0, s1 = _discounted_sums(n, gamma)
+        if not self.table.pose_goal:
+            goal = GOAL_REWARD * gamma ** jnp.maximum(n - 1.0, 0.0)
+            return (goal - DISTANCE_WEIGHT * (g * s0 - v * s1)).astype(jnp.float32)
+        # A pose goal: the yaw error e closes at leaf_turn w per push, alongside the position; the
+        # goal waits for the slower of the two, and each pays its own Eq. 1 price on the way.
+        e = yaw_error(pose[..., 2], self.table.goal_yaw, self.symmetry)
+        w = self.leaf_turn
+        m = jnp.maximum(e - self.table.yaw_tolerance, 0.0) / w
+        t0, t1 = _discounted_sums(m, gamma)
+        goal = GOAL_REWARD * gamma ** jnp.maximum(jnp.maximum(n, m) - 1.0, 0.0)
+        return (goal - DISTANCE_WEIGHT * (g * s0 - v * s1) - DISTANCE_WEIGHT * YAW_ARM * (e * t0 - w * t1)).astype(jnp.float32)
 
     def greedy_score(self, ahead: jax.Array) -> jax.Array:
         """What the greedy rollout policy maximises over candidate poses [..., 3] -> [...]: the
@@ -253,3 +278,14 @@ class PushProblem:
             ret = ret + jnp.where(live, disc * self.leaf(end), 0.0)
         return ret
 
+
+def _discounted_sums(n: jax.Array, gamma: float) -> tuple[jax.Array, jax.Array]:
+    """(sum_{k=1..n} gamma^(k-1), sum_{k=1..n} k gamma^(k-1)) for continuous n [...] (the leaf
+    value's closed forms)."""
+    if gamma < 1.0:
+        gn = gamma ** n
+        s0 = (1.0 - gn) / (1.0 - gamma)
+        s1 = (1.0 - (n + 1.0) * gn + n * gn * gamma) / (1.0 - gamma) ** 2
+    else:
+        s0, s1 = n, n * (n + 1.0) / 2.0
+    return s0, s1
