@@ -221,6 +221,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="when the block fell off: com (default: its centre of mass left the table, so it tips over "
                         "the edge) or centre (its geometric centre did: every sweep before issue 18; resume those "
                         "folders with it)")
+    p.add_argument("--fall-penalty", type=float, metavar="P",
+                   help="what a fall costs, in the world's rewards and the planners' (default: each table's own, "
+                        "Eq. 1's 100); the tables keep their names, so sweeps at several penalties push the same blocks")
     p.add_argument("--run", dest="checkpoint", help=f"training run folder with the models (default: {SHIPPED_RUN})")
     p.add_argument("--out", help="results folder (default: out/<preset>); an existing one of the same experiment resumes")
     p.add_argument("--workers", type=_int_at_least(0),
@@ -271,7 +274,8 @@ def run_run(args: argparse.Namespace) -> int:
     cfg = experiment.preset(args.preset, tables=args.maps, planners=args.planners, budgets=args.budgets,
                             budget_unit=args.budget_unit, trials=args.trials, seed=args.seed,
                             max_steps=args.max_steps, engine=args.engine, checkpoint=args.checkpoint,
-                            search=dict(args.search) if args.search else None, fall_test=args.fall_test)
+                            search=dict(args.search) if args.search else None, fall_test=args.fall_test,
+                            fall_penalty=args.fall_penalty)
     experiment.check_preset_checkpoint(args.preset, cfg)  # a preset's own models not trained yet: say how
     out = args.out or os.path.join("out", args.preset)
     workers = experiment.default_workers(args.preset) if args.workers is None and not args.ray else (args.workers or 0)

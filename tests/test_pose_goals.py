@@ -116,3 +116,16 @@ def test_the_pose_preset():
     assert all(t.pose_goal and t.goal_radius == 0.1 for t in tables.values())
     assert cfg.planners == ("oracle", "npt", "pft30", "centred", "greedy") and cfg.budgets == (1000.0,)
     assert cfg.engine == "mujoco" and cfg.trials == 16
+
+
+def test_the_experiment_fall_penalty_replaces_every_tables_and_is_recorded_only_when_set():
+    cfg = preset("lookahead", fall_penalty=3000)
+    assert all(t.fall_penalty == 3000.0 for t in cfg.tables_by_name.values())
+    assert [t.name for t in cfg.tables_by_name.values()] == ["strip", "ring", "bend"]  # same names: same blocks
+    assert cfg.to_dict()["fall_penalty"] == 3000.0
+    from npdpw.experiment import ExperimentConfig
+
+    assert ExperimentConfig.from_dict(cfg.to_dict()) == cfg
+    assert "fall_penalty" not in preset("lookahead").to_dict()  # config.json as before the field
+    with pytest.raises(ValueError, match="fall_penalty"):
+        preset("lookahead", fall_penalty=-5)

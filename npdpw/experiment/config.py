@@ -13,7 +13,7 @@ ENGINES = ("mjx", "mujoco")  # the worlds; "auto" in a config picks one (`resolv
 BUDGET_UNITS = ("seconds", "simulations", "paper")
 FALL_TESTS = ("com", "centre")  # what leaving the table means (`ExperimentConfig.fall_test`)
 # Experiment fields added after folders were written, at the values that reproduce those folders.
-LEGACY_EXPERIMENT = {"search": {}, "fall_test": "centre"}
+LEGACY_EXPERIMENT = {"search": {}, "fall_test": "centre", "fall_penalty": None}
 TABLE_NAMES = ("open", "strip", "ring")
 DEFAULT_CHECKPOINT = "checkpoints/default"
 
@@ -50,6 +50,10 @@ class ExperimentConfig:
         geometric centre did, whatever the COM (every sweep before issue 18; a block whose COM is
         over the edge then slides on, one whose centre overhangs falls). The planners' own fall
         test is the centre's either way: NPT-DPW cannot see the COM.
+      fall_penalty: what a fall costs, replacing every table's `Table.fall_penalty` (Eq. 1's 100
+        unless a table file says otherwise), in the world's rewards and the planners' alike; the
+        tables keep their names, so sweeps at several penalties push the same blocks (issue 27).
+        None: each table's own. config.json records it only when set.
     """
 
     tables: tuple[str, ...]
@@ -63,6 +67,7 @@ class ExperimentConfig:
     checkpoint: str = DEFAULT_CHECKPOINT
     search: dict = dataclasses.field(default_factory=dict)
     fall_test: str = "com"
+    fall_penalty: float | None = None
 
     def __post_init__(self):
         for name in ("tables", "planners", "budgets"):
@@ -76,9 +81,16 @@ class ExperimentConfig:
                 raise ValueError(f"{name} has repeated entries: {list(getattr(self, name))}")
         from sim.tables import get_table
 
+        if self.fall_penalty is not None:
+            v = self.fall_penalty
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"fall_penalty must be a number >= 0, got {v!r}")
+            object.__setattr__(self, "fall_penalty", float(v))
         loaded: dict[str, tuple[str, Any]] = {}  # table name -> (entry, Table)
         for t in self.tables:
             table = get_table(t)  # raises TableError (a ValueError) naming the table
+            if self.fall_penalty is not None:
+                table = dataclasses.replace(table, fall_penalty=self.fall_penalty)
             if table.name in loaded:
                 first, other = loaded[table.name]
                 what = "the same table" if other == table else f"two different tables both named {table.name!r}"
@@ -141,6 +153,8 @@ class ExperimentConfig:
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
+        if d["fall_penalty"] is None:  # each table's own: config.json as before the field existed
+            del d["fall_penalty"]
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
     @classmethod
