@@ -129,3 +129,19 @@ def test_the_experiment_fall_penalty_replaces_every_tables_and_is_recorded_only_
     assert "fall_penalty" not in preset("lookahead").to_dict()  # config.json as before the field
     with pytest.raises(ValueError, match="fall_penalty"):
         preset("lookahead", fall_penalty=-5)
+
+
+def test_particle_models_judge_a_simulated_fall_at_the_particles_com():
+    """Issue 27, item 3: with ``fall_at_com`` (the lookahead preset's) a particle whose centre is
+    on the strip but whose COM is over its edge has fallen, as the world's COM test says."""
+    from npdpw.pushing import pft_model, search_settings
+
+    strip = get_table("strip")
+    s = jnp.array([0.5, 0.13, 0.0, 0.0, 0.04, ], jnp.float32)  # centre 2 cm in, COM 2 cm out (y = 0.17)
+    safe = s.at[4].set(-0.04)
+    centre, com = (pft_model(PushProblem(strip, fall_at_com=f)) for f in (False, True))
+    assert not bool(centre.is_terminal(None, s)) and bool(com.is_terminal(None, s))
+    assert not bool(com.is_terminal(None, safe))
+    assert float(com.reward(None, safe, None, s)) == pytest.approx(float(strip.reward(np.array([0.5, 0.13]), fallen=True)))
+    assert search_settings({"preset": "lookahead"})[1]["fall_at_com"] is True
+    assert search_settings({"preset": "alg1"})[1]["fall_at_com"] is False  # the paper's planner keeps the centre

@@ -22,7 +22,7 @@ class FolderError(ValueError):
 
 # Rollout keywords added after folders were written, at the values that reproduce those folders.
 LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": False, "decoder_calibration": False,
-                  "offset_fraction": 0.8}
+                  "offset_fraction": 0.8, "fall_at_com": False}
 
 
 def action_dim(config_doc: dict[str, Any]) -> int:
@@ -38,6 +38,15 @@ def _filters_real_pushes(planner: str) -> bool:
     from npdpw.pushing import base_name, parse_pft
 
     return parse_pft(base_name(planner) or planner) is not None
+
+
+def _reads_particle_com(planner: str) -> bool:
+    """Whether ``planner``'s records depend on ``fall_at_com``: the tree planners whose particles
+    carry a COM other than the centre's (the oracle, PFT-DPW); centred's is the centre, the PNP
+    planners have none, and CEM scores its sequences by the centre."""
+    from npdpw.pushing import base_name, parse_pft
+
+    return base_name(planner) is None and (planner == "oracle" or parse_pft(planner) is not None)
 
 
 def _reads_decoder(planner: str) -> bool:
@@ -99,6 +108,9 @@ class ResultsFolder:
             if not any(_filters_real_pushes(p) for p in mine_exp.get("planners", ())):
                 for d in (theirs_rollout, mine_rollout):  # no planner reads it: the records do not depend on it
                     d.pop("observed_start", None)
+            if not any(_reads_particle_com(p) for p in mine_exp.get("planners", ())):
+                for d in (theirs_rollout, mine_rollout):  # likewise: only particles with a COM read it
+                    d.pop("fall_at_com", None)
             for d in (theirs_rollout, mine_rollout):  # what counts is the factor it resolved to, below
                 d.pop("decoder_calibration", None)
                 if action_dim(config_doc) == 1:  # angle-only planners sample no offsets

@@ -73,11 +73,14 @@ def _pft_model(problem: PushProblem) -> ParticleModel:
     def propagate(sup, key, s, a, o):
         return jnp.concatenate([o.astype(s.dtype), s[3:]])
 
+    def support(s):  # the world point whose leaving the table is a fall: the particle's COM, or None (the centre)
+        return compose(s[:3], jnp.stack([s[3], s[4], jnp.zeros_like(s[3])]))[:2] if problem.fall_at_com else None
+
     def reward(sup, s, a, s2):
-        return problem.reward(s2[:3])
+        return problem.reward(s2[:3], support(s2))
 
     def is_terminal(sup, s):
-        return problem.terminal(s[:3])
+        return problem.terminal(s[:3], support(s))
 
     def sample_action(sup, key, belief):
         return problem.random_actions(key, belief.particles[0, 2], ())
@@ -88,10 +91,17 @@ def _pft_model(problem: PushProblem) -> ParticleModel:
         if problem.action_dim == 1:
             angles = problem.random_angles(key, (problem.rollout_candidates,))
             mean = sup_predict(sup, s[3:], angle_wrap(angles - s[2])).mean
-            return angles[jnp.argmax(problem.greedy_score(compose(s[None, :3], mean)))][None]
+            return angles[jnp.argmax(ahead_score(s, mean))][None]
         actions = problem.random_actions(key, s[2], (problem.rollout_candidates,))  # [K, 2]
         mean = sup_predict(sup, s[3:], relative_actions(actions, s[2])).mean
-        return actions[jnp.argmax(problem.greedy_score(compose(s[None, :3], mean)))]
+        return actions[jnp.argmax(ahead_score(s, mean))]
+
+    def ahead_score(s, mean):  # the greedy score of K predicted outcomes [K, 3] from state s
+        ahead = compose(s[None, :3], mean)
+        if not problem.fall_at_com:
+            return problem.greedy_score(ahead)
+        com = jnp.broadcast_to(jnp.stack([s[3], s[4], jnp.zeros_like(s[3])]), ahead.shape)
+        return problem.greedy_score(ahead, compose(ahead, com)[:, :2])
 
     def leaf_value(sup, s):
         return problem.leaf(s[:3])

@@ -31,7 +31,7 @@ ALG1_DPW = DPWConfig(
 )
 ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0,
                     leaf_value="none", leaf_speed=0.1, observed_start=True, decoder_calibration=True,
-                    offset_fraction=0.8)
+                    offset_fraction=0.8, fall_at_com=False)
 # observed_start (issue 18): both presets widen PFT-DPW's closed-loop likelihood by the start
 # pose's observation noise; sweeps before issue 18 ran without (``--search observed_start=false``).
 # decoder_calibration (issue 18): both presets widen the PNP decoder's sd by the checkpoint's
@@ -45,7 +45,10 @@ ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates
 # tree with 2 N^0.25 outcomes per action node, so that belief nodes are revisited and NPT-DPW's
 # in-tree belief q(z | h + simulated pushes) is used; the rollout spans the tree's depth.
 LOOKAHEAD_DPW = ALG1_DPW.replace(max_depth=5, k_observation=2.0, alpha_observation=0.25, value_at_depth_limit=True)
-LOOKAHEAD_ROLLOUT = {**ALG1_ROLLOUT, "rollout_depth": 5, "leaf_value": "geodesic"}
+# fall_at_com (issue 27): the lookahead particle planners judge a simulated fall by the particle's
+# COM, as the world does; alg1 keeps the centre's test of the paper's planner, whose verdicts stand.
+# Sweeps before ran without (``--search fall_at_com=false``).
+LOOKAHEAD_ROLLOUT = {**ALG1_ROLLOUT, "rollout_depth": 5, "leaf_value": "geodesic", "fall_at_com": True}
 SEARCH_PRESETS: dict[str, tuple[DPWConfig, dict[str, Any]]] = {
     "alg1": (ALG1_DPW, ALG1_ROLLOUT), "lookahead": (LOOKAHEAD_DPW, LOOKAHEAD_ROLLOUT)}
 DEFAULT_SEARCH = "lookahead"  # what `make_agent` and `search_settings` give without a preset

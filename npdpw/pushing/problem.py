@@ -86,6 +86,11 @@ class PushProblem:
         Unused with 1-D actions.
       action_dim: 1: an action is a world angle [1] (the paper); 2: (world angle, offset [m])
         [2]. `make_agent` sets it from the models (`Models.action_dim`).
+      fall_at_com: the particle planners (PFT-DPW, the oracle) judge a simulated fall by the
+        particle's COM leaving the table, as the world does (`ExperimentConfig.fall_test` "com"),
+        instead of the block's centre (issue 27: most of the oracle's and PFT-DPW's falls in the
+        committed COM-test sweeps came with the centre still on the table, a fall their model
+        could not see). The PNP planners cannot see the COM and keep the centre's test.
       leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic
         assumes for the yaw error (> 0). Not a search preset's field: tables without a goal yaw
         never read it.
@@ -105,13 +110,14 @@ class PushProblem:
     offset_fraction: float = 0.8
     action_dim: int = 1
     leaf_turn: float = 0.3
+    fall_at_com: bool = False
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
             raise TypeError(f"PushProblem.table must be a sim.tables.Table, got {type(self.table).__name__}")
         self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra,
                            self.leaf_value, self.leaf_speed, self.observed_start, self.decoder_calibration,
-                           self.offset_fraction)
+                           self.offset_fraction, self.fall_at_com)
         if self.action_dim not in ACTION_DIMS:
             raise ValueError(f"PushProblem.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
         object.__setattr__(self, "leaf_speed", float(self.leaf_speed))
@@ -131,7 +137,8 @@ class PushProblem:
 
     @staticmethod
     def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
-                      leaf_speed=0.1, observed_start=False, decoder_calibration=False, offset_fraction=0.8) -> None:
+                      leaf_speed=0.1, observed_start=False, decoder_calibration=False, offset_fraction=0.8,
+                      fall_at_com=False) -> None:
         """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
         if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
             raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
@@ -150,23 +157,30 @@ class PushProblem:
             raise ValueError(f"PushProblem.observed_start must be true or false, got {observed_start!r}")
         if not isinstance(decoder_calibration, bool):
             raise ValueError(f"PushProblem.decoder_calibration must be true or false, got {decoder_calibration!r}")
+        if not isinstance(fall_at_com, bool):
+            raise ValueError(f"PushProblem.fall_at_com must be true or false, got {fall_at_com!r}")
         if not (isinstance(offset_fraction, (int, float)) and not isinstance(offset_fraction, bool)
                 and 0.0 <= offset_fraction <= 1.0):
             raise ValueError(f"PushProblem.offset_fraction must be a number in [0, 1] (of the contacted face's reach), "
                              f"got {offset_fraction!r}")
 
-    def reward(self, pose: jax.Array) -> jax.Array:
-        """Eq. 1 at poses [..., 3] -> [...] (with a pose goal its orientation term, `Table.reward`)."""
-        if self.table.pose_goal:
-            return self.table.reward(pose[..., :2], yaw=pose[..., 2], symmetry=self.symmetry)
-        return self.table.reward(pose[..., :2])
+    def reward(self, pose: jax.Array, support: jax.Array | None = None) -> jax.Array:
+        """Eq. 1 at poses [..., 3] -> [...] (with a pose goal its orientation term, `Table.reward`).
+        ``support`` [..., 2]: the world points whose leaving the table is the fall (a particle's
+        COM, ``fall_at_com``); None: the block's centre, as Eq. 1."""
+        kw = {"yaw": pose[..., 2], "symmetry": self.symmetry} if self.table.pose_goal else {}
+        if support is None:
+            return self.table.reward(pose[..., :2], **kw)
+        return self.table.reward(pose[..., :2], fallen=~self.table.on_table(support), **kw)
 
-    def terminal(self, pose: jax.Array) -> jax.Array:
-        """[...] bool: off the table or in the goal (a pose goal: position and yaw), at poses [..., 3]."""
+    def terminal(self, pose: jax.Array, support: jax.Array | None = None) -> jax.Array:
+        """[...] bool: off the table (the centre, or ``support`` [..., 2] as in `reward`) or in the
+        goal (a pose goal: position and yaw), at poses [..., 3]."""
         xy = pose[..., :2]
+        off = ~self.table.on_table(xy if support is None else support)
         if self.table.pose_goal:
-            return ~self.table.on_table(xy) | self.table.in_goal(xy, yaw=pose[..., 2], symmetry=self.symmetry)
-        return ~self.table.on_table(xy) | self.table.in_goal(xy)
+            return off | self.table.in_goal(xy, yaw=pose[..., 2], symmetry=self.symmetry)
+        return off | self.table.in_goal(xy)
 
     def random_angles(self, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
         """World push angles uniform in [0, 2 pi)."""
@@ -224,12 +238,13 @@ class PushProblem:
         goal = GOAL_REWARD * gamma ** jnp.maximum(jnp.maximum(n, m) - 1.0, 0.0)
         return (goal - DISTANCE_WEIGHT * (g * s0 - v * s1) - DISTANCE_WEIGHT * YAW_ARM * (e * t0 - w * t1)).astype(jnp.float32)
 
-    def greedy_score(self, ahead: jax.Array) -> jax.Array:
+    def greedy_score(self, ahead: jax.Array, support: jax.Array | None = None) -> jax.Array:
         """What the greedy rollout policy maximises over candidate poses [..., 3] -> [...]: the
-        Eq. 1 reward there, plus gamma `leaf` where the pose is not terminal (with a leaf value)."""
-        score = self.reward(ahead)
+        Eq. 1 reward there, plus gamma `leaf` where the pose is not terminal (with a leaf value);
+        ``support`` as in `reward`."""
+        score = self.reward(ahead, support)
         if self.leaf_value != "none":
-            score = score + self.discount * jnp.where(self.terminal(ahead), 0.0, self.leaf(ahead))
+            score = score + self.discount * jnp.where(self.terminal(ahead, support), 0.0, self.leaf(ahead))
         return score
 
     def rollout(self, key: jax.Array, pose: jax.Array, predict, steps=None) -> jax.Array:

@@ -128,6 +128,7 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                *, search: str | None = None, rollout_depth: int = _UNSET, rollout_policy: str = _UNSET,
                rollout_candidates: int = _UNSET, rollout_extra: int | None = _UNSET, leaf_value: str = _UNSET,
                leaf_speed: float = _UNSET, observed_start: bool = _UNSET, decoder_calibration: bool = _UNSET,
+               fall_at_com: bool = _UNSET,
                offset_fraction: float = _UNSET, max_history: int = 10,
                filter_config: ParticleFilterConfig = ParticleFilterConfig()):
     """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
@@ -150,6 +151,7 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                                    rollout_candidates=rollout_candidates, rollout_extra=rollout_extra,
                                    leaf_value=leaf_value, leaf_speed=leaf_speed,
                                    observed_start=observed_start, decoder_calibration=decoder_calibration,
+                                   fall_at_com=fall_at_com,
                                    offset_fraction=offset_fraction).items() if v is not _UNSET}
     base = base_name(name)
     if base is not None:  # <tree planner>cem: the same belief, CEM over push sequences instead of the tree
