@@ -47,7 +47,8 @@ the search is exactly the sequential algorithm above (`tests/test_search.py` che
 plain recursive implementation).
 
 The tree lives in flat Python lists indexed by int node ids, plus per-node numpy arrays of child
-Q and 1/sqrt(N) for a vectorised UCB argmax at wide nodes; beliefs live in a `BeliefStore`.
+Q and 1/sqrt(N) for a vectorised UCB argmax at wide nodes (a `NodeState` per visited belief node,
+layout in `Tree`); beliefs live in a `BeliefStore`.
 There are no jnp calls per node: per round one model dispatch and one np.asarray per output.
 """
 
@@ -71,6 +72,17 @@ from npdpw.search.store import BeliefStore, RowStore
 _INF = math.inf
 _perf = time.perf_counter
 _SMALL_UCB = 8  # nodes with at most this many children use a Python loop for UCB
+
+# A belief node's record ``Tree.b_info[h]``, a plain tuple fixed when h is added, indexed by
+# these names (module-level ints: a global load costs a few instructions more than a literal
+# index, nothing measurable at b_info's few reads per tree level; a NamedTuple costs; `Tree`):
+_PARENT = 0  # id of the action node h was generated from (-1 at the root)
+_DEPTH = 1  # remaining depth d of Simulate(h, d)
+_TERMINAL = 2  # the transition into h ended the episode
+_REWARD = 3  # reward of the transition into h
+_VALUE = 4  # its rollout value (0 if terminal)
+_POOLS = 5  # the action proposals [B, K, A] made with h's batch (None: not yet proposed)
+_ROW = 6  # h's row in _POOLS: its own proposals are pools[row]
 
 
 def _widening_limits(k: float, alpha: float, n: int) -> list[int]:
@@ -130,15 +142,41 @@ def _bucket(n: int, cap: int) -> int:
     return min(b, cap)
 
 
+class NodeState:
+    """The search state of a visited belief node h, ``Tree.b_node[h]`` (None before the first
+    visit), updated in place. Its child actions are numbered by slot, their order in
+    ``actions``; ``q`` and ``inv_sqrt_n`` hold them by slot for the vectorised UCB argmax
+    (`_Search.action_prog_widen`), kept in step with ``Tree.a_q`` and ``Tree.a_visits``."""
+
+    __slots__ = ("actions", "tried", "q", "inv_sqrt_n", "pool", "pool_next")
+
+    def __init__(self, info: tuple):
+        """The state at the first visit of the node whose ``Tree.b_info`` record is ``info``:
+        no children yet, its action proposals taken from its batch's."""
+        self.actions: list[int] = []  # C(h): child action ids, by slot
+        self.tried = 0  # slots tried so far (untried ones go first)
+        self.q: np.ndarray | None = None  # Q(ha) by slot, float64 [capacity] (-inf: none done)
+        self.inv_sqrt_n: np.ndarray | None = None  # 1 / sqrt(N(ha)) by slot, float64 [capacity]
+        pools = info[_POOLS]  # the proposals [K, A] NextAction draws from (None: `propose`)
+        self.pool: np.ndarray | None = None if pools is None else pools[info[_ROW]]
+        self.pool_next = 0  # index of the next unused proposal in ``pool``
+
+
 class Tree:
     """A DPW search tree: belief nodes (root = 0) and action nodes, as flat lists by int id.
 
     Belief node ``h``: ``b_visits[h]`` N(h) (in-flight simulations included during a round),
-    ``b_info[h]`` = (parent action id or -1, remaining depth d, terminal, reward of the transition
-    into h, its rollout value, proposal batch, row), ``b_node[h]`` the state of a visited node
-    [child action ids C(h), number tried, Q array, 1/sqrt(N) array, action pool, next in pool]
-    (None until the first visit). Read-only views: `b_depth`, `b_terminal`, `b_reward`,
-    `b_value`, `b_parent`, `b_actions`.
+    ``b_info[h]`` a tuple (parent action id or -1, remaining depth d, terminal, reward of the
+    transition into h, its rollout value, proposal batch, row), indexed by the module's names
+    ``_PARENT``, ``_DEPTH``, ``_TERMINAL``, ``_REWARD``, ``_VALUE``, ``_POOLS``, ``_ROW``;
+    ``b_node[h]`` the `NodeState` of a visited node (child action ids C(h) ``actions``, number
+    ``tried``, arrays ``q`` and ``inv_sqrt_n`` by slot, proposals ``pool``, next ``pool_next``),
+    None until the first visit. Why a plain tuple and a __slots__ class (CPython 3.11, measured
+    with benchmarks/bench_dpw_ab.py): a NamedTuple b_info made the search run 1-3 % more
+    instructions (built by a Python-level __new__, its fields and indices read slower than a
+    plain tuple's indices); a __slots__ attribute reads and writes as fast as a literal list
+    index, where a list indexed by named constants cost up to 1 %. Read-only views: `b_depth`,
+    `b_terminal`, `b_reward`, `b_value`, `b_parent`, `b_actions`.
     Action node ``ha``: ``a_visits`` N(ha), ``a_done`` completed simulations, ``a_q`` Q(ha)
     (-inf before the first completed one), ``a_parent`` belief id, ``a_slot`` its index in the
     parent's C(h), ``a_children`` distinct child belief ids C(ha), ``a_samples`` generated
@@ -154,8 +192,8 @@ class Tree:
         self.actions: RowStore | None = None
         self.observations: RowStore | None = None
         self.b_visits = [0]
-        self.b_info: list[tuple] = [(-1, max_depth, False, 0.0, 0.0, None, 0)]
-        self.b_node: list[list | None] = [None]
+        self.b_info: list[tuple] = [(-1, max_depth, False, 0.0, 0.0, None, 0)]  # _PARENT.._ROW
+        self.b_node: list[NodeState | None] = [None]
         self.a_visits: list[int] = []
         self.a_done: list[int] = []
         self.a_q: list[float] = []
@@ -176,27 +214,27 @@ class Tree:
 
     @property
     def b_parent(self) -> list[int]:
-        return [i[0] for i in self.b_info]
+        return [i[_PARENT] for i in self.b_info]
 
     @property
     def b_depth(self) -> list[int]:
-        return [i[1] for i in self.b_info]
+        return [i[_DEPTH] for i in self.b_info]
 
     @property
     def b_terminal(self) -> list[bool]:
-        return [i[2] for i in self.b_info]
+        return [i[_TERMINAL] for i in self.b_info]
 
     @property
     def b_reward(self) -> list[float]:
-        return [i[3] for i in self.b_info]
+        return [i[_REWARD] for i in self.b_info]
 
     @property
     def b_value(self) -> list[float]:
-        return [i[4] for i in self.b_info]
+        return [i[_VALUE] for i in self.b_info]
 
     @property
     def b_actions(self) -> list[list[int]]:
-        return [[] if n is None else list(n[0]) for n in self.b_node]
+        return [[] if n is None else list(n.actions) for n in self.b_node]
 
     def action(self, a: int) -> np.ndarray:
         return self.actions.data[a]
@@ -211,14 +249,14 @@ class Tree:
 def tree_stats(tree: Tree, max_depth: int, prepared: int = 0) -> TreeStats:
     """`TreeStats` of a search tree built with tree depth ``max_depth`` (``prepared``: the plan's
     `PlanResult.num_prepared`). O(nodes) on the host, a few ms for a 20,000-node tree."""
-    depth = max_depth - np.fromiter((i[1] for i in tree.b_info), np.int64, len(tree.b_info))
+    depth = max_depth - np.fromiter((i[_DEPTH] for i in tree.b_info), np.int64, len(tree.b_info))
     visits = np.asarray(tree.b_visits, np.int64)
     n = max_depth + 1
 
     def per_depth(sel):
         return np.bincount(depth[sel], minlength=n)[:n].tolist()
 
-    root = [] if tree.b_node[0] is None else tree.b_node[0][0]
+    root = [] if tree.b_node[0] is None else tree.b_node[0].actions
     counts = np.fromiter((len(c) for c in tree.a_children), np.int64, len(tree.a_children))
     with_child = counts[counts > 0]
     return TreeStats(
@@ -487,20 +525,20 @@ class _Search:
         while True:
             if a < 0:
                 if d == 0:  # Simulate(h, 0) = 0
-                    self.backup(path, rewards, b_info[h][4] if self.depth_value else 0.0)
+                    self.backup(path, rewards, b_info[h][_VALUE] if self.depth_value else 0.0)
                     return
                 node = b_node[h]
                 if node is None:
-                    node = b_node[h] = self.new_node(h)
+                    node = b_node[h] = NodeState(b_info[h])
                 n_h = b_visits[h]
                 slot = self.action_prog_widen(h, node, n_h)  # a <- ActionProgWiden(h)
-                a = node[0][slot]
+                a = node.actions[slot]
                 n_a = a_visits[a]
                 a_visits[a] = n_a + 1
                 b_visits[h] = n_h + 1
-                node[3][slot] = 1.0 / sqrt(n_a + 1)
+                node.inv_sqrt_n[slot] = 1.0 / sqrt(n_a + 1)
                 if a_done[a] == 0:  # all its simulations in flight: rank below evaluated ones,
-                    a_q[a] = node[2][slot] = -1e300 * (n_a + 1)  # fewest in flight first
+                    a_q[a] = node.q[slot] = -1e300 * (n_a + 1)  # fewest in flight first
                 path.append(a)
             else:
                 n_a = a_visits[a] - 1  # resumed: this simulation's visit is already counted
@@ -523,24 +561,18 @@ class _Search:
                 return
             h = samples[int(rand() * len(samples))]  # uniform over generated children
             info = b_info[h]
-            rewards.append(info[3])
-            if info[2]:  # terminal: Simulate returns 0
+            rewards.append(info[_REWARD])
+            if info[_TERMINAL]:  # terminal: Simulate returns 0
                 self.backup(path, rewards, 0.0)
                 return
             d -= 1
             a = -1
 
-    def new_node(self, h: int) -> list:
-        """State of belief node h at its first visit: [C(h), tried, Q, 1/sqrt(N), pool, next]."""
-        info = self.tree.b_info[h]
-        pool = info[5]
-        return [[], 0, None, None, None if pool is None else pool[info[6]], 0]
-
-    def action_prog_widen(self, h: int, node: list, n_h: int) -> int:
+    def action_prog_widen(self, h: int, node: NodeState, n_h: int) -> int:
         """ActionProgWiden(h) at belief node h with N(h) = n_h: add NextAction(h) while
         |C(h)| <= k_a N(h)^alpha_a (tried at once), else an untried action, else the UCB argmax
-        Q(ha) + c sqrt(log N(h) / N(ha)). Returns the action's slot in C(h) = node[0]."""
-        acts = node[0]
+        Q(ha) + c sqrt(log N(h) / N(ha)). Returns the action's slot in C(h) = node.actions."""
+        acts = node.actions
         m = len(acts)
         if self.widen_actions:
             a_lim = self.a_lim
@@ -558,15 +590,15 @@ class _Search:
             new = False
         if new:  # a new action is tried at once (N(ha) = 0 scores +inf)
             self.next_action(h, node)
-            node[1] = m + 1
+            node.tried = m + 1
             return m
-        slot = node[1]
+        slot = node.tried
         if slot < m:  # untried actions first (N(ha) = 0 scores +inf)
-            node[1] = slot + 1
+            node.tried = slot + 1
             return slot
         k = self.c * sqrt(log(n_h)) if n_h > 1 else 0.0
         if self.normalize:  # UCB on Q min-max normalised over the node's evaluated children
-            return _normalized_ucb(node[2][:m], node[3][:m], k)
+            return _normalized_ucb(node.q[:m], node.inv_sqrt_n[:m], k)
         # UCB: argmax Q(ha) + c sqrt(log N(h)) / sqrt(N(ha))
         if m <= _SMALL_UCB:
             a_q, a_visits = self.tree.a_q, self.tree.a_visits
@@ -578,34 +610,34 @@ class _Search:
                     best, slot = v, j
             return slot
         if k == 0.0:
-            return int(node[2].argmax())
-        return int((node[2] + k * node[3]).argmax())
+            return int(node.q.argmax())
+        return int((node.q + k * node.inv_sqrt_n).argmax())
 
-    def next_action(self, h: int, node: list) -> int:
+    def next_action(self, h: int, node: NodeState) -> int:
         """NextAction(h): add the next proposed action of node h to C(h) (refilling its pool,
         `propose`) as a new action node; returns its id."""
-        pool = node[4]
-        j = node[5]
+        pool = node.pool
+        j = node.pool_next
         if pool is None or j >= pool.shape[0]:
-            pool = node[4] = self.propose(h)
+            pool = node.pool = self.propose(h)
             j = 0
-        node[5] = j + 1
+        node.pool_next = j + 1
         tree, act_store = self.tree, self.act_store
         a = len(tree.a_visits)
         if a >= act_store.data.shape[0]:
             act_store.reserve(a + 1 - act_store.size)
         act_store.data[a] = pool[j]
         act_store.size = a + 1
-        acts = node[0]
+        acts = node.actions
         m = len(acts)
         acts.append(a)
-        q = node[2]
+        q = node.q
         if q is None:
-            node[2] = np.full(8, -_INF)
-            node[3] = np.zeros(8)
+            node.q = np.full(8, -_INF)
+            node.inv_sqrt_n = np.zeros(8)
         elif m >= q.shape[0]:
-            node[2] = np.concatenate([q, np.full(m, -_INF)])
-            node[3] = np.concatenate([node[3], np.zeros(m)])
+            node.q = np.concatenate([q, np.full(m, -_INF)])
+            node.inv_sqrt_n = np.concatenate([node.inv_sqrt_n, np.zeros(m)])
         tree.a_visits.append(0)
         tree.a_done.append(0)
         tree.a_q.append(-_INF)
@@ -638,7 +670,7 @@ class _Search:
         (expansions, a_parent, beliefs, params, treedef, batch, buckets, prepare_fn, prepared,
          key) = self._generate_locals
         n = len(expansions)
-        aids = [e[2] for e in expansions]
+        aids = [a for _, _, a, _ in expansions]
         size = buckets[n]
         if size > n:
             aids += [aids[-1]] * (size - n)
@@ -654,8 +686,8 @@ class _Search:
                 for p in todo_ids:
                     prepared[p] = True
                 self.counter += 1
-        depths = np.asarray([e[3] for e in expansions] + [expansions[-1][3]] * (size - n),
-                            np.int32)
+        depths = [d for _, _, _, d in expansions]
+        depths = np.asarray(depths + [depths[-1]] * (size - n), np.int32)
         out = self.expand_fn(params, key, self.counter, beliefs.gather(parents),
                              self.act_store.data[aids], depths, treedef=treedef)
         self.counter += 1
@@ -705,7 +737,7 @@ class _Search:
                     samples.append(old)
                     if new_rows is None:
                         new_rows = list(range(j))
-                    if t or b_info[old][2]:
+                    if t or b_info[old][_TERMINAL]:
                         backup(path, rewards, 0.0)
                     else:
                         resumed.append((path, rewards, old, dc, -1))
@@ -714,7 +746,7 @@ class _Search:
             h = len(b_visits)
             b_visits.append(0)
             prepared.append(unprepared)
-            b_info.append((a, dc, t, r, v, pool, j))
+            b_info.append((a, dc, t, r, v, pool, j))  # _PARENT, _DEPTH, ... _POOLS, _ROW
             b_node.append(None)
             ch = a_children[a]
             ch.append(h)
@@ -746,7 +778,7 @@ class _Search:
             a_done[a] = n
             q = total if n == 1 else a_q[a] + (total - a_q[a]) / n
             a_q[a] = q
-            b_node[a_parent[a]][2][a_slot[a]] = q
+            b_node[a_parent[a]].q[a_slot[a]] = q
 
     def rollback(self, path: list) -> None:
         """Undo the virtual visits of a simulation abandoned at the deadline."""
@@ -758,7 +790,7 @@ class _Search:
             a_visits[a] = n
             h = a_parent[a]
             b_visits[h] -= 1
-            b_node[h][3][a_slot[a]] = 1.0 / sqrt(n) if n > 0 else 0.0
+            b_node[h].inv_sqrt_n[a_slot[a]] = 1.0 / sqrt(n) if n > 0 else 0.0
 
     # ---- Plan: return argmax_a Q(b0 a) -------------------------------------------------------
 
@@ -766,7 +798,7 @@ class _Search:
         """The `PlanResult`: the root action chosen by ``final_action`` and the search's counts."""
         elapsed = time.perf_counter() - self.t0
         tree, act_store, a_done, a_q = self.tree, self.act_store, self.tree.a_done, self.tree.a_q
-        root = [] if tree.b_node[0] is None else tree.b_node[0][0]
+        root = [] if tree.b_node[0] is None else tree.b_node[0].actions
         root_n = np.asarray([a_done[a] for a in root], np.int64)
         root_q = np.asarray([a_q[a] if a_done[a] > 0 else math.nan for a in root], np.float64)
         best = _final_action(root_q, root_n, self.cfg.final_action)
