@@ -44,7 +44,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
-from bench_search import TrivialModel, _numpy_model  # noqa: E402
+from bench_search import TrivialModel, install_numpy_model  # noqa: E402
 
 from npdpw.search import DPWConfig  # noqa: E402
 from npdpw.search import dpw as new_dpw  # noqa: E402
@@ -93,7 +93,7 @@ def main():
         planners = {name: mod.DPWPlanner(TrivialModel(), cfg) for name, mod in versions.items()}
         if args.only:
             for i in range(args.pairs):
-                _numpy_model(planners[args.only], seed=i)
+                install_numpy_model(planners[args.only], seed=i)
                 planners[args.only].plan(None, jax.random.key(i), belief)
             continue
         wall = {name: [] for name in versions}
@@ -103,7 +103,7 @@ def main():
             prints = {}
             for name in order:
                 planner = planners[name]
-                _numpy_model(planner, seed=i)
+                install_numpy_model(planner, seed=i)
                 key = jax.random.key(i)
                 c, t = time.process_time(), time.perf_counter()
                 res = planner.plan(None, key, belief)

@@ -114,7 +114,7 @@ def particle_model(rollout_depth: int) -> ParticleBeliefModel:
     return ParticleBeliefModel(model, rollout_depth=rollout_depth)
 
 
-def _numpy_model(planner: DPWPlanner, seed: int = 0) -> None:
+def install_numpy_model(planner: DPWPlanner, seed: int = 0) -> None:
     """Replace the planner's jitted calls by numpy ones (same outputs as TrivialModel): what is
     left of the time is the search's own Python overhead."""
     rng = np.random.default_rng(seed)
@@ -152,7 +152,7 @@ def run(batch: int, budget: float, depth: int, repeats: int, profile: bool = Fal
         planner = DPWPlanner(TrivialModel(), cfg)
         belief = {"x": np.full((1,), 0.7, np.float32)}
     if numpy_model:
-        _numpy_model(planner)
+        install_numpy_model(planner)
     else:
         planner.compile(params, belief, jax.random.key(0, impl=key_impl))
     planner.plan(params, jax.random.key(0, impl=key_impl), belief)  # warm caches
