@@ -132,7 +132,7 @@ def test_the_experiment_fall_penalty_replaces_every_tables_and_is_recorded_only_
 
 
 def test_particle_models_judge_a_simulated_fall_at_the_particles_com():
-    """Issue 27, item 3: with ``fall_at_com`` (the lookahead preset's) a particle whose centre is
+    """Issue 27, item 3: with ``fall_at_com`` a particle whose centre is
     on the strip but whose COM is over its edge has fallen, as the world's COM test says."""
     from npdpw.pushing import pft_model, search_settings
 
@@ -143,5 +143,6 @@ def test_particle_models_judge_a_simulated_fall_at_the_particles_com():
     assert not bool(centre.is_terminal(None, s)) and bool(com.is_terminal(None, s))
     assert not bool(com.is_terminal(None, safe))
     assert float(com.reward(None, safe, None, s)) == pytest.approx(float(strip.reward(np.array([0.5, 0.13]), fallen=True)))
-    assert search_settings({"preset": "lookahead"})[1]["fall_at_com"] is True
-    assert search_settings({"preset": "alg1"})[1]["fall_at_com"] is False  # the paper's planner keeps the centre
+    # Off by default: it did not reduce falls in closed loop (docs/task.md).
+    assert search_settings({"preset": "lookahead"})[1]["fall_at_com"] is False
+    assert search_settings({"preset": "lookahead", "fall_at_com": True})[1]["fall_at_com"] is True

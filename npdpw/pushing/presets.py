@@ -45,10 +45,11 @@ ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates
 # tree with 2 N^0.25 outcomes per action node, so that belief nodes are revisited and NPT-DPW's
 # in-tree belief q(z | h + simulated pushes) is used; the rollout spans the tree's depth.
 LOOKAHEAD_DPW = ALG1_DPW.replace(max_depth=5, k_observation=2.0, alpha_observation=0.25, value_at_depth_limit=True)
-# fall_at_com (issue 27): the lookahead particle planners judge a simulated fall by the particle's
-# COM, as the world does; alg1 keeps the centre's test of the paper's planner, whose verdicts stand.
-# Sweeps before ran without (``--search fall_at_com=false``).
-LOOKAHEAD_ROLLOUT = {**ALG1_ROLLOUT, "rollout_depth": 5, "leaf_value": "geodesic", "fall_at_com": True}
+# fall_at_com (issue 27): off in both. Judging a particle planner's simulated fall by the
+# particle's COM, as the world does, changed nothing measurable in closed loop (lookahead, 1,000
+# simulations, seed 0, docs/fall_at_com_seed0: oracle falls +2.1 [-2.1, +6.3] points, PFT-DPW(30)
+# +4.2 [-10.5, +19.7]), so the default stays the centre's test; ``--search fall_at_com=true``.
+LOOKAHEAD_ROLLOUT = {**ALG1_ROLLOUT, "rollout_depth": 5, "leaf_value": "geodesic"}
 SEARCH_PRESETS: dict[str, tuple[DPWConfig, dict[str, Any]]] = {
     "alg1": (ALG1_DPW, ALG1_ROLLOUT), "lookahead": (LOOKAHEAD_DPW, LOOKAHEAD_ROLLOUT)}
 DEFAULT_SEARCH = "lookahead"  # what `make_agent` and `search_settings` give without a preset

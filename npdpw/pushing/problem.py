@@ -88,9 +88,8 @@ class PushProblem:
         [2]. `make_agent` sets it from the models (`Models.action_dim`).
       fall_at_com: the particle planners (PFT-DPW, the oracle) judge a simulated fall by the
         particle's COM leaving the table, as the world does (`ExperimentConfig.fall_test` "com"),
-        instead of the block's centre (issue 27: most of the oracle's and PFT-DPW's falls in the
-        committed COM-test sweeps came with the centre still on the table, a fall their model
-        could not see). The PNP planners cannot see the COM and keep the centre's test.
+        instead of the block's centre. The PNP planners cannot see the COM and keep the centre's
+        test. Off in both presets: it did not reduce falls in closed loop (docs/task.md).
       leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic
         assumes for the yaw error (> 0). Not a search preset's field: tables without a goal yaw
         never read it.
