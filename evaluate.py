@@ -216,7 +216,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "decoder_calibration (false: the PNP decoder's sd as trained, as every sweep before issue 18's "
                         "fix; true, the presets': times the checkpoint's pnp/calibration.json) / offset_fraction (with "
                         "offset models: the share of the face's reach offsets are sampled in, default 0.8) / fall_at_com (the oracle's and "
-                        "PFT-DPW's simulated falls at the particle's COM, as the world's; lookahead true, alg1 false); values are "
+                        "PFT-DPW's simulated falls at the particle's COM, as the world's; default false) / resample_particles (PFT-DPW's "
+                        "filter resamples, as pft<N>rs; lookahead true, alg1 false); values are "
                         "JSON: numbers, true/false, null, or text; repeated --search options add up)")
     p.add_argument("--fall-test", choices=FALL_TESTS,
                    help="when the block fell off: com (default: its centre of mass left the table, so it tips over "

@@ -146,3 +146,18 @@ def test_particle_models_judge_a_simulated_fall_at_the_particles_com():
     # Off by default: it did not reduce falls in closed loop (docs/task.md).
     assert search_settings({"preset": "lookahead"})[1]["fall_at_com"] is False
     assert search_settings({"preset": "lookahead", "fall_at_com": True})[1]["fall_at_com"] is True
+
+
+def test_the_lookahead_pft_dpw_resamples_and_the_paper_preset_does_not():
+    """Issue 27, item 3: particle depletion was why PFT-DPW fell more than the oracle on narrow
+    tables; the lookahead preset's pft<N> plans with the resampling filter (as pft<N>rs), alg1's
+    and the one-particle planners' do not."""
+    from npdpw import pushing
+
+    models = pushing.load_models("checkpoints/default")
+    strip = get_table("strip")
+    assert pushing.make_agent("pft30", strip, models).filter_config == pushing.RESAMPLING_FILTER
+    assert pushing.make_agent("pft30", strip, models, search="alg1").filter_config != pushing.RESAMPLING_FILTER
+    assert pushing.make_agent("pft30", strip, models, resample_particles=False).filter_config != pushing.RESAMPLING_FILTER
+    for one in ("oracle", "centred"):
+        assert pushing.make_agent(one, strip, models).filter_config != pushing.RESAMPLING_FILTER

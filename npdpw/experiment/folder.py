@@ -22,7 +22,7 @@ class FolderError(ValueError):
 
 # Rollout keywords added after folders were written, at the values that reproduce those folders.
 LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": False, "decoder_calibration": False,
-                  "offset_fraction": 0.8, "fall_at_com": False}
+                  "offset_fraction": 0.8, "fall_at_com": False, "resample_particles": False}
 
 
 def action_dim(config_doc: dict[str, Any]) -> int:
@@ -108,6 +108,7 @@ class ResultsFolder:
             if not any(_filters_real_pushes(p) for p in mine_exp.get("planners", ())):
                 for d in (theirs_rollout, mine_rollout):  # no planner reads it: the records do not depend on it
                     d.pop("observed_start", None)
+                    d.pop("resample_particles", None)  # likewise: only PFT-DPW with N particles filters
             if not any(_reads_particle_com(p) for p in mine_exp.get("planners", ())):
                 for d in (theirs_rollout, mine_rollout):  # likewise: only particles with a COM read it
                     d.pop("fall_at_com", None)

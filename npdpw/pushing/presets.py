@@ -31,7 +31,7 @@ ALG1_DPW = DPWConfig(
 )
 ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0,
                     leaf_value="none", leaf_speed=0.1, observed_start=True, decoder_calibration=True,
-                    offset_fraction=0.8, fall_at_com=False)
+                    offset_fraction=0.8, fall_at_com=False, resample_particles=False)
 # observed_start (issue 18): both presets widen PFT-DPW's closed-loop likelihood by the start
 # pose's observation noise; sweeps before issue 18 ran without (``--search observed_start=false``).
 # decoder_calibration (issue 18): both presets widen the PNP decoder's sd by the checkpoint's
@@ -49,7 +49,12 @@ LOOKAHEAD_DPW = ALG1_DPW.replace(max_depth=5, k_observation=2.0, alpha_observati
 # particle's COM, as the world does, changed nothing measurable in closed loop (lookahead, 1,000
 # simulations, seed 0, docs/fall_at_com_seed0: oracle falls +2.1 [-2.1, +6.3] points, PFT-DPW(30)
 # +4.2 [-10.5, +19.7]), so the default stays the centre's test; ``--search fall_at_com=true``.
-LOOKAHEAD_ROLLOUT = {**ALG1_ROLLOUT, "rollout_depth": 5, "leaf_value": "geodesic"}
+# resample_particles (issue 27): the lookahead PFT-DPW's filter resamples (ESS < P/2, 3 mm COM
+# jitter; `pft<N>rs`): on seed 2 (not the seed the falls were seen on) PFT-DPW(30) fell 18.8
+# [7.3, 33.5] points less, level with the oracle (docs/resampling_seed2). alg1 keeps the paper
+# preset's PFT-DPW; lookahead sweeps with PFT-DPW from before resume with
+# ``--search resample_particles=false``.
+LOOKAHEAD_ROLLOUT = {**ALG1_ROLLOUT, "rollout_depth": 5, "leaf_value": "geodesic", "resample_particles": True}
 SEARCH_PRESETS: dict[str, tuple[DPWConfig, dict[str, Any]]] = {
     "alg1": (ALG1_DPW, ALG1_ROLLOUT), "lookahead": (LOOKAHEAD_DPW, LOOKAHEAD_ROLLOUT)}
 DEFAULT_SEARCH = "lookahead"  # what `make_agent` and `search_settings` give without a preset

@@ -90,6 +90,12 @@ class PushProblem:
         particle's COM leaving the table, as the world does (`ExperimentConfig.fall_test` "com"),
         instead of the block's centre. The PNP planners cannot see the COM and keep the centre's
         test. Off in both presets: it did not reduce falls in closed loop (docs/task.md).
+      resample_particles: PFT-DPW with N > 1 particles (``pft<N>``) plans with the resampling
+        filter (`npdpw.pushing.RESAMPLING_FILTER`, as ``pft<N>rs``), in the tree and on real
+        pushes. On in the lookahead preset (issue 27: without it the filter collapses to one or
+        two particles and PFT-DPW(30) fell in 19-25% of trials on the narrow tables where the
+        oracle fell in 0-6%), off in alg1 (the paper preset's PFT-DPW, whose verdicts stand).
+        Not for an object family (its jitter is set for COM particles).
       leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic
         assumes for the yaw error (> 0). Not a search preset's field: tables without a goal yaw
         never read it.
@@ -110,13 +116,14 @@ class PushProblem:
     action_dim: int = 1
     leaf_turn: float = 0.3
     fall_at_com: bool = False
+    resample_particles: bool = False
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
             raise TypeError(f"PushProblem.table must be a sim.tables.Table, got {type(self.table).__name__}")
         self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra,
                            self.leaf_value, self.leaf_speed, self.observed_start, self.decoder_calibration,
-                           self.offset_fraction, self.fall_at_com)
+                           self.offset_fraction, self.fall_at_com, self.resample_particles)
         if self.action_dim not in ACTION_DIMS:
             raise ValueError(f"PushProblem.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
         object.__setattr__(self, "leaf_speed", float(self.leaf_speed))
@@ -137,7 +144,7 @@ class PushProblem:
     @staticmethod
     def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
                       leaf_speed=0.1, observed_start=False, decoder_calibration=False, offset_fraction=0.8,
-                      fall_at_com=False) -> None:
+                      fall_at_com=False, resample_particles=False) -> None:
         """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
         if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
             raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
@@ -158,6 +165,8 @@ class PushProblem:
             raise ValueError(f"PushProblem.decoder_calibration must be true or false, got {decoder_calibration!r}")
         if not isinstance(fall_at_com, bool):
             raise ValueError(f"PushProblem.fall_at_com must be true or false, got {fall_at_com!r}")
+        if not isinstance(resample_particles, bool):
+            raise ValueError(f"PushProblem.resample_particles must be true or false, got {resample_particles!r}")
         if not (isinstance(offset_fraction, (int, float)) and not isinstance(offset_fraction, bool)
                 and 0.0 <= offset_fraction <= 1.0):
             raise ValueError(f"PushProblem.offset_fraction must be a number in [0, 1] (of the contacted face's reach), "

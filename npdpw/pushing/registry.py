@@ -128,7 +128,7 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                *, search: str | None = None, rollout_depth: int = _UNSET, rollout_policy: str = _UNSET,
                rollout_candidates: int = _UNSET, rollout_extra: int | None = _UNSET, leaf_value: str = _UNSET,
                leaf_speed: float = _UNSET, observed_start: bool = _UNSET, decoder_calibration: bool = _UNSET,
-               fall_at_com: bool = _UNSET,
+               fall_at_com: bool = _UNSET, resample_particles: bool = _UNSET,
                offset_fraction: float = _UNSET, max_history: int = 10,
                filter_config: ParticleFilterConfig = ParticleFilterConfig()):
     """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
@@ -151,7 +151,7 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                                    rollout_candidates=rollout_candidates, rollout_extra=rollout_extra,
                                    leaf_value=leaf_value, leaf_speed=leaf_speed,
                                    observed_start=observed_start, decoder_calibration=decoder_calibration,
-                                   fall_at_com=fall_at_com,
+                                   fall_at_com=fall_at_com, resample_particles=resample_particles,
                                    offset_fraction=offset_fraction).items() if v is not _UNSET}
     base = base_name(name)
     if base is not None:  # <tree planner>cem: the same belief, CEM over push sequences instead of the tree
@@ -182,7 +182,11 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
         return PFTAgent(problem, need(models.sup, "supervised"), 1, dpw, budget, filter_config, sim=sim, centred=True)
     n = parse_pft(name)
     if n is not None:
-        fcfg = RESAMPLING_FILTER if name.endswith("rs") else filter_config
+        # pft<N>rs resamples; so does pft<N> (N > 1) where the search says so (the lookahead preset,
+        # issue 27) and no filter was given, except for a family (the jitter is for COMs only).
+        by_setting = (problem.resample_particles and n > 1 and sim.family is None
+                      and filter_config == ParticleFilterConfig())
+        fcfg = RESAMPLING_FILTER if name.endswith("rs") or by_setting else filter_config
         if name.endswith("rs") and sim.family is not None:
             raise ValueError(f"planner {name!r}: the resampling filter's jitter is set for COM particles only, "
                              "not an object family's (COM, friction, mass)")
