@@ -59,12 +59,17 @@ def plot(rows: list[dict], path: str) -> None:
         for p in sorted({r["planner"] for r in rows if r["table"] == t}):
             sel = [r for r in rows if r["table"] == t and r["planner"] == p]
             x, y = [100 * r["fell"] for r in sel], [100 * r["goal"] for r in sel]
-            ax.plot(x, y, "o-", label=p)
+            line, = ax.plot(x, y, "o-", label=p)
+            at: dict[tuple, list[str]] = {}  # penalties that land on one point share one label
             for r, xi, yi in zip(sel, x, y):
-                ax.annotate(f"{r['penalty']:g}", (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=8)
+                at.setdefault((xi, yi), []).append(f"{r['penalty']:g}")
+            for (xi, yi), labels in at.items():
+                ax.annotate(", ".join(labels), (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=8,
+                            color=line.get_color())
         n = max(r["trials"] for r in rows if r["table"] == t)
         ax.set(title=f"{t} ({n} blocks per point)", xlabel="fell, % of trials", ylabel="goal, % of trials")
         ax.set_xlim(-3, max(30, ax.get_xlim()[1]))
+        ax.set_ylim(min(40, ax.get_ylim()[0]), 105)
         ax.grid(alpha=0.3)
         ax.legend(title="planner (labels: fall penalty)")
     fig.suptitle("What a fall costs: goal rate against fall rate over fall penalties (Eq. 1: 100)")
