@@ -118,7 +118,9 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
     such key, as before), Eq. 1 reward at the new pose, planning time
     (the planner's own clock), wall time of the step (planning, simulation and belief update),
     search simulations and what the search built (``tree``: `npdpw.search.TreeStats` as a dict per
-    push; empty for greedy and random). Per trial: progress, fell, goal, tipped, steps.
+    push; empty for greedy and random). Per trial: progress, fell, goal, tipped, steps; with a
+    pose goal (`Table.pose_goal`) also the final ``yaw_error`` [rad] (modulo the true block's
+    symmetry, which the goal test and the rewards use too).
     """
     import jax
 
