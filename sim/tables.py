@@ -148,13 +148,13 @@ class Table:
         d = self.goal_distance(xy)
         on = self.on_table(xy)
         fell = ~on if fallen is None else xp.asarray(fallen, dtype=bool)
-        if not self.pose_goal:
-            in_range = (d <= self.goal_radius) & on & ~fell
-            return -DISTANCE_WEIGHT * d - self.fall_penalty * fell + GOAL_REWARD * in_range
-        e = self._yaw_error(yaw, symmetry)
-        in_range = (d <= self.goal_radius) & (e <= self.yaw_tolerance) & on & ~fell
-        return (-DISTANCE_WEIGHT * d - DISTANCE_WEIGHT * YAW_ARM * e - self.fall_penalty * fell
-                + GOAL_REWARD * in_range)
+        in_range = (d <= self.goal_radius) & on & ~fell
+        cost = -DISTANCE_WEIGHT * d
+        if self.pose_goal:
+            e = self._yaw_error(yaw, symmetry)
+            in_range = in_range & (e <= self.yaw_tolerance)
+            cost = cost - DISTANCE_WEIGHT * YAW_ARM * e
+        return cost - self.fall_penalty * fell + GOAL_REWARD * in_range
 
     def in_goal(self, xy, yaw=None, symmetry: float = math.pi / 2):
         """True where points [..., 2] are within the goal radius and on the table (with a pose

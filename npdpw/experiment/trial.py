@@ -93,12 +93,12 @@ def support_point(pose, com, fall_test: str = "com") -> np.ndarray:
     """The point [2] whose leaving the table is a fall (`ExperimentConfig.fall_test`): the COM's
     world position for "com" (``com`` [2] in the block frame, composed with ``pose`` [3]), the
     block's centre for "centre"."""
-    from sim.push import compose
+    from sim.falls import com_world
 
     pose = np.asarray(pose, np.float64)
     if fall_test == "centre":
         return pose[:2]
-    return np.asarray(compose(pose, np.asarray([com[0], com[1], 0.0], np.float64)), np.float64)[:2]
+    return com_world(pose, com)
 
 
 def _floats(x, nd=6):

@@ -73,8 +73,12 @@ def _pft_model(problem: PushProblem) -> ParticleModel:
     def propagate(sup, key, s, a, o):
         return jnp.concatenate([o.astype(s.dtype), s[3:]])
 
+    def com_xy(poses, s):  # world position [..., 2] of state s's COM with the block at poses [..., 3]
+        com = jnp.stack([s[3], s[4], jnp.zeros_like(s[3])])
+        return compose(poses, jnp.broadcast_to(com, poses.shape))[..., :2]
+
     def support(s):  # the world point whose leaving the table is a fall: the particle's COM, or None (the centre)
-        return compose(s[:3], jnp.stack([s[3], s[4], jnp.zeros_like(s[3])]))[:2] if problem.fall_at_com else None
+        return com_xy(s[:3], s) if problem.fall_at_com else None
 
     def reward(sup, s, a, s2):
         return problem.reward(s2[:3], support(s2))
@@ -98,10 +102,7 @@ def _pft_model(problem: PushProblem) -> ParticleModel:
 
     def ahead_score(s, mean):  # the greedy score of K predicted outcomes [K, 3] from state s
         ahead = compose(s[None, :3], mean)
-        if not problem.fall_at_com:
-            return problem.greedy_score(ahead)
-        com = jnp.broadcast_to(jnp.stack([s[3], s[4], jnp.zeros_like(s[3])]), ahead.shape)
-        return problem.greedy_score(ahead, compose(ahead, com)[:, :2])
+        return problem.greedy_score(ahead, com_xy(ahead, s) if problem.fall_at_com else None)
 
     def leaf_value(sup, s):
         return problem.leaf(s[:3])

@@ -176,7 +176,7 @@ class PushProblem:
         """Eq. 1 at poses [..., 3] -> [...] (with a pose goal its orientation term, `Table.reward`).
         ``support`` [..., 2]: the world points whose leaving the table is the fall (a particle's
         COM, ``fall_at_com``); None: the block's centre, as Eq. 1."""
-        kw = {"yaw": pose[..., 2], "symmetry": self.symmetry} if self.table.pose_goal else {}
+        kw = self._goal_yaw(pose)
         if support is None:
             return self.table.reward(pose[..., :2], **kw)
         return self.table.reward(pose[..., :2], fallen=~self.table.on_table(support), **kw)
@@ -186,9 +186,12 @@ class PushProblem:
         goal (a pose goal: position and yaw), at poses [..., 3]."""
         xy = pose[..., :2]
         off = ~self.table.on_table(xy if support is None else support)
-        if self.table.pose_goal:
-            return off | self.table.in_goal(xy, yaw=pose[..., 2], symmetry=self.symmetry)
-        return off | self.table.in_goal(xy)
+        return off | self.table.in_goal(xy, **self._goal_yaw(pose))
+
+    def _goal_yaw(self, pose: jax.Array) -> dict:
+        """What `Table.reward` and `Table.in_goal` read of poses [..., 3] besides the position:
+        the yaw and the block's symmetry for a pose goal, nothing for Eq. 1's position goal."""
+        return {"yaw": pose[..., 2], "symmetry": self.symmetry} if self.table.pose_goal else {}
 
     def random_angles(self, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
         """World push angles uniform in [0, 2 pi)."""
