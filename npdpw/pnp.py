@@ -26,7 +26,10 @@ the `FeatureStats` stored in its config, i.e. in every checkpoint):
                     they contain (NaN included).
   action row   [1]: (angle [rad],) the relative push angle of the push to predict.
   properties   [P]: observable properties x (`PushDataset.properties`: half extents hx, hy, hz [m]);
-                    None means the training set's mean properties (the default block).
+                    None means the training set's mean properties (the default block). For a
+                    polygon model (`PNPConfig.shape_vertices` V > 0) the [2V + 2] outline
+                    (n, x_0, y_0, ..., hz) of `npdpw.shape_encoder`, read through its order-free
+                    `ShapeEncoder`; such a model needs them (None is an error).
   outcome      [3]: (dx [m], dy [m], dyaw [rad]).
 
 Planner use (pure `jax.jit` functions over the split NNX state; see NOTES.md for why not nnx.jit)::
@@ -247,13 +250,20 @@ class PNPConfig:
     # 1: the paper's action, a push angle; 2: (angle, contact offset [m]) (issue 20). A field
     # added after checkpoints were written: absent in them, which means 1.
     action_dim: int = ACTION_DIM
+    # 0: x is a flat vector normalised by the stats (`property_features`). V > 0: x is a polygon
+    # of at most V vertices, (n, x_0, y_0, ..., hz) [2V + 2], read through `npdpw.shape_encoder`'s
+    # order-free ShapeEncoder, whose [shape_embed] embedding replaces the normalised x everywhere.
+    # Fields added after checkpoints were written: absent in them, which means 0 (and 32, unused).
+    shape_vertices: int = 0
+    shape_embed: int = 32
 
     def __post_init__(self):
         if self.action_dim not in ACTION_DIMS:
             raise ValueError(f"PNPConfig.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
-        for name in ("latent_dim", "hidden", "embed_layers", "heads", "decoder_layers", "n_properties"):
+        for name in ("latent_dim", "hidden", "embed_layers", "heads", "decoder_layers", "n_properties", "shape_embed"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PNPConfig.{name} must be >= 1, got {getattr(self, name)}")
+        check_shape_fields("PNPConfig", self.shape_vertices, self.n_properties)
         if self.attention_layers < 0:
             raise ValueError(f"PNPConfig.attention_layers must be >= 0, got {self.attention_layers}")
         if self.hidden % self.heads:
@@ -265,6 +275,38 @@ class PNPConfig:
                 f"PNPConfig.n_properties is {self.n_properties} but stats have "
                 f"{len(self.stats.property_mean)} properties"
             )
+
+
+def check_shape_fields(name: str, shape_vertices: int, n_properties: int) -> None:
+    """ValueError unless shape_vertices is 0 or >= 3 and, when > 0, n_properties is 2V + 2."""
+    if shape_vertices != 0 and shape_vertices < 3:
+        raise ValueError(f"{name}.shape_vertices must be 0 (flat properties) or >= 3, got {shape_vertices}")
+    if shape_vertices and n_properties != 2 * shape_vertices + 2:
+        raise ValueError(
+            f"{name}.n_properties must be 2 * shape_vertices + 2 = {2 * shape_vertices + 2} for a polygon of at "
+            f"most {shape_vertices} vertices (n, x_0, y_0, ..., hz), got {n_properties}"
+        )
+
+
+def property_width(config) -> int:
+    """Width of the property input the networks read: n_properties, or shape_embed for a polygon model."""
+    return config.shape_embed if config.shape_vertices else config.n_properties
+
+
+def make_shape_encoder(config, rngs: nnx.Rngs):
+    """The `ShapeEncoder` of a config with shape_vertices > 0, hz normalised by the stats' last property."""
+    from npdpw.shape_encoder import ShapeEncoder  # it imports MLP from here
+
+    s = config.stats
+    return ShapeEncoder(config.shape_vertices, config.shape_embed, hz_mean=s.property_mean[-1],
+                        hz_std=s.property_std[-1], rngs=rngs)
+
+
+def require_properties(config, properties) -> None:
+    """ValueError when a polygon model is given no properties (the training mean is no polygon)."""
+    if config.shape_vertices and properties is None:
+        raise ValueError("a polygon model (shape_vertices > 0) needs the object's properties; "
+                         "the training mean of the outlines is no polygon")
 
 
 class MLP(nnx.Module):
@@ -309,9 +351,11 @@ class PNP(nnx.Module):
 
     def __init__(self, config: PNPConfig, *, rngs: nnx.Rngs):
         c = config
-        H, P, Z = c.hidden, c.n_properties, c.latent_dim
+        H, P, Z = c.hidden, property_width(c), c.latent_dim
         A = action_feature_dim(c.action_dim)
         self.config = c
+        if c.shape_vertices:
+            self.shape_encoder = make_shape_encoder(c, rngs)
         self.embed = MLP([A + OUTCOME_DIM + P] + [H] * c.embed_layers, rngs=rngs)
         self.blocks = nnx.List([AttentionBlock(H, c.heads, rngs=rngs) for _ in range(c.attention_layers)])
         self.norm = nnx.LayerNorm(H, rngs=rngs)
@@ -325,6 +369,13 @@ class PNP(nnx.Module):
             self.cross_attention = nnx.MultiHeadAttention(c.heads, H, decode=False, keep_rngs=False, rngs=rngs)
             decoder_in += H
         self.decoder = MLP([decoder_in] + [H] * c.decoder_layers + [2 * OUTCOME_DIM], rngs=rngs)
+
+    def property_input(self, properties: jax.Array) -> jax.Array:
+        """What the networks read of raw properties [..., n_properties]: `property_features`
+        [..., P], or for a polygon model the `ShapeEncoder` embedding [..., shape_embed]."""
+        if self.config.shape_vertices:
+            return self.shape_encoder(properties)
+        return property_features(self.config.stats, properties)
 
     def _tokens(self, feats: jax.Array, mask: jax.Array, props: jax.Array) -> jax.Array:
         # Zero padded rows so that garbage (NaN, inf) in them cannot leak through 0 * x.
@@ -392,7 +443,7 @@ def elbo_terms(model: PNP, batch: PushBatch, context: jax.Array, key: jax.Array)
     A = model.config.action_dim
     offsets = batch_offsets(batch, A)
     feats = history_features(stats, make_history(batch.angles, batch.outcomes, offsets), A)
-    props = property_features(stats, batch.properties)
+    props = model.property_input(batch.properties)
     # One encoder call for both D_T and D_t.
     q = model.latent(
         jnp.concatenate([feats, feats]), jnp.concatenate([valid, context]), jnp.concatenate([props, props])
@@ -554,11 +605,13 @@ def encode(pnp: PNPInference, history: jax.Array, mask: jax.Array, properties: j
     A = pnp.config.action_dim
     _check_history(history, mask, A)
     stats = pnp.config.stats
+    require_properties(pnp.config, properties)
     props = default_properties(stats, properties, history.shape[:1])
     chex.assert_shape(props, (history.shape[0], pnp.config.n_properties))
-    return pnp.model().latent(
+    model = pnp.model()
+    return model.latent(
         history_features(stats, jnp.asarray(history, jnp.float32), A), mask.astype(bool),
-        property_features(stats, props)
+        model.property_input(props)
     )
 
 
@@ -589,7 +642,8 @@ def decode_targets(
     chex.assert_equal_shape_prefix([z, actions], 1)
     stats, model = pnp.config.stats, pnp.model()
     (B, S, _), M = z.shape, actions.shape[1]
-    props = property_features(stats, default_properties(stats, properties, (B,)))
+    require_properties(pnp.config, properties)
+    props = model.property_input(default_properties(stats, properties, (B,)))
     act = action_features(stats, jnp.asarray(actions, jnp.float32))  # [B, M, 2 (+1)]
     r = None
     if pnp.config.deterministic_path:
@@ -699,7 +753,7 @@ def load_pnp(path: str | os.PathLike, config: PNPConfig | None = None) -> PNPInf
     if header.get("kind") != KIND:
         raise checkpoint.CheckpointError(f"checkpoint {file} holds a '{header.get('kind')}' model, expected '{KIND}'")
     stored = checkpoint.config_from_dict(PNPConfig, header.get("config"), where="config")
-    expected = checkpoint.without_later_defaults(  # fields added since (action_dim, offset_std)
+    expected = checkpoint.without_later_defaults(  # fields added since (action_dim, offset_std, shape_*)
         checkpoint.config_to_dict(config if config is not None else stored), header.get("config"),
         checkpoint.config_to_dict(PNPConfig()))
     graphdef, template = abstract_params(stored)

@@ -10,7 +10,9 @@ whole masked history; `sample` draws outcomes for a particle set.
 
 Feature layout (raw units, as in `npdpw.pnp`): a COM is (cx, cy) [m] in the block frame, an action
 row is (angle [rad],), an outcome (dx [m], dy [m], dyaw [rad]), a history row (angle, dx, dy, dyaw),
-properties [P] are the block's observable x (None: the training mean).
+properties [P] are the block's observable x (None: the training mean). With
+`SupervisedConfig.shape_vertices` V > 0 x is a polygon, (n, x_0, y_0, ..., hz) [2V + 2], read
+through `npdpw.shape_encoder.ShapeEncoder` (order-free in the vertices); such a model needs x.
 """
 
 from __future__ import annotations
@@ -38,12 +40,16 @@ from npdpw.pnp import (
     action_feature_dim,
     action_features,
     batch_actions,
+    check_shape_fields,
     default_properties,
     denormalize_outcome,
     history_dim,
+    make_shape_encoder,
     module_abstract_params,
     normalize_outcome,
     property_features,
+    property_width,
+    require_properties,
 )
 
 KIND = "supervised"
@@ -62,13 +68,19 @@ class SupervisedConfig:
     # 1: the paper's action, a push angle; 2: (angle, contact offset [m]) (issue 20); absent in
     # checkpoints from before, which means 1.
     action_dim: int = ACTION_DIM
+    # 0: flat properties (`property_features`); V > 0: a polygon of at most V vertices read through
+    # the ShapeEncoder, its [shape_embed] embedding in place of x (as `PNPConfig.shape_vertices`).
+    # Absent in checkpoints from before, which means 0.
+    shape_vertices: int = 0
+    shape_embed: int = 32
 
     def __post_init__(self):
         if self.action_dim not in ACTION_DIMS:
             raise ValueError(f"SupervisedConfig.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
-        for name in ("hidden", "layers", "n_properties", "n_hidden"):
+        for name in ("hidden", "layers", "n_properties", "n_hidden", "shape_embed"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SupervisedConfig.{name} must be >= 1, got {getattr(self, name)}")
+        check_shape_fields("SupervisedConfig", self.shape_vertices, self.n_properties)
         if self.min_outcome_std <= 0.0:
             raise ValueError("SupervisedConfig.min_outcome_std must be > 0")
         if len(self.stats.property_mean) != self.n_properties:
@@ -84,12 +96,21 @@ class SupervisedConfig:
 
 class ObservationModel(nnx.Module):
     """MLP (cos a, sin a[, normalised offset], normalised COM, normalised x) -> Gaussian over
-    normalised outcomes."""
+    normalised outcomes; for a polygon model the ShapeEncoder's embedding in place of normalised x."""
 
     def __init__(self, config: SupervisedConfig, *, rngs: nnx.Rngs):
         self.config = config
-        sizes = [action_feature_dim(config.action_dim) + config.n_hidden + config.n_properties] + [config.hidden] * config.layers + [2 * OUTCOME_DIM]
+        if config.shape_vertices:
+            self.shape_encoder = make_shape_encoder(config, rngs)
+        sizes = [action_feature_dim(config.action_dim) + config.n_hidden + property_width(config)] + [config.hidden] * config.layers + [2 * OUTCOME_DIM]
         self.net = MLP(sizes, rngs=rngs)
+
+    def property_input(self, properties: jax.Array) -> jax.Array:
+        """Raw properties [..., n_properties] -> what the MLP reads: `property_features` [..., P],
+        or the ShapeEncoder's embedding [..., shape_embed] for a polygon model."""
+        if self.config.shape_vertices:
+            return self.shape_encoder(properties)
+        return property_features(self.config.stats, properties)
 
     def __call__(self, com: jax.Array, action: jax.Array, props: jax.Array) -> Gaussian:
         """com [..., H], action features [..., 2 (+1)], props [..., P] (normalised, same leading shape)
@@ -107,10 +128,11 @@ def nll_loss(model: ObservationModel, batch: PushBatch, key: jax.Array) -> tuple
     """
     del key
     stats, (B, K) = model.config.stats, batch.valid.shape
+    props = model.property_input(batch.properties)
     pred = model(
         jnp.broadcast_to(batch.coms[:, None], (B, K, batch.coms.shape[-1])),
         action_features(stats, batch_actions(batch, model.config.action_dim)),
-        jnp.broadcast_to(property_features(stats, batch.properties)[:, None], (B, K, batch.properties.shape[-1])),
+        jnp.broadcast_to(props[:, None], (B, K, props.shape[-1])),
     )
     valid = batch.valid.astype(bool)
     log_lik = jnp.where(valid, pred.log_prob(normalize_outcome(stats, batch.outcomes)), 0.0)
@@ -156,13 +178,16 @@ def predict(
     chex.assert_axis_dimension(action, -1, sup.config.action_dim)
     stats = sup.config.stats
     h = sup.config.n_hidden
+    require_properties(sup.config, properties)
     props = default_properties(stats, properties, ())
     lead = jnp.broadcast_shapes(coms.shape[:-1], action.shape[:-1], props.shape[:-1])
-    pred = sup.model()(
+    model = sup.model()
+    x = model.property_input(props)  # once per property row, then broadcast
+    pred = model(
         jnp.broadcast_to(jnp.asarray(coms, jnp.float32), (*lead, h)),
         jnp.broadcast_to(action_features(stats, jnp.asarray(action, jnp.float32)),
                          (*lead, action_feature_dim(sup.config.action_dim))),
-        jnp.broadcast_to(property_features(stats, props), (*lead, props.shape[-1])),
+        jnp.broadcast_to(x, (*lead, x.shape[-1])),
     )
     return denormalize_outcome(stats, pred)
 
@@ -264,6 +289,7 @@ def load_supervised(path: str | os.PathLike, config: SupervisedConfig | None = N
     stored = checkpoint.config_from_dict(SupervisedConfig, header.get("config"), where="config")
     # Fields added since: n_hidden (the object family; 2, the COM only), action_dim and offset_std
     # (the contact offset; 1 and 1.0, the paper's angle-only pushes).
+    # shape_vertices and shape_embed (polygons; 0: flat properties).
     expected = checkpoint.without_later_defaults(
         checkpoint.config_to_dict(config if config is not None else stored), header.get("config"),
         checkpoint.config_to_dict(SupervisedConfig()))
