@@ -102,6 +102,10 @@ class Preset:
     supervised: supervised.SupervisedConfig
     pnp_train: TrainConfig
     supervised_train: TrainConfig
+    # 0: the objects' properties are a flat vector (half extents). V > 0: they are polygons of at
+    # most V vertices, (n, x_0, y_0, ..., hz) [2V + 2]; both models then read them through the
+    # order-free `npdpw.shape_encoder.ShapeEncoder` (`model_configs` sets their shape_vertices).
+    shape_vertices: int = 0
 
 
 PRESETS: dict[str, Preset] = {
@@ -232,9 +236,14 @@ def dataset_fingerprint(ds) -> str:
 def check_data_for_preset(ds, preset: Preset) -> None:
     """ValueError when a preset whose supervised model reads all hidden values (the object family)
     is given a dataset without a family, whose friction and mass never vary, or when the preset's
-    action (angle, or angle and contact offset) is not the data's."""
+    action (angle, or angle and contact offset) is not the data's, or when the preset reads polygons
+    (shape_vertices V > 0) and the data's properties are not [2V + 2] long."""
     family = isinstance(ds.config, dict) and ds.config.get("sim", {}).get("family") is not None
     has_offsets = bool(getattr(ds, "has_offsets", False))
+    n_props, V = int(ds.properties.shape[1]), preset.shape_vertices
+    if V and n_props != 2 * V + 2:
+        raise ValueError(f"preset {preset.name!r} reads polygons of at most {V} vertices ({2 * V + 2} properties: "
+                         f"n, x_0, y_0, ..., hz), but this dataset's objects have {n_props} properties")
     if preset.pnp.action_dim == 2 and not has_offsets:
         raise ValueError(f"preset {preset.name!r} learns from (angle, contact offset) actions, but every push of this "
                          f"dataset runs through the centre (generate one with `python -m sim.datagen "
@@ -579,10 +588,11 @@ def data_info(ds, data_path: str | None, val_fraction: float, split_seed: int) -
 
 
 def model_configs(preset: Preset, stats: pnp.FeatureStats, n_properties: int, **pnp_overrides) -> dict[str, Any]:
-    """The preset's model configs with the data's statistics filled in."""
+    """The preset's model configs with the data's statistics (and the preset's shape_vertices) filled in."""
+    shape = {"shape_vertices": preset.shape_vertices} if preset.shape_vertices else {}
     return {
-        "pnp": dataclasses.replace(preset.pnp, stats=stats, n_properties=n_properties, **pnp_overrides),
-        "supervised": dataclasses.replace(preset.supervised, stats=stats, n_properties=n_properties),
+        "pnp": dataclasses.replace(preset.pnp, stats=stats, n_properties=n_properties, **shape, **pnp_overrides),
+        "supervised": dataclasses.replace(preset.supervised, stats=stats, n_properties=n_properties, **shape),
     }
 
 
