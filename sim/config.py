@@ -5,7 +5,9 @@ real robot has. Presets: `SimConfig()` is the default (a 10 x 10 x 5 cm block, c
 is well-conditioned, see README "Why this block"), `paper_block()` is the paper's
 2.5 x 2.5 x 1.5 cm block, `box_family()` a family of boxes whose extents are observable and whose
 COM, block-table friction and mass are hidden, all sampled per object (`FamilyConfig`), and
-`box_family_heldout()` the same family with extents outside the training range (generalisation).
+`box_family_heldout()` the same family with extents outside the training range (generalisation),
+`shape_family()` extruded polygons of any flat footprint (`ShapeFamilyConfig`, `sim.shapes`) and
+`shape_family_heldout()` its held-out shapes (a class never trained on, and larger sizes).
 """
 
 from __future__ import annotations
@@ -181,6 +183,56 @@ class FamilyConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ShapeFamilyConfig:
+    """A family of flat objects of any footprint (`sim.shapes`), one sampled per object.
+
+    Per object: a class uniform over `classes` ('convex': 3-8 vertices; 'L'; 'T'), a size across
+    (the outline's diameter) uniform in `size`, a random rotation of the outline in its object
+    frame, a full height uniform in `height` (all observable: the shape row's first 18 values);
+    the COM uniform over the footprint's area, friction and mass uniform in their ranges
+    (hidden). With `heldout`, objects are never-trained ones: half of them of the
+    `heldout_classes` at sizes in range, half of the training classes at sizes in `heldout_size`.
+    """
+
+    classes: tuple[str, ...] = ("convex", "L")
+    heldout_classes: tuple[str, ...] = ("T",)
+    size: tuple[float, float] = (0.05, 0.15)  # across [m]
+    heldout_size: tuple[float, float] = (0.15, 0.18)
+    height: tuple[float, float] = (0.03, 0.06)  # full height [m]
+    friction: tuple[float, float] = (0.3, 0.7)
+    mass: tuple[float, float] = (0.1, 0.5)  # [kg]
+    heldout: bool = False
+
+    def __post_init__(self):
+        for name in ("classes", "heldout_classes"):
+            v = getattr(self, name)
+            if isinstance(v, str) or not all(isinstance(c, str) for c in v):
+                raise ConfigError(f"shapes.{name} must be a list of class names, got {v!r}")
+            object.__setattr__(self, name, tuple(v))
+        for name in ("size", "heldout_size", "height", "friction", "mass"):
+            object.__setattr__(self, name, _range(f"shapes.{name}", getattr(self, name)))
+        if not isinstance(self.heldout, bool):
+            raise ConfigError(f"shapes.heldout must be true or false, got {self.heldout!r}")
+
+    def validate(self):
+        known = ("convex", "L", "T")
+        for name in ("classes", "heldout_classes"):
+            bad = [c for c in getattr(self, name) if c not in known]
+            if bad:
+                raise ConfigError(f"shapes.{name}: unknown class(es) {bad}; choose from {list(known)}")
+        if not self.classes:
+            raise ConfigError("shapes.classes must name at least one class")
+        if set(self.classes) & set(self.heldout_classes):
+            raise ConfigError("shapes.heldout_classes must not repeat a training class")
+        for name in ("size", "heldout_size", "height", "friction", "mass"):
+            a, b = getattr(self, name)
+            if not 0 < a <= b:
+                raise ConfigError(f"shapes.{name} must be a range 0 < lo <= hi, got {(a, b)}")
+        if self.heldout and not self.heldout_classes and self.heldout_size == self.size:
+            raise ConfigError("shapes.heldout needs heldout_classes or a heldout_size other than size")
+
+
+@dataclasses.dataclass(frozen=True)
 class SimConfig:
     block: BlockConfig = BlockConfig()
     pusher: PusherConfig = PusherConfig()
@@ -189,6 +241,9 @@ class SimConfig:
     # None: every object is `block` with its own COM; else objects are sampled from the family
     # (`block` is then the family's middle object, the MJX base model the batch edits).
     family: FamilyConfig | None = None
+    # None: boxes; else objects are extruded polygons sampled from this family (shape rows,
+    # `sim.shapes`); `block` is then a box of the family's middle size and height.
+    shapes: ShapeFamilyConfig | None = None
 
     def __post_init__(self):
         self.block.validate()
@@ -199,6 +254,12 @@ class SimConfig:
             if not isinstance(self.family, FamilyConfig):
                 raise ConfigError(f"family must be a FamilyConfig or None, got {type(self.family).__name__}")
             self.family.validate()
+        if self.shapes is not None:
+            if not isinstance(self.shapes, ShapeFamilyConfig):
+                raise ConfigError(f"shapes must be a ShapeFamilyConfig or None, got {type(self.shapes).__name__}")
+            if self.family is not None:
+                raise ConfigError("a config has either a box family or a shape family, not both")
+            self.shapes.validate()
 
     @property
     def n_push_steps(self) -> int:
@@ -224,7 +285,8 @@ class SimConfig:
         for name, value in sections.items():
             cur = getattr(self, name)
             if isinstance(value, dict):
-                value = dataclasses.replace(cur, **value) if cur is not None else FamilyConfig(**value)
+                fresh = ShapeFamilyConfig if name == "shapes" else FamilyConfig
+                value = dataclasses.replace(cur, **value) if cur is not None else fresh(**value)
             new[name] = value
         return dataclasses.replace(self, **new)
 
@@ -232,6 +294,8 @@ class SimConfig:
         d = dataclasses.asdict(self)
         if self.family is None:  # single-block configs serialise as before the family existed
             d.pop("family")
+        if self.shapes is None:  # and box configs as before shapes existed
+            d.pop("shapes")
         d["version"] = CONFIG_VERSION
         return d
 
@@ -245,15 +309,16 @@ class SimConfig:
         if version != CONFIG_VERSION:
             raise ConfigError(f"sim config version {version}, this code reads version {CONFIG_VERSION}")
         sections = {"block": BlockConfig, "pusher": PusherConfig, "physics": PhysicsConfig, "noise": NoiseConfig,
-                    "family": FamilyConfig}
-        if d.get("family", 0) is None:
-            d.pop("family")
+                    "family": FamilyConfig, "shapes": ShapeFamilyConfig}
+        for optional in ("family", "shapes"):
+            if d.get(optional, 0) is None:
+                d.pop(optional)
         unknown = set(d) - set(sections)
         if unknown:
             raise ConfigError(f"unknown sim config section(s): {sorted(unknown)}")
         kwargs = {}
         for name, klass in sections.items():
-            if name == "family" and name not in d:
+            if name in ("family", "shapes") and name not in d:
                 continue
             sub = dict(d.get(name, {}))
             fields = {f.name: f for f in dataclasses.fields(klass)}
@@ -291,8 +356,27 @@ def box_family_heldout(**sections) -> SimConfig:
     return box_family(heldout=True, **sections)
 
 
+def shape_family(heldout: bool = False, **sections) -> SimConfig:
+    """The shape family (`ShapeFamilyConfig` defaults): convex polygons (3-8 vertices) and L
+    brackets 5-15 cm across, 3-6 cm high, friction 0.3-0.7, mass 0.1-0.5 kg, COM uniform over the
+    footprint's material. `block` is a box of its middle size."""
+    fam = ShapeFamilyConfig(heldout=heldout)
+    side = 0.5 * sum(fam.size) / math.sqrt(2)
+    block = BlockConfig(size=(side, side, 0.5 * sum(fam.height)), mass=0.5 * sum(fam.mass),
+                        friction=0.5 * sum(fam.friction))
+    cfg = SimConfig(block=block, shapes=fam)
+    return cfg.replace(**sections) if sections else cfg
+
+
+def shape_family_heldout(**sections) -> SimConfig:
+    """`shape_family`'s never-trained objects: T brackets in range and convex / L shapes 15-18 cm
+    across."""
+    return shape_family(heldout=True, **sections)
+
+
 PRESETS = {"default": SimConfig, "paper_block": paper_block, "box_family": box_family,
-           "box_family_heldout": box_family_heldout}
+           "box_family_heldout": box_family_heldout, "shape_family": shape_family,
+           "shape_family_heldout": shape_family_heldout}
 
 
 def preset(name: str) -> SimConfig:

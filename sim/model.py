@@ -141,3 +141,82 @@ def free_dof_invweight0(cfg: SimConfig, com3):
     t = 1.0 / cfg.block.mass + xp.mean(diag_t)
     r = xp.mean(inv_i)
     return xp.concatenate([xp.full((3,), t), xp.full((3,), r)])
+
+
+# ------------------------------------------------------------------------------ shaped objects
+
+
+def shape_mjcf(cfg: SimConfig, row, friction_scale=(1.0, 1.0)) -> str:
+    """The MJCF XML of the world for one extruded-polygon object (a shape row [22], `sim.shapes`).
+
+    One convex mesh per convex part of the outline (the prism over the part), each with its own
+    explicit block-table and pusher-block pair; the uniform prism's full inertia about its
+    centroid placed at the row's COM, as `mjcf` places the box's.
+    """
+    from sim import shapes as sh
+
+    row = np.asarray(row, np.float64)
+    shape = sh.shape_from_row(row)
+    hz = shape.hz
+    ph = cfg.physics
+    r = cfg.pusher.radius
+    half_len = max(0.5 * hz, 1e-3)
+    z_push = cfg.pusher.height * shape.height
+    mu_t = float(row[sh.SHAPE_DYNAMICS][0]) * float(friction_scale[0])
+    mu_p = cfg.pusher.friction * float(friction_scale[1])
+    mass = float(row[sh.SHAPE_DYNAMICS][1])
+    ixx, iyy, izz, ixy, ixz, iyz = sh.shape_inertia(shape, mass)
+    com = row[sh.SHAPE_COM]
+    meshes, geoms, pairs = [], [], []
+    for k, part in enumerate(shape.parts()):
+        pts = [f"{x:.9g} {y:.9g} {z:.9g}" for z in (-hz, hz) for x, y in part]
+        meshes.append(f'<mesh name="part{k}" vertex="{" ".join(pts)}"/>')
+        geoms.append(f'<geom name="block{k}" type="mesh" mesh="part{k}" contype="0" conaffinity="0"/>')
+        pairs.append(f'<pair geom1="table" geom2="block{k}" condim="3" friction="{mu_t} {mu_t} 0.005 0.0001 0.0001"/>')
+        pairs.append(f'<pair geom1="pusher" geom2="block{k}" condim="3" friction="{mu_p} {mu_p} 0.005 0.0001 0.0001"/>')
+    nl = "\n      "
+    return f"""
+<mujoco model="npdpw_shape_push">
+  <option timestep="{ph.timestep}" iterations="{ph.iterations}" ls_iterations="{ph.ls_iterations}" tolerance="{ph.tolerance}"
+          solver="{ph.solver}" cone="{ph.cone}"/>
+  <asset>
+      {nl.join(meshes)}
+  </asset>
+  <worldbody>
+    <geom name="table" type="plane" size="0 0 0.1" contype="0" conaffinity="0"/>
+    <body name="{BLOCK_BODY}" pos="0 0 {hz}">
+      <freejoint name="block"/>
+      <inertial pos="{float(com[0])} {float(com[1])} {COM_Z}" mass="{mass}" fullinertia="{ixx} {iyy} {izz} {ixy} {ixz} {iyz}"/>
+      {nl.join(geoms)}
+    </body>
+    <body name="{PUSHER_BODY}" mocap="true" pos="{-(shape.diameter + 4 * r)} 0 {z_push}">
+      <geom name="pusher" type="capsule" size="{r} {half_len}" contype="0" conaffinity="0"/>
+    </body>
+  </worldbody>
+  <contact>
+    {nl.join(pairs)}
+  </contact>
+</mujoco>
+"""
+
+
+@functools.lru_cache(maxsize=256)
+def _shape_model(cfg: SimConfig, row: tuple[float, ...]) -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_string(shape_mjcf(cfg, row))
+
+
+def shape_model(cfg: SimConfig, row) -> mujoco.MjModel:
+    """The compiled MuJoCo C model of one shape row [22] (cached per row; friction scale 1: a push
+    sets `pair_friction` on a copy)."""
+    return _shape_model(cfg, tuple(float(v) for v in np.asarray(row, np.float64)))
+
+
+def shape_pair_friction(cfg: SimConfig, row, friction_scale, n_parts: int) -> np.ndarray:
+    """[2 n_parts, 5] pair friction rows of a shape model (table, pusher per part, as `shape_mjcf`
+    writes them) for friction multipliers [2]."""
+    from sim.shapes import SHAPE_DYNAMICS
+
+    s = np.asarray(friction_scale, np.float64)
+    mu = np.array([float(np.asarray(row)[SHAPE_DYNAMICS][0]), cfg.pusher.friction]) * s
+    one = np.stack([np.array([m, m, 0.005, 0.0001, 0.0001]) for m in mu])
+    return np.tile(one, (n_parts, 1))

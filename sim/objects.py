@@ -84,8 +84,13 @@ def sample_extents(cfg: SimConfig, rng: np.random.Generator, n: int) -> np.ndarr
 
 def sample_objects(cfg: SimConfig, n: int, seed) -> np.ndarray:
     """Rows [n, 7] of n objects: the family's (extents, COM, friction, mass) or, without a family,
-    `cfg.block` with a COM uniform in its footprint. Seeded by `seed` alone (an int >= 0 or a
+    `cfg.block` with a COM uniform in its footprint; with a shape family, shape rows
+    [n, SHAPE_ROW_DIM] (`sim.shapes.sample_shapes`). Seeded by `seed` alone (an int >= 0 or a
     sequence of them)."""
+    if cfg.shapes is not None:  # extruded polygons: shape rows (`sim.shapes`)
+        from sim.shapes import sample_shapes
+
+        return sample_shapes(cfg, n, seed)
     rng = np.random.default_rng([*np.atleast_1d(np.asarray(seed, np.int64)).tolist(), 0x0B1EC7])
     if cfg.family is None:
         half = np.broadcast_to(np.asarray(cfg.block.half), (n, 3))

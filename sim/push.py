@@ -143,6 +143,50 @@ def pusher_path(cfg: SimConfig, pose, angle, contact_offset, half=None):
     return xp.concatenate([world, xp.zeros((world.shape[0], 1), world.dtype) + z], axis=1)
 
 
+def shape_pusher_path(cfg: SimConfig, rel_angle: float, contact_offset: float, row) -> np.ndarray:
+    """`pusher_path` of a push on an extruded polygon (a shape row [22], `sim.shapes`) at rest at
+    the origin with yaw 0: [n_steps, 3] (numpy, float64).
+
+    The pusher starts where its disk (radius + standoff) first touches the footprint along the
+    line `contact_offset` n + s u (`sim.shapes.disk_contact_s`), so it pushes for the whole
+    duration; a line whose disk misses the footprint (only the contact noise can push it there)
+    starts behind the object and passes it by.
+    """
+    from sim import shapes as sh
+
+    v = sh.row_vertices(row)
+    rho = cfg.pusher.radius + cfg.pusher.standoff
+    s0 = sh.disk_contact_s(v, rel_angle, contact_offset, rho)
+    u, n = sh.push_frame(float(rel_angle))
+    if not np.isfinite(s0):
+        s0 = float(np.min(v @ u)) - rho
+    vel, dt = cfg.pusher.speed, cfg.physics.timestep
+    s = s0 + vel * dt * np.arange(cfg.n_push_steps)
+    s_settle = np.full((cfg.n_settle_steps,), s0 + vel * dt * cfg.n_push_steps - 0.02)
+    s = np.concatenate([s, s_settle])
+    pts = contact_offset * n[None, :] + s[:, None] * u[None, :]
+    z = cfg.pusher.height * 2 * float(sh.row_hz(row))
+    return np.concatenate([pts, np.full((len(s), 1), z)], axis=1)
+
+
+def check_shape_offsets(offsets, rel_angles, rows) -> np.ndarray:
+    """Commanded offsets [B] on shape rows [B, 22], refused (ValueError) if not finite or outside
+    the footprint's extent across the push (`sim.shapes.offset_range`: the line would miss it)."""
+    from sim import shapes as sh
+
+    off = np.asarray(offsets, np.float64)
+    rel = np.asarray(rel_angles, np.float64)
+    if off.shape != rel.shape:
+        raise ValueError(f"offsets must be [B] = [{rel.shape[0]}], got shape {off.shape}")
+    for i in range(len(off)):
+        lo, hi = sh.offset_range(sh.row_vertices(rows[i]), rel[i])
+        if not (np.isfinite(off[i]) and lo - 1e-9 <= off[i] <= hi + 1e-9):
+            raise ValueError(f"push {i}: offset {off[i]:.6g} m at relative angle {rel[i]:.6g} rad must be finite and "
+                             f"within the footprint's extent [{lo:.6g}, {hi:.6g}] m across the push "
+                             f"(sim.shapes.offset_range): the line misses the object")
+    return off
+
+
 def yaw_from_quat(q):
     """Yaw of [..., 4] (w, x, y, z) quaternions (numpy or jax)."""
     xp = _xp(q)
@@ -274,6 +318,76 @@ def make_push_fn(cfg: SimConfig):
     return push
 
 
+@functools.lru_cache(maxsize=512)
+def _mjx_shape_model(cfg: SimConfig, row: tuple[float, ...]):
+    with contextlib.redirect_stdout(io.StringIO()):
+        return mjx.put_model(sim_model.shape_model(cfg, row))
+
+
+@functools.lru_cache(maxsize=16)
+def _make_shape_push_fn(cfg: SimConfig):
+    """A jitted MJX push of shape rows whose models share one structure (`sim.shapes.signature`):
+    fn(models, paths [B, T, 3], hz [B], pair_friction [B, 2P, 5]) -> (qpos [B, 7], worst [B, 2]),
+    vmapped over the stacked models (their mesh geometry included)."""
+
+    def one(mx, path, hz, friction):
+        mx = mx.replace(pair_friction=friction)
+        d = mjx.make_data(mx)
+        qpos = jnp.zeros_like(d.qpos).at[3].set(1.0).at[2].set(hz)
+        d = mjx.forward(mx, d.replace(qpos=qpos, mocap_pos=path[:1]))
+
+        def step(carry, p):
+            d, worst = carry
+            d = mjx.step(mx, d.replace(mocap_pos=p[None]))
+            return (d, jnp.maximum(worst, jnp.stack(_tilt_and_lift(cfg, d.qpos, hz)))), None
+
+        (d, worst), _ = jax.lax.scan(step, (d, jnp.zeros(2, d.qpos.dtype)), path)
+        return d.qpos, worst
+
+    return jax.jit(jax.vmap(one))
+
+
+def _shape_setup(cfg: SimConfig, poses, angles, rows, line, fscale):
+    """Per push of shape rows: the pusher path [T, 3] from the origin, hz and pair friction."""
+    from sim import shapes as sh
+
+    rel = np.asarray(angles, np.float64) - np.asarray(poses, np.float64)[:, 2]
+    paths = np.stack([shape_pusher_path(cfg, rel[i], float(line[i]), rows[i]) for i in range(len(rows))])
+    n_parts = [len(sh.signature(r)) for r in rows]
+    fr = [sim_model.shape_pair_friction(cfg, rows[i], fscale[i], n_parts[i]) for i in range(len(rows))]
+    return paths, sh.row_hz(rows), fr
+
+
+def _mjx_shape_push(cfg: SimConfig, poses, angles, rows, noise: PushNoise, offsets) -> PushResult:
+    """`push_batch` of shape rows [B, 22]: one jitted call per structure, its models stacked."""
+    from sim import shapes as sh
+
+    line = np.asarray(noise.contact_offset, np.float64)
+    if offsets is not None:
+        line = line + np.asarray(offsets, np.float64)
+    paths, hz, fr = _shape_setup(cfg, poses, angles, rows, line, np.asarray(noise.friction_scale, np.float64))
+    b = len(rows)
+    qpos, worst = np.zeros((b, 7)), np.zeros((b, 2))
+    groups: dict[tuple[int, ...], list[int]] = {}
+    for i, r in enumerate(rows):
+        groups.setdefault(sh.signature(r), []).append(i)
+    fn = _make_shape_push_fn(cfg)
+    for idx in groups.values():
+        mxs = [_mjx_shape_model(cfg, tuple(float(v) for v in rows[i])) for i in idx]
+        # Models of one structure differ only in array leaves (mesh geometry included) and in
+        # static numpy copies of the meshes that only `put_model` reads: stack the leaves under the
+        # first model's structure.
+        treedef = jax.tree_util.tree_structure(mxs[0])
+        leaves = [jax.tree_util.tree_leaves(m) for m in mxs]
+        stacked = jax.tree_util.tree_unflatten(treedef, [jnp.stack(xs) for xs in zip(*leaves)])
+        dt = stacked.qpos0.dtype  # float32, or float64 under jax_enable_x64
+        q, w = fn(stacked, jnp.asarray(paths[idx], dt), jnp.asarray(hz[idx], dt),
+                  jnp.asarray(np.stack([fr[i] for i in idx]), dt))
+        qpos[idx], worst[idx] = np.asarray(q), np.asarray(w)
+    poses = jnp.asarray(poses, jnp.float32)
+    return _finish(cfg, poses, jnp.asarray(qpos, jnp.float32), noise.obs, jnp.asarray(worst, jnp.float32))
+
+
 def push_batch(cfg: SimConfig, poses, angles, coms, key=None, noise: PushNoise | None = None,
                *, offsets=None) -> PushResult:
     """Simulate B pushes in MJX, jitted and vmapped.
@@ -298,6 +412,14 @@ def push_batch(cfg: SimConfig, poses, angles, coms, key=None, noise: PushNoise |
     b = poses.shape[0]
     if noise is None:
         noise = zero_noise(b) if key is None else sample_noise(cfg, key, b)
+    if _is_shapes(coms):
+        from sim.shapes import check_shape_rows
+
+        rows = check_shape_rows(coms)
+        if offsets is not None:
+            offsets = check_shape_offsets(offsets, np.asarray(angles, np.float64) - np.asarray(poses[:, 2], np.float64),
+                                          rows)
+        return _mjx_shape_push(cfg, poses, angles, rows, noise, offsets)
     is_objects = np.shape(coms)[1] == sim_objects.OBJECT_DIM
     objects = sim_objects.check_objects(coms) if is_objects else None
     if offsets is not None:
@@ -314,6 +436,12 @@ def push_batch(cfg: SimConfig, poses, angles, coms, key=None, noise: PushNoise |
     return make_push_fn(cfg)(poses, angles, jnp.asarray(coms, jnp.float32), noise, offsets=offsets)
 
 
+def _is_shapes(coms) -> bool:
+    from sim.shapes import SHAPE_ROW_DIM
+
+    return np.ndim(coms) == 2 and np.shape(coms)[1] == SHAPE_ROW_DIM
+
+
 def _check_batch(poses, angles, coms):
     b = poses.shape[0] if poses.ndim == 2 else -1
     if poses.ndim != 2 or poses.shape[1] != 3:
@@ -321,9 +449,9 @@ def _check_batch(poses, angles, coms):
     if angles.shape != (b,):
         raise ValueError(f"angles must be [B] = [{b}], got shape {tuple(angles.shape)}")
     shape = tuple(np.shape(coms))
-    if len(shape) != 2 or shape[0] != b or shape[1] not in (2, sim_objects.OBJECT_DIM):
-        raise ValueError(f"coms must be [B, 2] = [{b}, 2] (or object rows [{b}, {sim_objects.OBJECT_DIM}]), "
-                         f"got shape {shape}")
+    if len(shape) != 2 or shape[0] != b or shape[1] not in (2, sim_objects.OBJECT_DIM) and not _is_shapes(coms):
+        raise ValueError(f"coms must be [B, 2] = [{b}, 2] (or object rows [{b}, {sim_objects.OBJECT_DIM}], or "
+                         f"shape rows [{b}, 22]), got shape {shape}")
 
 
 # ------------------------------------------------------------------------------ MuJoCo C engine
@@ -399,6 +527,8 @@ class CEngine:
         angles = np.asarray(angles, np.float64)
         coms = np.asarray(coms, np.float64)
         _check_batch(poses, angles, coms)
+        if _is_shapes(coms):
+            return self._push_shapes(poses, angles, coms, noise, offsets)
         if coms.shape[1] == sim_objects.OBJECT_DIM:
             half = sim_objects.check_objects(coms)[:, :3]
         else:
@@ -430,6 +560,64 @@ class CEngine:
             final_qpos[lo:hi] = state[:, -1, 1:8]
             tilt, lift = _tilt_and_lift(self.cfg, state[:, :, 1:8], half[lo:hi, 2, None])
             worst[lo:hi, 0], worst[lo:hi, 1] = tilt.max(axis=1), lift.max(axis=1)
+        return _finish(self.cfg, poses, final_qpos, np.asarray(noise.obs, np.float64), worst)
+
+
+    def _shape_model(self, row, friction_scale, n_parts: int) -> mujoco.MjModel:
+        key = tuple(float(c) for c in row)
+        base = self._by_com.pop(key, None)
+        if base is None:
+            base = sim_model.shape_model(self.cfg, key)
+            if len(self._by_com) >= _MODEL_CACHE:
+                self._by_com.pop(next(iter(self._by_com)))
+        self._by_com[key] = base
+        m = copy.copy(base)
+        m.pair_friction[:] = sim_model.shape_pair_friction(self.cfg, row, friction_scale, n_parts)
+        return m
+
+    def _push_shapes(self, poses, angles, rows, noise: PushNoise, offsets) -> PushResult:
+        """`push` of shape rows [B, 22] (`sim.shapes`): one rollout per structure and chunk."""
+        from sim import shapes as sh
+
+        rows = sh.check_shape_rows(rows)
+        line = np.asarray(noise.contact_offset, np.float64)
+        if offsets is not None:
+            line = check_shape_offsets(offsets, angles - poses[:, 2], rows) + line
+        fscale = np.asarray(noise.friction_scale, np.float64)
+        b = len(rows)
+        final_qpos, worst = np.empty((b, 7)), np.empty((b, 2))
+        groups: dict[tuple[int, ...], list[int]] = {}
+        for i, r in enumerate(rows):
+            groups.setdefault(sh.signature(r), []).append(i)
+        if not hasattr(self, "_shape_datas"):
+            self._shape_datas = {}
+        hz = sh.row_hz(rows)
+        for sig, idx in groups.items():
+            for lo in range(0, len(idx), self.chunk):
+                part = idx[lo:lo + self.chunk]
+                models = [self._shape_model(rows[i], fscale[i], len(sig)) for i in part]
+                if sig not in self._shape_datas:
+                    self._shape_datas[sig] = [mujoco.MjData(models[0]) for _ in range(self.nthread)]
+                datas = self._shape_datas[sig]
+                nstate = mujoco.mj_stateSize(models[0], self._spec)
+                controls = [shape_pusher_path(self.cfg, angles[i] - poses[i, 2], line[i], rows[i]) for i in part]
+                states = []
+                for m, i, path in zip(models, part, controls):
+                    mujoco.mj_resetData(m, datas[0])
+                    datas[0].qpos[:3] = (0.0, 0.0, hz[i])
+                    datas[0].qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
+                    datas[0].mocap_pos[0] = path[0]
+                    st = np.empty(nstate)
+                    mujoco.mj_getState(m, datas[0], st, self._spec)
+                    states.append(st)
+                control = np.stack(controls)
+                state = np.empty((len(part), control.shape[1], nstate))
+                self._rollout.rollout(models, datas, np.stack(states), control,
+                                      control_spec=mujoco.mjtState.mjSTATE_MOCAP_POS, nstep=control.shape[1],
+                                      state=state)
+                final_qpos[part] = state[:, -1, 1:8]
+                tilt, lift = _tilt_and_lift(self.cfg, state[:, :, 1:8], hz[part, None])
+                worst[part, 0], worst[part, 1] = tilt.max(axis=1), lift.max(axis=1)
         return _finish(self.cfg, poses, final_qpos, np.asarray(noise.obs, np.float64), worst)
 
 

@@ -1,0 +1,243 @@
+"""Objects of any flat shape (issue 28): polygon geometry, the shape family, users' object files
+and pushes of extruded polygons in MuJoCo C and MJX."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from sim import model as sim_model
+from sim import push as sim_push
+from sim import shapes as sh
+from sim.config import ConfigError, SimConfig, preset
+
+DEG = math.pi / 180
+QUIET = dict(contact_offset_std=0.0, friction_rel_std=0.0, obs_xy_std=0.0, obs_yaw_std=0.0)
+SQUARE = [[-0.05, -0.05], [0.05, -0.05], [0.05, 0.05], [-0.05, 0.05]]
+L_SHAPE = [[0, 0], [0.12, 0], [0.12, 0.05], [0.05, 0.05], [0.05, 0.1], [0, 0.1]]
+T_SHAPE = [[0.04, 0], [0.08, 0], [0.08, 0.07], [0.12, 0.07], [0.12, 0.1], [0, 0.1], [0, 0.07], [0.04, 0.07]]
+
+
+def hexagon(r=0.05):
+    a = np.arange(6) * math.pi / 3
+    return np.stack([r * np.cos(a), r * np.sin(a)], 1)
+
+
+# ---------------------------------------------------------------------------------- geometry
+
+
+def test_square_area_centroid_and_inertia_match_the_box():
+    shape, shift = sh.canonical(np.array(SQUARE) + [0.3, -0.2], 0.05)
+    np.testing.assert_allclose(shift, [0.3, -0.2], atol=1e-12)
+    assert shape.area == pytest.approx(0.01)
+    ixx, iyy, izz, ixy, _, _ = sh.shape_inertia(shape, 0.2)
+    np.testing.assert_allclose((ixx, iyy, izz), sim_model.block_inertia(SimConfig()), rtol=1e-12)
+    assert abs(ixy) < 1e-15
+
+
+def test_canonical_centres_and_turns_a_clockwise_outline_counter_clockwise():
+    shape, shift = sh.canonical(L_SHAPE[::-1], 0.04)
+    v = shape.array
+    assert sh.signed_area(v) > 0
+    np.testing.assert_allclose(sh.centroid(v), 0, atol=1e-12)
+    np.testing.assert_allclose(shift, sh.centroid(np.array(L_SHAPE, float)), atol=1e-12)
+
+
+@pytest.mark.parametrize("outline,parts", [(SQUARE, [4]), (L_SHAPE, [4, 4]), (T_SHAPE, [4, 4]),
+                                           (hexagon(), [6])])
+def test_convex_parts_are_few_convex_and_cover_the_area(outline, parts):
+    shape, _ = sh.canonical(outline, 0.04)
+    got = shape.parts()
+    assert [len(p) for p in got] == parts
+    assert all(sh.is_convex(p) for p in got)
+    assert sum(sh.signed_area(p) for p in got) == pytest.approx(shape.area, rel=1e-12)
+
+
+def test_points_sampled_in_an_l_are_uniform_over_its_material():
+    shape, _ = sh.canonical(L_SHAPE, 0.04)
+    pts = sh.sample_in_polygon(shape.array, np.random.default_rng(0), 4000)
+    assert sh.contains(shape.array, pts).all()
+    np.testing.assert_allclose(pts.mean(0), 0, atol=2e-3)  # the area centroid, the frame's origin
+
+
+def test_offset_range_of_a_box_is_the_box_offset_bound():
+    half = (0.05, 0.03, 0.02)
+    v = np.array([[-0.05, -0.03], [0.05, -0.03], [0.05, 0.03], [-0.05, 0.03]])
+    rel = np.linspace(0, 2 * math.pi, 13)
+    lo, hi = sh.offset_range(v, rel)
+    bound = sim_push.offset_bound(np.array(half), rel)
+    np.testing.assert_allclose(hi, bound, atol=1e-12)
+    np.testing.assert_allclose(lo, -bound, atol=1e-12)
+
+
+def test_the_push_line_meets_the_first_face_and_a_missing_line_meets_none():
+    v = np.array(SQUARE)
+    assert sh.push_entry(v, 0.0, 0.01) == pytest.approx(-0.05)
+    assert math.isnan(sh.push_entry(v, 0.0, 0.06))
+    # the pusher's disk touches the face at s = -(hx + rho), and a corner before a face it misses
+    assert sh.disk_contact_s(v, 0.0, 0.0, 0.006) == pytest.approx(-0.056)
+    s = sh.disk_contact_s(v, 0.0, 0.053, 0.006)  # 3 mm beyond the corner: touches it
+    assert s == pytest.approx(-0.05 - math.sqrt(0.006 ** 2 - 0.003 ** 2))
+
+
+def test_a_square_pushers_path_is_the_boxs():
+    cfg = SimConfig()
+    row = sh.canonical(SQUARE, 0.05)[0].row()
+    for rel, off in ((0.0, 0.0), (0.4, 0.01), (2.5, -0.02)):
+        np.testing.assert_allclose(sim_push.shape_pusher_path(cfg, rel, off, row)[:, :2],
+                                   sim_push.pusher_path(cfg, np.zeros(3), rel, off)[:, :2], atol=1e-12)
+
+
+# ------------------------------------------------------------------------- family and files
+
+
+def test_the_family_samples_valid_rows_of_each_class_and_sizes_in_range():
+    cfg = preset("shape_family")
+    rows = sh.sample_shapes(cfg, 60, 0)
+    sh.check_shape_rows(rows)
+    np.testing.assert_array_equal(rows, sh.sample_shapes(cfg, 60, 0))
+    d = [sh.shape_from_row(r).diameter for r in rows]
+    assert 0.05 <= min(d) and max(d) <= 0.15 + 1e-12
+    n = rows[:, 0]
+    assert set(n) >= {3, 4, 5, 6, 7, 8}  # convex 3-8 and the L's 6
+    assert any(len(sh.signature(r)) == 2 for r in rows)  # L brackets
+    held = sh.sample_shapes(preset("shape_family_heldout"), 40, 0)
+    big = [sh.shape_from_row(r).diameter > 0.15 for r in held]
+    t_class = [r[0] == 8 and len(sh.signature(r)) == 2 for r in held]
+    assert all(b or t for b, t in zip(big, t_class)), "a held-out object is neither a T nor large"
+    assert SimConfig.from_dict(cfg.to_dict()) == cfg
+    assert "shapes" not in SimConfig().to_dict()  # box configs serialise as before
+
+
+def _write(tmp_path, d):
+    p = tmp_path / "obj.json"
+    p.write_text(json.dumps(d))
+    return p
+
+
+def test_a_users_object_file_loads_centred_with_its_com(tmp_path):
+    com = [0.03, 0.02]
+    obj = sh.load_shape(_write(tmp_path, {"vertices": L_SHAPE, "height": 0.04, "com": com, "mass": 0.3}))
+    shift = sh.centroid(np.array(L_SHAPE, float))
+    np.testing.assert_allclose(obj.com, np.array(com) - shift, atol=1e-12)
+    row = obj.row()
+    assert row[sh.SHAPE_DYNAMICS][1] == 0.3
+    sh.check_shape_rows(row[None])
+
+
+@pytest.mark.parametrize("d,field", [
+    ({"vertices": [[0, 0], [1e-2, 0]], "height": 0.04}, "vertices must number 3"),
+    ({"vertices": [[0, 0], [0.1, 0.1], [0.1, 0], [0, 0.1]], "height": 0.04}, "self-intersecting"),
+    ({"vertices": [[0, 0], [0.1, float("nan")], [0, 0.1]], "height": 0.04}, "finite"),
+    ({"vertices": [[0, 0], [0.1, 0], [0, 0.1]], "height": -1}, "height"),
+    ({"vertices": [[0, 0], [0.1, 0], [0, 0.1]]}, "missing field 'height'"),
+    ({"vertices": [[0, 0], [0.1, 0], [0, 0.1]], "height": 0.04, "com": [0.09, 0.09]}, "field 'com'"),
+    ({"vertices": [[0, 0], [0.1, 0], [0, 0.1]], "height": 0.04, "colour": "red"}, "unknown field"),
+    ({"vertices": [[0, 0], [2.0, 0], [0, 2.0]], "height": 0.04}, "larger than the table"),
+])
+def test_a_bad_object_file_is_refused_in_one_line_naming_the_field(tmp_path, d, field):
+    from sim.tables import get_table
+
+    p = tmp_path / "obj.json"
+    p.write_text(json.dumps(d))  # NaN is written as NaN, which Python's json reads back
+    with pytest.raises(ConfigError) as e:
+        sh.load_shape(p, max_size=sh.table_size(get_table("strip")))
+    msg = str(e.value)
+    assert field in msg and "\n" not in msg and str(p) in msg
+
+
+# ------------------------------------------------------------------------------------ physics
+
+
+def _c_push(cfg, rows, rel, offsets):
+    n = len(rows)
+    with sim_push.CEngine(cfg, nthread=1) as eng:
+        return eng.push(np.zeros((n, 3)), np.asarray(rel, float), rows, sim_push.zero_noise(n), offsets=offsets)
+
+
+def test_a_square_shape_pushes_like_the_box_of_its_size():
+    """The same block as a convex mesh and as a box geom, in MuJoCo C: the colliders differ (the
+    order of their contacts too), so pushes that slide along a face part by a few mm. Over 32
+    random pushes: mean 2.1 mm, median 1.1 mm, worst 14 mm of 120 mm travel (measured)."""
+    cfg = SimConfig().replace(noise=QUIET)
+    com = np.array([0.02, -0.015])
+    row = sh.canonical(SQUARE, 0.05)[0].row(com, cfg.block.friction, cfg.block.mass)
+    rel = np.array([0.0, 0.3, 1.2, 2.0, 3.5, 5.0])
+    res = _c_push(cfg, np.tile(row, (6, 1)), rel, None)
+    with sim_push.CEngine(cfg, nthread=1) as eng:
+        box = eng.push(np.zeros((6, 3)), rel, np.tile(com, (6, 1)), sim_push.zero_noise(6))
+    assert res.valid.all()
+    d = res.pose - box.pose
+    xy = np.hypot(d[:, 0], d[:, 1])
+    print("\nmesh - box [mm]:", np.round(1e3 * xy, 2), "yaw [deg]:", np.round(d[:, 2] / DEG, 2))
+    assert np.median(xy) < 3e-3 and xy.max() < 10e-3  # against ~120 mm of travel
+    assert np.median(np.abs(d[:, 2])) < 1.5 * DEG and np.abs(d[:, 2]).max() < 5 * DEG
+
+
+def _face_on(v, k):
+    """Relative angle of a push face-on onto edge k (against its outward normal) and the range of
+    offsets whose lines meet that edge."""
+    a, b = v[k], v[(k + 1) % len(v)]
+    e = b - a
+    nrm = np.array([e[1], -e[0]]) / np.hypot(*e)
+    rel = math.atan2(-nrm[1], -nrm[0])
+    _, n = sh.push_frame(rel)
+    lo, hi = sorted((float(a @ n), float(b @ n)))
+    return rel, lo, hi
+
+
+@pytest.mark.parametrize("outline,edge,along,depth", [(L_SHAPE, 0, 0.3, 0.02), (hexagon(), 2, 0.6, 0.02),
+                                                     (T_SHAPE, 5, 0.45, 0.01), (T_SHAPE, 0, 0.5, 0.04)])
+def test_the_turn_follows_the_side_of_the_com_and_vanishes_through_it(outline, edge, along, depth):
+    """As for the box (tests/test_offset_action.py): face-on pushes at offsets across one face in
+    MuJoCo C without noise; the turn changes direction once, within 10 mm of the COM's offset
+    across the push line (a line through the COM does not turn the object), and it is
+    counter-clockwise left of it, clockwise right of it."""
+    cfg = preset("shape_family").replace(noise=QUIET)
+    shape, _ = sh.canonical(outline, 0.04)
+    v = shape.array
+    a, b = v[edge], v[(edge + 1) % len(v)]
+    inward = np.array([-(b - a)[1], (b - a)[0]]) / np.hypot(*(b - a))
+    com = a + along * (b - a) + depth * inward  # `depth` behind the pushed face
+    assert sh.contains(v, com)
+    row = shape.row(com, 0.5, 0.3)
+    rel, lo, hi = _face_on(shape.array, edge)
+    _, n = sh.push_frame(rel)
+    across = float(com @ n)
+    offsets = np.arange(lo + 0.004, hi - 0.004, 0.005)
+    res = _c_push(cfg, np.tile(row, (len(offsets), 1)), np.full(len(offsets), rel), offsets)
+    assert res.valid.all()
+    dyaw = res.pose[:, 2]
+    print(f"\nCOM {1e3 * across:.1f} mm across; offset -> dyaw: "
+          + ", ".join(f"{1e3 * o:.0f}: {d / DEG:.1f}" for o, d in zip(offsets, dyaw)))
+    flips = np.flatnonzero(np.sign(dyaw[:-1]) != np.sign(dyaw[1:]))
+    assert len(flips) == 1, dyaw  # one change of direction, where the line crosses the COM
+    crossing = 0.5 * (offsets[flips[0]] + offsets[flips[0] + 1])
+    assert abs(crossing - across) <= 0.010, (crossing, across)
+    left, right = offsets < across - 0.006, offsets > across + 0.006
+    assert left.sum() >= 1 and right.sum() >= 1
+    assert (dyaw[left] > 0).all() and (dyaw[right] < 0).all(), dyaw
+
+
+def test_a_push_that_misses_the_object_is_refused():
+    cfg = preset("shape_family")
+    row = sh.canonical(hexagon(), 0.04)[0].row()
+    with pytest.raises(ValueError, match="misses the object"):
+        _c_push(cfg, row[None], [0.0], np.array([0.06]))
+
+
+def test_mjx_and_mujoco_c_agree_on_a_shape():
+    """Two pushes of one quadrilateral (one compiled MJX structure): float32 MJX within 3 mm and 2
+    degrees of MuJoCo C (benchmarks/bench_shape_agreement.py measures many shapes)."""
+    cfg = preset("shape_family").replace(noise=QUIET)
+    quad = [[-0.04, -0.03], [0.05, -0.035], [0.045, 0.04], [-0.035, 0.03]]
+    row = sh.canonical(quad, 0.04)[0].row((0.01, -0.01), 0.5, 0.3)
+    rows = np.tile(row, (2, 1))
+    rel = np.array([0.1, 1.8])
+    c = _c_push(cfg, rows, rel, None)
+    m = sim_push.push_batch(cfg, np.zeros((2, 3)), rel, rows, noise=sim_push.zero_noise(2))
+    d = np.asarray(m.pose, np.float64) - c.pose
+    assert np.asarray(m.valid).all() and c.valid.all()
+    assert np.hypot(d[:, 0], d[:, 1]).max() < 3e-3 and np.abs(d[:, 2]).max() < 2 * DEG
+    assert np.hypot(c.pose[:, 0], c.pose[:, 1]).min() > 0.05  # they moved
