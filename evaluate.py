@@ -1,7 +1,7 @@
 """Evaluate trained models and planners. Subcommands:
 
     python evaluate.py                       the quick closed-loop experiment (= run --preset quick)
-    python evaluate.py run [--preset quick|paper|family|lookahead|offset|pose] [--maps ...] [--planners ...] [--budgets ...]
+    python evaluate.py run [--preset quick|paper|family|lookahead|offset|pose|shapes] [--maps ...] [--planners ...] [--budgets ...]
                            [--trials N] [--seed S] [--out DIR] [--workers N | --ray ADDRESS] ...
                                              planners push blocks to the goal in the simulated world
     python evaluate.py report DIR            one markdown page (report.md) of a results folder
@@ -135,7 +135,7 @@ def run_context(args: argparse.Namespace) -> int:
             raise CheckpointError(
                 f"{name} checkpoint expects {model.config.n_properties} properties, the dataset has {ds.properties.shape[1]}"
             )
-    if sup is not None and sup.config.n_hidden == 4 and (sim_cfg is None or sim_cfg.family is None):
+    if sup is not None and sup.config.n_hidden == 4 and (sim_cfg is None or (sim_cfg.family is None and sim_cfg.shapes is None)):
         raise UsageError(f"supervised checkpoint reads friction and mass but run {args.run} has no object family")
     results = context_eval.evaluate_context(pnp, sup, ds, np.asarray(val_objects), cfg, sim_cfg)
     plot = args.plot or os.path.join("out", "context.png")
@@ -185,7 +185,12 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "MuJoCo C world, 16 trials; pose: goal poses (yaw 45 degrees within 15, position within "
                         "0.1 m; tables open_pose strip_pose ring_pose sim/tables_json/bend_pose.json), oracle npt "
                         "pft30 centred greedy, search preset lookahead, 1000 simulations per push in the MuJoCo C "
-                        "world, 16 trials). The action follows the checkpoint: models trained on contact "
+                        "world, 16 trials; shapes: objects of any flat shape, a new one per trial (convex polygons "
+                        "and L brackets 5-15 cm across, COM anywhere in the material), the models of "
+                        "checkpoints/shapes (train.py --preset shapes), open strip ring bend, oracle npt pft30 "
+                        "centred greedy, search preset lookahead, 1000 simulations per push in the MuJoCo C world, "
+                        "16 trials; pose goals with --maps open_pose strip_pose ring_pose "
+                        "sim/tables_json/bend_pose.json). The action follows the checkpoint: models trained on contact "
                         "offsets plan (world angle, offset [m]), the offset sampled uniform in +-0.8 (search setting "
                         "offset_fraction) of the contacted face's reach hx|sin r| + hy|cos r| at the block's relative "
                         "angle r, and results.jsonl records each push's offset; the paper's checkpoints plan the "

@@ -180,7 +180,15 @@ def uniform_particles(seed: int, half_extent: np.ndarray, n: int) -> jax.Array:
 
 def prior_particles(seed: int, data: EvalData, n: int, sim_cfg) -> jax.Array:
     """Particles [N, n, H] from each object's uniform prior: the COM in its footprint (H = 2,
-    `uniform_particles`), or for a family COM, friction and mass (`sim.objects.hidden_prior_box`)."""
+    `uniform_particles`), or for a family COM, friction and mass (`sim.objects.hidden_prior_box`;
+    for the shape family the COM uniform over the footprint's material, `sim.shapes.hidden_prior`)."""
+    if sim_cfg is not None and sim_cfg.shapes is not None:  # a shape: the COM over its material
+        from sim.shapes import hidden_prior
+
+        props = np.asarray(data.properties, np.float64)
+        rng = np.random.default_rng([seed, 0xF3])
+        parts = np.stack([hidden_prior(sim_cfg, p, rng, n) for p in props])
+        return jnp.asarray(parts if data.coms.shape[-1] == 4 else parts[..., :2], jnp.float32)
     if sim_cfg is None or sim_cfg.family is None or data.coms.shape[-1] == 2:
         return uniform_particles(seed, footprint(data), n)
     from sim.objects import hidden_prior_box

@@ -209,18 +209,27 @@ def pick_example(records: list[dict[str, Any]], table: str = "ring", planner: st
     return None
 
 
-def _footprint(record: dict[str, Any]) -> tuple[float, float]:
-    """(width, depth) [m] of the record's block: its object's (an object family), else `BLOCK`."""
+def _footprint(record: dict[str, Any]):
+    """(width, depth) [m] of the record's block: its object's (an object family), else `BLOCK`;
+    for the shape family its outline [n, 2] (`sim.shapes`)."""
+    from sim import shapes as sim_shapes
+
     obj = record.get("object")
+    if obj and sim_shapes.is_shape_rows(obj):
+        return sim_shapes.row_vertices(obj)
     return (2 * obj[0], 2 * obj[1]) if obj else BLOCK
 
 
 def _block(ax, pose, size=BLOCK, **kw):
-    from matplotlib.patches import Rectangle
+    """The block at ``pose`` [3]: a (width, depth) rectangle, or an outline [n, 2] (a shape)."""
+    from matplotlib.patches import Polygon, Rectangle
     from matplotlib.transforms import Affine2D
 
-    w, h = size
-    rect = Rectangle((-w / 2, -h / 2), w, h, **kw)
+    if np.ndim(size) == 2:
+        rect = Polygon(np.asarray(size), closed=True, **kw)
+    else:
+        w, h = size
+        rect = Rectangle((-w / 2, -h / 2), w, h, **kw)
     rect.set_transform(Affine2D().rotate(pose[2]).translate(pose[0], pose[1]) + ax.transData)
     ax.add_patch(rect)
     return rect
@@ -276,7 +285,7 @@ def _draw_trajectory(ax, record: dict[str, Any], table, title: str | None = None
     """One trial on axes ``ax``: the table, the block at every pose, each push as an arrow."""
     from sim.maps import draw_table
 
-    draw_table(ax, table, BLOCK)
+    draw_table(ax, table, _footprint(record))
     poses = np.asarray(record["poses"])
     ax.plot(poses[:, 0], poses[:, 1], "-", color="#b03030", lw=1.2, label="block centre")
     for i, p in enumerate(poses[1:]):
@@ -328,7 +337,7 @@ def animate_episode(record: dict[str, Any], path: str, fps: float = 2.0, table=N
     actions = record["actions"]
     offsets = record.get("offsets") or [0.0] * len(actions)
     fig, ax = plt.subplots(figsize=(5.0, 4.2))
-    draw_table(ax, table, BLOCK)
+    draw_table(ax, table, _footprint(record))
     ax.set_title(_title(record), fontsize=7)
     (trail,) = ax.plot([], [], "-", color="#b03030", lw=1.0)
     artists: list[Any] = []

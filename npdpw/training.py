@@ -156,6 +156,45 @@ PRESETS: dict[str, Preset] = {
         pnp_train=TrainConfig(steps=12000, batch_size=32, learning_rate=1e-3, warmup_steps=300),
         supervised_train=TrainConfig(steps=6000, batch_size=32, learning_rate=1e-3, warmup_steps=200),
     ),
+    # Objects of any flat shape (issue 28, `sim.config.shape_family`): polygon outlines and height
+    # observable, read by both models through the order-free shape encoder; COM, friction and mass
+    # hidden (the supervised model gets all four). The box family's architecture and schedule,
+    # the PNP 20,000 steps, on 1,800 training objects x 20 angle-only pushes.
+    "shapes": Preset(
+        name="shapes",
+        data=DataConfig(path="data/shapes.npz", n_objects=2000, n_pushes=20, sim_preset="shape_family"),
+        pnp=pnp.PNPConfig(),
+        supervised=supervised.SupervisedConfig(n_hidden=4, stats=pnp.FeatureStats(com_mean=(0.0,) * 4,
+                                                                                  com_std=(1.0,) * 4)),
+        pnp_train=TrainConfig(steps=20000, batch_size=32, learning_rate=1e-3, warmup_steps=300),
+        supervised_train=TrainConfig(steps=30000, batch_size=32, learning_rate=1e-3, warmup_steps=200),
+        shape_vertices=8,
+    ),
+    # The shape family with the contact-offset action: both models read (angle, offset), offsets
+    # uniform in 0.8 of the footprint's extent across each push (`sim.shapes.offset_range`).
+    "shapes_offset": Preset(
+        name="shapes_offset",
+        data=DataConfig(path="data/shapes_offset.npz", n_objects=2000, n_pushes=20, sim_preset="shape_family",
+                        offset_fraction=0.8),
+        pnp=pnp.PNPConfig(action_dim=2),
+        supervised=supervised.SupervisedConfig(n_hidden=4, action_dim=2,
+                                               stats=pnp.FeatureStats(com_mean=(0.0,) * 4, com_std=(1.0,) * 4)),
+        pnp_train=TrainConfig(steps=20000, batch_size=32, learning_rate=1e-3, warmup_steps=300),
+        supervised_train=TrainConfig(steps=30000, batch_size=32, learning_rate=1e-3, warmup_steps=200),
+        shape_vertices=8,
+    ),
+    # For tests and smoke runs of the shape family: "tiny" on polygons.
+    "tiny_shapes": Preset(
+        name="tiny_shapes",
+        data=DataConfig(path="data/shapes_tiny.npz", n_objects=32, n_pushes=8, val_fraction=0.25,
+                        sim_preset="shape_family"),
+        pnp=pnp.PNPConfig(latent_dim=3, hidden=16, embed_layers=1, attention_layers=1, heads=2, decoder_layers=2),
+        supervised=supervised.SupervisedConfig(hidden=16, layers=2, n_hidden=4,
+                                               stats=pnp.FeatureStats(com_mean=(0.0,) * 4, com_std=(1.0,) * 4)),
+        pnp_train=TrainConfig(steps=30, batch_size=8, learning_rate=3e-3, warmup_steps=5),
+        supervised_train=TrainConfig(steps=30, batch_size=8, learning_rate=3e-3, warmup_steps=5),
+        shape_vertices=8,
+    ),
     # For tests and smoke runs of the offset action: "tiny" with (angle, offset) actions.
     "tiny_offset": Preset(
         name="tiny_offset",
@@ -220,7 +259,7 @@ def dataset_fingerprint(ds) -> str:
     and fingerprints from before the family existed stay valid), the contact offsets only where
     some are non-zero."""
     h = hashlib.sha256()
-    family = isinstance(ds.config, dict) and ds.config.get("sim", {}).get("family") is not None
+    family = _has_family(ds)
     # The commanded contact offsets (issue 20) count only where some are non-zero, so angle-only
     # datasets keep their fingerprints.
     offsets = getattr(ds, "offsets", None)
@@ -233,12 +272,19 @@ def dataset_fingerprint(ds) -> str:
     return h.hexdigest()
 
 
+def _has_family(ds) -> bool:
+    """Whether a dataset's objects are sampled whole (the box or the shape family: friction and
+    mass hidden and varying)."""
+    sim = ds.config.get("sim", {}) if isinstance(ds.config, dict) else {}
+    return sim.get("family") is not None or sim.get("shapes") is not None
+
+
 def check_data_for_preset(ds, preset: Preset) -> None:
     """ValueError when a preset whose supervised model reads all hidden values (the object family)
     is given a dataset without a family, whose friction and mass never vary, or when the preset's
     action (angle, or angle and contact offset) is not the data's, or when the preset reads polygons
     (shape_vertices V > 0) and the data's properties are not [2V + 2] long."""
-    family = isinstance(ds.config, dict) and ds.config.get("sim", {}).get("family") is not None
+    family = _has_family(ds)
     has_offsets = bool(getattr(ds, "has_offsets", False))
     n_props, V = int(ds.properties.shape[1]), preset.shape_vertices
     if V and n_props != 2 * V + 2:

@@ -188,7 +188,8 @@ class ShapeFamilyConfig:
 
     Per object: a class uniform over `classes` ('convex': 3-8 vertices; 'L'; 'T'), a size across
     (the outline's diameter) uniform in `size`, a random rotation of the outline in its object
-    frame, a full height uniform in `height` (all observable: the shape row's first 18 values);
+    frame, a full height uniform in `height` times min(1, least width / 8 cm) (narrow objects are
+    flatter, or a COM near an edge tips them at rest) (all observable: the shape row's first 18 values);
     the COM uniform over the footprint's area, friction and mass uniform in their ranges
     (hidden). With `heldout`, objects are never-trained ones: half of them of the
     `heldout_classes` at sizes in range, half of the training classes at sizes in `heldout_size`.

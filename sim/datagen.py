@@ -30,6 +30,7 @@ import numpy as np
 
 from sim import objects as sim_objects
 from sim import push as sim_push
+from sim import shapes as sim_shapes
 from sim.cache import enable_compilation_cache
 from sim.config import ConfigError, SimConfig, preset
 from sim.dataset import DatasetError, PushDataset, save_dataset
@@ -59,11 +60,19 @@ def sample_problem(cfg: SimConfig, n_objects: int, n_pushes: int, seed: int):
 def sample_offsets(objects: np.ndarray, angles: np.ndarray, seed: int, fraction: float) -> np.ndarray:
     """Commanded offsets [N, K] float32, uniform in [-fraction, fraction] * `offset_bound` of each
     push (objects [N, 7] rows, angles [N, K] block-frame push directions), from the seed's own
-    stream (the COMs, angles and noise are drawn as without offsets)."""
+    stream (the COMs, angles and noise are drawn as without offsets). For shape rows [N, 22]:
+    uniform in fraction * `sim.shapes.offset_range` (lo, hi) of the push, which need not be
+    symmetric about the reference point."""
     if not (0.0 <= fraction <= 1.0):
         raise ValueError(f"offset fraction must be in [0, 1] (of the face's reach), got {fraction}")
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 2)
     u = np.asarray(jax.random.uniform(key, np.shape(angles), minval=-1.0, maxval=1.0), np.float64)
+    if sim_shapes.is_shape_rows(objects):
+        out = np.empty(np.shape(angles))
+        for i, row in enumerate(np.asarray(objects, np.float64)):
+            lo, hi = sim_shapes.offset_range(sim_shapes.row_vertices(row), np.asarray(angles[i], np.float64))
+            out[i] = fraction * (0.5 * (lo + hi) + 0.5 * u[i] * (hi - lo))
+        return out.astype(np.float32)
     bound = sim_push.offset_bound(np.asarray(objects, np.float64)[:, None, :3], np.asarray(angles, np.float64))
     return (fraction * u * bound).astype(np.float32)
 
@@ -112,14 +121,17 @@ def generate(
         raise ValueError(f"offset_fraction must be in [0, 1] (of the face's reach), got {offset_fraction}")
     engine = resolve_backend(backend)
     coms, angles = sample_problem(cfg, n_objects, n_pushes, seed)
-    if cfg.family is not None:  # a family samples whole objects (the single-block COM draw is kept as it was)
+    shapes = cfg.shapes is not None
+    com_cols, prop_cols, dyn_cols = ((sim_shapes.SHAPE_COM, sim_shapes.SHAPE_PROPERTIES, sim_shapes.SHAPE_DYNAMICS)
+                                     if shapes else (sim_objects.COM, sim_objects.PROPERTIES, sim_objects.DYNAMICS))
+    if cfg.family is not None or shapes:  # a family samples whole objects (the single-block COM draw is kept as it was)
         objects = sim_objects.sample_objects(cfg, n_objects, seed)
-        coms = objects[:, sim_objects.COM].astype(np.float32)
+        coms = objects[:, com_cols].astype(np.float32)
     else:
         objects = sim_objects.object_rows(cfg, coms)
     total = n_objects * n_pushes
     flat_angles = angles.reshape(-1)
-    flat_coms = np.repeat(coms if cfg.family is None else objects, n_pushes, axis=0)
+    flat_coms = np.repeat(coms if cfg.family is None and not shapes else objects, n_pushes, axis=0)
     offsets = sample_offsets(objects, angles, seed, offset_fraction) if offset_fraction > 0 else None
     flat_offsets = None if offsets is None else offsets.reshape(-1)
     outcomes = np.zeros((total, 3), np.float32)
@@ -168,8 +180,8 @@ def generate(
         outcomes=outcomes.reshape(n_objects, n_pushes, 3),
         valid=valid.reshape(n_objects, n_pushes),
         coms=coms,
-        properties=objects[:, sim_objects.PROPERTIES].astype(np.float32),
-        dynamics=objects[:, sim_objects.DYNAMICS].astype(np.float32),
+        properties=objects[:, prop_cols].astype(np.float32),
+        dynamics=objects[:, dyn_cols].astype(np.float32),
         offsets=None if offsets is None else np.where(ok, offsets, 0.0).astype(np.float32),
         config=config,
     )
@@ -194,7 +206,9 @@ def main(argv=None) -> int:
                    help="mjx, mujoco (C on all cores), or auto: MJX on an accelerator, else MuJoCo C")
     p.add_argument("--preset", default="default",
                    help="simulator preset: default, paper_block, box_family (6-14 cm boxes with hidden COM, "
-                        "friction and mass) or box_family_heldout (extents outside that range)")
+                        "friction and mass), box_family_heldout (extents outside that range), shape_family "
+                        "(extruded convex polygons of 3-8 vertices and L brackets, 5-15 cm across, hidden COM, "
+                        "friction and mass) or shape_family_heldout (T brackets, and 15-18 cm)")
     p.add_argument("--noise-free", action="store_true", help="turn all simulator noise off")
     p.add_argument("--offset-fraction", type=float, default=0.0, metavar="F",
                    help="commanded push offsets uniform in [-F, F] of the contacted face's reach "

@@ -14,8 +14,10 @@ Fields (shapes in brackets):
                               existed) load with zeros
   outcomes:   [N, K, 3] float32  block-frame displacement (dx [m], dy [m], dyaw [rad])
   valid:      [N, K] bool     False where the physics failed; those entries are zero, mask them out
-  coms:       [N, 2] float32  COM offset from the geometric centre in the block frame [m] (the label)
-  properties: [N, P] float32  observable properties x of each object (block half extents hx, hy, hz [m])
+  coms:       [N, 2] float32  COM offset from the geometric centre in the block frame [m] (the label;
+                              for the shape family, from the footprint's area centroid)
+  properties: [N, P] float32  observable properties x of each object (block half extents hx, hy, hz [m];
+                              for the shape family the 18 observable values of a shape row, `sim.shapes`)
   dynamics:   [N, 2] float32  the other hidden values: block-table friction coefficient and mass [kg]
                               (constant but for an object family; files written before the family
                               existed lack it and load with the config's block values)

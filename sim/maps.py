@@ -13,7 +13,8 @@ from sim.tables import TABLES, Table, TableError, get_table
 
 
 def draw_table(ax, table: Table, block_size=(0.10, 0.10)):
-    """Draw `table` on a matplotlib axis: surface, holes, start block (rectangle), goal (star + radius)."""
+    """Draw `table` on a matplotlib axis: surface, holes, start block (a (width, depth) rectangle,
+    or an outline [n, 2] for a shape), goal (star + radius)."""
     from matplotlib.patches import Circle, Polygon, Rectangle
     from matplotlib.transforms import Affine2D
 
@@ -22,8 +23,12 @@ def draw_table(ax, table: Table, block_size=(0.10, 0.10)):
     for hole in table.holes:
         ax.add_patch(Polygon(hole, closed=True, facecolor="white", edgecolor="#8a6d3b", lw=1.0))
     sx, sy, syaw = table.start
-    w, h = block_size
-    rect = Rectangle((-w / 2, -h / 2), w, h, facecolor="#3b6ea8", edgecolor="k", lw=0.8, label="start")
+    style = dict(facecolor="#3b6ea8", edgecolor="k", lw=0.8, label="start")
+    if np.ndim(block_size) == 2:
+        rect = Polygon(np.asarray(block_size), closed=True, **style)
+    else:
+        w, h = block_size
+        rect = Rectangle((-w / 2, -h / 2), w, h, **style)
     rect.set_transform(Affine2D().rotate(syaw).translate(sx, sy) + ax.transData)
     ax.add_patch(rect)
     ax.add_patch(Circle(table.goal, table.goal_radius, fill=False, ls="--", color="#2a8a2a", lw=1.0))

@@ -373,6 +373,8 @@ def _mjx_shape_push(cfg: SimConfig, poses, angles, rows, noise: PushNoise, offse
         groups.setdefault(sh.signature(r), []).append(i)
     fn = _make_shape_push_fn(cfg)
     for idx in groups.values():
+        n_real = len(idx)
+        idx = idx + [idx[-1]] * ((1 << (n_real - 1).bit_length()) - n_real)  # a power of two: few compiles
         mxs = [_mjx_shape_model(cfg, tuple(float(v) for v in rows[i])) for i in idx]
         # Models of one structure differ only in array leaves (mesh geometry included) and in
         # static numpy copies of the meshes that only `put_model` reads: stack the leaves under the
@@ -383,7 +385,7 @@ def _mjx_shape_push(cfg: SimConfig, poses, angles, rows, noise: PushNoise, offse
         dt = stacked.qpos0.dtype  # float32, or float64 under jax_enable_x64
         q, w = fn(stacked, jnp.asarray(paths[idx], dt), jnp.asarray(hz[idx], dt),
                   jnp.asarray(np.stack([fr[i] for i in idx]), dt))
-        qpos[idx], worst[idx] = np.asarray(q), np.asarray(w)
+        qpos[idx[:n_real]], worst[idx[:n_real]] = np.asarray(q)[:n_real], np.asarray(w)[:n_real]
     poses = jnp.asarray(poses, jnp.float32)
     return _finish(cfg, poses, jnp.asarray(qpos, jnp.float32), noise.obs, jnp.asarray(worst, jnp.float32))
 

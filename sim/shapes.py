@@ -50,6 +50,7 @@ SHAPE_COM = slice(_HZ + 1, _HZ + 3)
 SHAPE_DYNAMICS = slice(_HZ + 3, _HZ + 5)
 SHAPE_HIDDEN = slice(_HZ + 1, _HZ + 5)
 SHAPE_CLASSES = ("convex", "L", "T")
+TIP_WIDTH = 0.08  # [m]: family objects narrower than this are scaled flatter (`sample_shapes`)
 _EPS = 1e-9
 
 
@@ -237,6 +238,14 @@ def sample_in_polygon(v, rng: np.random.Generator, n: int) -> np.ndarray:
     r1, r2 = rng.uniform(size=n), rng.uniform(size=n)
     s = np.sqrt(r1)
     return (1 - s)[:, None] * a[k] + (s * (1 - r2))[:, None] * b[k] + (s * r2)[:, None] * c[k]
+
+
+def min_width(v) -> float:
+    """The least width [m] of the polygon v [n, 2] over all directions (its convex hull's, taken
+    over 180 directions)."""
+    a = np.linspace(0.0, math.pi, 180, endpoint=False)
+    proj = np.asarray(v, np.float64) @ np.stack([np.cos(a), np.sin(a)])
+    return float(np.min(proj.max(axis=0) - proj.min(axis=0)))
 
 
 def diameter(v) -> float:
@@ -583,7 +592,47 @@ def sample_shapes(cfg, n: int, seed) -> np.ndarray:
                 cls = rng.choice(fam.heldout_classes)
             else:
                 size = rng.uniform(*fam.heldout_size)
-        shape, _ = canonical(sample_outline(str(cls), size, rng), rng.uniform(*fam.height))
+        outline = sample_outline(str(cls), size, rng)
+        # narrow objects are made flatter, so that a COM near an edge does not tip them at rest:
+        # the height scales with the outline's least width below TIP_WIDTH
+        height = rng.uniform(*fam.height) * min(1.0, min_width(outline) / TIP_WIDTH)
+        shape, _ = canonical(outline, height)
         com = sample_in_polygon(shape.array, rng, 1)[0]
         rows[i] = shape.row(com, rng.uniform(*fam.friction), rng.uniform(*fam.mass))
     return rows
+
+
+# ---------------------------------------------------------------------- priors and symmetry
+
+
+def hidden_prior(cfg, properties, rng: np.random.Generator, n: int) -> np.ndarray:
+    """n hidden vectors [n, 4] (COM, friction, mass) from the uniform prior of a shape with these
+    observable properties [SHAPE_PROPERTY_DIM] (or its whole row): the COM uniform over the
+    footprint's material, friction and mass uniform in `cfg.shapes`' ranges (PFT-DPW's particles,
+    and the context study's)."""
+    fam = cfg.shapes
+    v = row_vertices(properties)
+    com = sample_in_polygon(v, rng, n)
+    dyn = np.stack([rng.uniform(*fam.friction, n), rng.uniform(*fam.mass, n)], axis=1)
+    return np.concatenate([com, dyn], axis=1)
+
+
+def prior_middle(cfg) -> np.ndarray:
+    """[4] the centred planner's hidden vector for a shape: the COM at the area centroid (the
+    object frame's origin), friction and mass at the middle of `cfg.shapes`' ranges."""
+    fam = cfg.shapes
+    return np.array([0.0, 0.0, 0.5 * sum(fam.friction), 0.5 * sum(fam.mass)])
+
+
+def yaw_period(row) -> float:
+    """The period [rad] a shape's yaw counts modulo for a pose goal: 2 pi / k for the largest k
+    (<= n) rotations by 2 pi / k that map its outline onto itself (a square: 90 degrees), 2 pi for
+    an outline without rotational symmetry (every sampled family shape, almost surely)."""
+    v = row_vertices(row)
+    scale = max(diameter(v), 1e-9)
+    for k in range(len(v), 1, -1):
+        w = _rotate(v, -2 * math.pi / k)
+        d = np.sqrt(np.sum((w[:, None] - v[None]) ** 2, axis=-1)).min(axis=1)
+        if np.all(d < 1e-6 * scale):
+            return 2 * math.pi / k
+    return 2 * math.pi

@@ -189,9 +189,14 @@ class ExperimentConfig:
 # 90-degree symmetry allows) within 15 degrees and 0.1 m (`sim.tables.with_goal_pose`); centred
 # beside the oracle says what the COM is worth for turning. Angle-only models by default;
 # `--run checkpoints/offset` for the contact-offset action.
+# shapes (issue 28): objects of any flat shape, the shape family's models (train.py --preset
+# shapes): the lookahead planners at 1,000 simulations on the four tables, a new object per trial
+# (convex polygons and L brackets, 5-15 cm across, COM anywhere in the material); position goals,
+# or pose goals with --maps open_pose strip_pose ring_pose sim/tables_json/bend_pose.json.
 # Worker processes a preset runs on by default (capped at the usable cores; 0: in this process).
-PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2, "lookahead": 2, "offset": 2, "pose": 2}
+PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2, "lookahead": 2, "offset": 2, "pose": 2, "shapes": 2}
 FAMILY_CHECKPOINT = "checkpoints/box_family"
+SHAPES_CHECKPOINT = "checkpoints/shapes"
 OFFSET_CHECKPOINT = "checkpoints/offset"
 BEND_TABLE = "sim/tables_json/bend.json"
 BEND_POSE_TABLE = "sim/tables_json/bend_pose.json"
@@ -214,12 +219,16 @@ PRESETS: dict[str, dict[str, Any]] = {
                  planners=("oracle", "npt", "pft30", "centred", "greedy"),
                  budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
                  search={"preset": "lookahead"}),
+    "shapes": dict(tables=("open", "strip", "ring", BEND_TABLE), planners=("oracle", "npt", "pft30", "centred", "greedy"),
+                   budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
+                   checkpoint=SHAPES_CHECKPOINT, search={"preset": "lookahead"}),
 }
 
 
 # How a preset's own checkpoint is made, for the error when it is not there yet.
 PRESET_TRAINING = {"family": f"python train.py --preset box_family --out {FAMILY_CHECKPOINT}",
-                   "offset": f"python train.py --preset offset --out {OFFSET_CHECKPOINT}"}
+                   "offset": f"python train.py --preset offset --out {OFFSET_CHECKPOINT}",
+                   "shapes": f"python train.py --preset shapes --out {SHAPES_CHECKPOINT}"}
 
 
 def check_preset_checkpoint(name: str, config: ExperimentConfig) -> None:

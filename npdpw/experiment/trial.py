@@ -34,7 +34,8 @@ def trial_com(seed: int, table: str, trial: int, com_range: tuple[float, float])
 
 def trial_object(seed: int, table: str, trial: int, sim_cfg) -> np.ndarray:
     """[7] the trial's object row (`sim.objects`) for an object family: extents, COM, friction and
-    mass drawn from the family, seeded by (seed, table, trial)."""
+    mass drawn from the family, seeded by (seed, table, trial); for the shape family its shape row
+    [22] (`sim.shapes`)."""
     from sim.objects import sample_objects
 
     return sample_objects(sim_cfg, 1, (seed, _name_hash(table), trial))[0]
@@ -70,8 +71,9 @@ class World:
 
         ``offset`` [m]: the commanded contact offset of a 2-D action (None: the angle-only push, the
         old code path). A planner bounds it by the face's reach at the yaw it observed; the world
-        clips it to the reach at the true yaw (`sim.push.offset_bound`), which only differs for a
-        yaw error beyond the planner's slack (`PushProblem.offset_fraction`). Not for families."""
+        clips it to the reach at the true yaw (`sim.push.offset_bound`; a shape's extent across the
+        push, `sim.shapes.offset_range`), which only differs for a yaw error beyond the planner's
+        slack (`PushProblem.offset_fraction`). Not for the box family."""
         from sim import push
 
         noise = push.sample_noise(self.cfg, key, 1)
@@ -80,12 +82,18 @@ class World:
         if offset is None:
             res = self._push(*args)
         else:
-            if np.size(com) != 2:
-                raise ValueError("the world pushes with a contact offset only for a single block (a COM [2]), "
-                                 f"not an object row [{np.size(com)}]")
-            bound = float(push.offset_bound(np.asarray(self.cfg.block.half, np.float64),
-                                            float(args[1][0]) - float(args[0][0, 2])))
-            res = self._push(*args, offsets=np.asarray([np.clip(offset, -bound, bound)], f))
+            from sim import shapes as sim_shapes
+
+            rel = float(args[1][0]) - float(args[0][0, 2])
+            if sim_shapes.is_shape_rows(np.ravel(com)):  # a shape: its extent across the push at the true yaw
+                lo, hi = sim_shapes.offset_range(sim_shapes.row_vertices(np.ravel(com)), rel)
+            elif np.size(com) != 2:
+                raise ValueError("the world pushes with a contact offset only for a single block (a COM [2]) or a "
+                                 f"shape (a shape row [22]), not an object row [{np.size(com)}]")
+            else:
+                hi = float(push.offset_bound(np.asarray(self.cfg.block.half, np.float64), rel))
+                lo = -hi
+            res = self._push(*args, offsets=np.asarray([np.clip(offset, lo, hi)], f))
         return (np.asarray(res.pose[0], np.float64), np.asarray(res.observed[0], np.float64), bool(res.valid[0]))
 
 
@@ -132,15 +140,20 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
     from sim.config import SimConfig
     from sim.tables import yaw_error, yaw_symmetry
 
+    from sim import shapes as sim_shapes
+
     obj = None
     if isinstance(com_range, SimConfig):
-        if com_range.family is not None:
+        if com_range.family is not None or com_range.shapes is not None:
             obj = trial_object(config.seed, spec.table, spec.trial, com_range)
         com_range = com_range.com_range
-    com = trial_com(config.seed, spec.table, spec.trial, com_range) if obj is None else obj[3:5]
+    shaped = obj is not None and sim_shapes.is_shape_rows(obj)
+    com = (trial_com(config.seed, spec.table, spec.trial, com_range) if obj is None
+           else obj[sim_shapes.SHAPE_COM] if shaped else obj[3:5])
     truth = com if obj is None else obj
     pose = np.asarray(table.start, np.float64)
-    sym = yaw_symmetry(com_range if obj is None else obj[:2])  # the true block's: what its yaw counts modulo
+    # the true block's: what its yaw counts modulo
+    sym = (yaw_symmetry(com_range if obj is None else obj[:2]) if not shaped else sim_shapes.yaw_period(obj))
     yaw_goal = {}  # a pose goal's goal test and reward read the yaw (`Table.pose_goal`); Eq. 1 does not
     t0 = time.perf_counter()
     state = agent.reset(k_reset, pose, truth)

@@ -17,10 +17,11 @@ import numpy as np
 
 from npdpw import pnp as pnp_lib
 from npdpw.pushing.base import Decision, planner_key, to_decision
-from npdpw.pushing.model_inputs import conditioned, model_rows, object_properties, relative_actions, split_params
+from npdpw.pushing.model_inputs import conditioned, model_rows, object_properties, relative_actions, shape_outline, split_params
 from npdpw.pushing.npt import NPTBelief, empty_belief, npt_observe
 from npdpw.pushing.problem import TWO_PI, PushProblem
 from sim.config import SimConfig, angle_wrap
+from sim import shapes as sim_shapes
 from sim.push import compose, offset_bound
 
 
@@ -41,6 +42,8 @@ class RandomAgent:
     def reset(self, key, pose, true_com=None):
         seed = 0 if key is None else int(np.asarray(jax.random.key_data(planner_key(key))).view(np.uint32)[1])
         self._rng = np.random.default_rng(seed)  # numpy: nothing to compile inside the clock
+        shaped = true_com is not None and sim_shapes.is_shape_rows(np.ravel(true_com))
+        self._outline = sim_shapes.row_vertices(np.ravel(true_com)) if shaped else None  # a shape's
         return np.asarray(pose, np.float32)
 
     def act(self, key, pose) -> Decision:
@@ -48,8 +51,13 @@ class RandomAgent:
         a = float(self._rng.uniform(0.0, TWO_PI))
         if self.problem.action_dim == 1:
             return Decision(a, 0, time.perf_counter() - t0)
-        bound = float(offset_bound(np.asarray(self.problem.com_range), a - float(pose[2])))
-        off = self.problem.offset_fraction * bound * float(self._rng.uniform(-1.0, 1.0))
+        u = float(self._rng.uniform(-1.0, 1.0))
+        if getattr(self, "_outline", None) is not None:  # a shape: its extent across the push
+            lo, hi = sim_shapes.offset_range(self._outline, a - float(pose[2]))
+            off = float(0.5 * (lo + hi) + self.problem.offset_fraction * u * 0.5 * (hi - lo))
+        else:
+            bound = float(offset_bound(np.asarray(self.problem.com_range), a - float(pose[2])))
+            off = self.problem.offset_fraction * bound * u
         return Decision(a, 0, time.perf_counter() - t0, offset=off)
 
     def observe(self, key, pose, action, new_pose, offset: float = 0.0):
@@ -95,7 +103,7 @@ def _greedy(problem: PushProblem, pnp, key, belief: NPTBelief, candidates: int, 
         angles = problem.random_angles(k_a, (candidates,))
         rel = angle_wrap(angles - belief.pose[2])[None, :, None]
     else:
-        angles = problem.random_actions(k_a, belief.pose[2], (candidates,))  # [K, 2] actions
+        angles = problem.random_actions(k_a, belief.pose[2], (candidates,), shape_outline(pnp))  # [K, 2] actions
         rel = relative_actions(angles, belief.pose[2])[None]
     z = belief.z_mean + belief.z_std * jax.random.normal(k_z, (samples, belief.z_mean.shape[0]))
     net, x = split_params(pnp)

@@ -8,8 +8,9 @@ The lower room that NPT-DPW (`npt`), PFT-DPW and the oracle (`pft`), the greedy 
 For an object family (`sim.config.FamilyConfig`) each trial has its own object: the agents
 condition on its observable properties x (half extents) through ``params`` =
 `Conditioned(network, x)`, and PFT-DPW's particles span every hidden value (COM, friction, mass)
-with a uniform prior (`sim.objects.hidden_prior_box`). With one block, ``params`` is the bare
-network.
+with a uniform prior (`sim.objects.hidden_prior_box`). For the shape family (`sim.shapes`) x is
+the outline and height, and the particles' COMs are uniform over the footprint's material
+(`sim.shapes.hidden_prior`). With one block, ``params`` is the bare network.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 
 from npdpw import supervised as sup_lib
 from sim import objects as sim_objects
+from sim import shapes as sim_shapes
 from sim.config import SimConfig, angle_wrap
 
 
@@ -48,15 +50,26 @@ def model_rows(x: jax.Array | None, b: int) -> jax.Array | None:
 
 
 def object_properties(sim: SimConfig, true_object) -> jax.Array | None:
-    """The observable properties x [3] (half extents) of a trial's object row [7] for a family
-    config; None (the training mean) for a single block."""
-    if sim.family is None:
+    """The observable properties x of a trial's object: the half extents [3] of an object row [7]
+    for a box family, the outline and height [18] of a shape row [22] for the shape family
+    (`sim.shapes`); None (the training mean) for a single block."""
+    if sim.family is None and sim.shapes is None:
         return None
+    dim, cols = ((sim_shapes.SHAPE_ROW_DIM, sim_shapes.SHAPE_PROPERTIES) if sim.shapes is not None
+                 else (sim_objects.OBJECT_DIM, sim_objects.PROPERTIES))
     row = np.ravel(np.asarray(true_object, np.float64)) if true_object is not None else None
-    if row is None or row.shape != (sim_objects.OBJECT_DIM,):
-        raise ValueError(f"an object family's agents need the trial's object row [{sim_objects.OBJECT_DIM}] "
-                         f"(sim.objects), got {None if row is None else row.shape}")
-    return jnp.asarray(row[sim_objects.PROPERTIES], jnp.float32)
+    if row is None or row.shape != (dim,):
+        raise ValueError(f"an object family's agents need the trial's object row [{dim}] "
+                         f"(sim.objects, sim.shapes), got {None if row is None else row.shape}")
+    return jnp.asarray(row[cols], jnp.float32)
+
+
+def shape_outline(params):
+    """A shape's observable properties [18] (`sim.shapes`) from a planner's ``params`` (a
+    `Conditioned` network), for `PushProblem.random_actions`; None for boxes (their x is 3 long,
+    or absent). Decided from static shapes, so it costs nothing under jit."""
+    x = split_params(params)[1]
+    return x if x is not None and x.shape[-1] == sim_shapes.SHAPE_PROPERTY_DIM else None
 
 
 def conditioned(net, properties):

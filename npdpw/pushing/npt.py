@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from npdpw import pnp as pnp_lib
 from npdpw.pushing.base import Decision, planner_key, to_decision
-from npdpw.pushing.model_inputs import conditioned, model_action_dim, model_rows, object_properties, offset_arg, relative_actions, split_params
+from npdpw.pushing.model_inputs import conditioned, model_action_dim, model_rows, object_properties, offset_arg, relative_actions, shape_outline, split_params
 from npdpw.pushing.presets import planner_config
 from npdpw.pushing.problem import PushProblem
 from npdpw.search import DPWConfig, DPWPlanner
@@ -114,7 +114,7 @@ class NPTBeliefModel:
     def sample_actions(self, pnp, key, belief: NPTBelief, num: int):
         """[B, num, A] actions: world angles uniform in [0, 2 pi) (the paper's action sampling), with
         offsets uniform in the face's reach at each belief's yaw for A = 2 (`PushProblem.random_actions`)."""
-        return self.problem.random_actions(key, belief.pose[:, 2:3], (belief.pose.shape[0], num))
+        return self.problem.random_actions(key, belief.pose[:, 2:3], (belief.pose.shape[0], num), shape_outline(pnp))
 
     def _rollout(self, pnp, key, z, pose, steps):
         """Rollout of ``steps`` pushes from one pose [3] with latent z [Z] (the sample that
@@ -130,7 +130,7 @@ class NPTBeliefModel:
             g = pnp_lib.decode_targets(net, z[None, None], rel, model_rows(x, 1))
             return pnp_lib.Gaussian(g.mean[0, 0], g.std[0, 0])
 
-        return self.problem.rollout(key, pose, predict, steps)
+        return self.problem.rollout(key, pose, predict, steps, shape_outline(pnp))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,7 +7,8 @@ tree and on real pushes); `pft_observation_model` its likelihood for a real, clo
 closed-loop agent: N particles uniform over the footprint (``pft<N>``; ``pft<N>rs`` resamples with
 `RESAMPLING_FILTER`), one particle at the true COM (the oracle), or one at the centred COM (0, 0)
 whatever the block (``centred``: the search assuming a uniform block, what a belief is worth).
-For an object family the particles span (COM, friction, mass) (`uniform_hidden`). Built by
+For an object family the particles span (COM, friction, mass) (`uniform_hidden`; for the shape
+family the COM uniform over the footprint's material, `uniform_shape_hidden`). Built by
 `npdpw.pushing.make_agent`.
 """
 
@@ -24,12 +25,13 @@ import numpy as np
 from npdpw import pnp as pnp_lib
 from npdpw import supervised as sup_lib
 from npdpw.pushing.base import Decision, planner_key, to_decision
-from npdpw.pushing.model_inputs import conditioned, object_properties, offset_arg, relative_actions, sup_predict
+from npdpw.pushing.model_inputs import conditioned, object_properties, offset_arg, relative_actions, shape_outline, sup_predict
 from npdpw.pushing.presets import planner_config
 from npdpw.pushing.problem import PushProblem
 from npdpw.search import DPWConfig, DPWPlanner, ParticleBeliefModel, ParticleFilterConfig, ParticleModel
 from npdpw.search import particles as pf
 from sim import objects as sim_objects
+from sim import shapes as sim_shapes
 from sim.config import SimConfig, angle_wrap
 from sim.push import block_frame_outcome, compose
 
@@ -87,16 +89,16 @@ def _pft_model(problem: PushProblem) -> ParticleModel:
         return problem.terminal(s[:3], support(s))
 
     def sample_action(sup, key, belief):
-        return problem.random_actions(key, belief.particles[0, 2], ())
+        return problem.random_actions(key, belief.particles[0, 2], (), shape_outline(sup))
 
     def rollout_action(sup, key, s):
         if problem.rollout_policy == "random" or problem.rollout_candidates == 1:
-            return problem.random_actions(key, s[2], ())
+            return problem.random_actions(key, s[2], (), shape_outline(sup))
         if problem.action_dim == 1:
             angles = problem.random_angles(key, (problem.rollout_candidates,))
             mean = sup_predict(sup, s[3:], angle_wrap(angles - s[2])).mean
             return angles[jnp.argmax(ahead_score(s, mean))][None]
-        actions = problem.random_actions(key, s[2], (problem.rollout_candidates,))  # [K, 2]
+        actions = problem.random_actions(key, s[2], (problem.rollout_candidates,), shape_outline(sup))  # [K, 2]
         mean = sup_predict(sup, s[3:], relative_actions(actions, s[2])).mean
         return actions[jnp.argmax(ahead_score(s, mean))]
 
@@ -186,6 +188,16 @@ def uniform_hidden(key: jax.Array, n: int, sim: SimConfig, properties) -> jax.Ar
     return lo + (hi - lo) * jax.random.uniform(key, (n, lo.shape[0]), jnp.float32)
 
 
+def uniform_shape_hidden(key: jax.Array, n: int, sim: SimConfig, properties) -> jax.Array:
+    """[n, 4] hidden vectors (COM, friction, mass) of a shape with observable ``properties`` [18]:
+    the COM uniform over its footprint's material, friction and mass uniform in the family's
+    ranges (`sim.shapes.hidden_prior`, seeded from ``key``)."""
+    seed = np.asarray(jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key,
+                      np.uint32).ravel().tolist()
+    rng = np.random.default_rng(seed)
+    return jnp.asarray(sim_shapes.hidden_prior(sim, np.asarray(properties, np.float64), rng, n), jnp.float32)
+
+
 class PFTAgent:
     """PFT-DPW with ``num_particles`` COM particles (or the oracle: one particle at the true COM;
     or ``centred``: one particle at the centred COM (0, 0) whatever the true one, the search that
@@ -230,14 +242,19 @@ class PFTAgent:
             if true_com is None:
                 raise ValueError("the oracle needs the true COM")
             hidden = np.ravel(np.asarray(true_com, np.float64))
-            coms = jnp.asarray(hidden if x is None else hidden[sim_objects.HIDDEN], jnp.float32).reshape(1, -1)
+            cols = sim_shapes.SHAPE_HIDDEN if self.sim.shapes is not None else sim_objects.HIDDEN
+            coms = jnp.asarray(hidden if x is None else hidden[cols], jnp.float32).reshape(1, -1)
         elif self.centred:  # a uniform block: COM (0, 0); a family's friction and mass at the prior's middle
             coms = jnp.zeros((1, 2), jnp.float32)
-            if x is not None:
+            if self.sim.shapes is not None:  # a shape's COM at its area centroid
+                coms = jnp.asarray(sim_shapes.prior_middle(self.sim), jnp.float32).reshape(1, -1)
+            elif x is not None:
                 lo, hi = sim_objects.hidden_prior_box(self.sim, np.asarray(x))
                 mid = 0.5 * (lo + hi)
                 mid[:2] = 0.0
                 coms = jnp.asarray(mid, jnp.float32).reshape(1, -1)
+        elif self.sim.shapes is not None:
+            coms = uniform_shape_hidden(key, self.num_particles, self.sim, x)
         elif x is not None:
             coms = uniform_hidden(key, self.num_particles, self.sim, x)
         else:

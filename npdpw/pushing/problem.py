@@ -33,6 +33,7 @@ import jax.numpy as jnp
 
 from npdpw import pnp as pnp_lib
 from sim.push import compose, offset_bound
+from sim.shapes import SHAPE_VERTICES
 from sim.tables import DISTANCE_WEIGHT, GOAL_REWARD, YAW_ARM, Table, yaw_error, yaw_symmetry
 
 
@@ -117,6 +118,7 @@ class PushProblem:
     leaf_turn: float = 0.3
     fall_at_com: bool = False
     resample_particles: bool = False
+    yaw_period: float | None = None
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
@@ -138,8 +140,9 @@ class PushProblem:
     @property
     def symmetry(self) -> float:
         """The period [rad] the block's yaw counts modulo for a pose goal (`sim.tables.yaw_symmetry`
-        of the half extents ``com_range``: 90 degrees for a square block)."""
-        return yaw_symmetry(self.com_range)
+        of the half extents ``com_range``: 90 degrees for a square block), or ``yaw_period`` where
+        set (the shape family: 2 pi, its sampled outlines have no rotational symmetry)."""
+        return yaw_symmetry(self.com_range) if self.yaw_period is None else self.yaw_period
 
     @staticmethod
     def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
@@ -202,19 +205,26 @@ class PushProblem:
         of the block's half extents ``com_range``."""
         return offset_bound(jnp.asarray(self.com_range, jnp.float32), rel)
 
-    def random_actions(self, key: jax.Array, yaw: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    def random_actions(self, key: jax.Array, yaw: jax.Array, shape: tuple[int, ...], outline=None) -> jax.Array:
         """World actions [*shape, A] for a block at yaw ``yaw`` (broadcast against ``shape``).
 
         A = 1: ``random_angles(key, (*shape, 1))``, the paper's draw, bit for bit. A = 2: (angle
         uniform in [0, 2 pi), offset uniform in [-f, f] x `offset_bound` (angle - yaw)) with f =
-        ``offset_fraction``, angle and offset from two keys split from ``key``.
+        ``offset_fraction``, angle and offset from two keys split from ``key``. ``outline``: a
+        shape's observable properties [18] (`sim.shapes`, `npdpw.pushing.model_inputs.shape_outline`): the offset is then
+        uniform in f times the footprint's extent [lo, hi] across the push about its middle
+        (`offset_range`), which for a box is the same draw.
         """
         if self.action_dim == 1:
             return self.random_angles(key, (*shape, 1))
         k_a, k_o = jax.random.split(key)
         angles = self.random_angles(k_a, shape)
         u = jax.random.uniform(k_o, shape, jnp.float32, -1.0, 1.0)
-        offsets = self.offset_fraction * u * self.offset_bound(angles - yaw)  # the bound has period pi: no wrap
+        if outline is not None:
+            lo, hi = offset_range(outline, angles - yaw)
+            offsets = 0.5 * (lo + hi) + self.offset_fraction * u * 0.5 * (hi - lo)
+        else:
+            offsets = self.offset_fraction * u * self.offset_bound(angles - yaw)  # the bound has period pi: no wrap
         return jnp.stack([angles, offsets], axis=-1)
 
     def leaf(self, pose: jax.Array) -> jax.Array:
@@ -258,7 +268,7 @@ class PushProblem:
             score = score + self.discount * jnp.where(self.terminal(ahead, support), 0.0, self.leaf(ahead))
         return score
 
-    def rollout(self, key: jax.Array, pose: jax.Array, predict, steps=None) -> jax.Array:
+    def rollout(self, key: jax.Array, pose: jax.Array, predict, steps=None, outline=None) -> jax.Array:
         """Discounted return of ``steps`` (scalar int <= ``rollout_depth``; None: all) pushes from
         ``pose`` [3] (one belief, no batch); it stops at a terminal pose, and where it stops short
         of one it adds gamma^pushes `leaf` (pose).
@@ -267,7 +277,7 @@ class PushProblem:
         block-frame outcomes of K pushes from ``pose``: world angles [K] (``action_dim`` 1) or
         world actions [K, 2] (angle, offset; `random_actions` at the pose's yaw). The greedy policy
         picks the action whose mean outcome has the best Eq. 1 reward (plus gamma `leaf` with a
-        leaf value), then samples that outcome.
+        leaf value), then samples that outcome. ``outline``: a shape's properties (`random_actions`).
         """
         live0 = ~self.terminal(pose)
         if self.rollout_depth == 0:
@@ -283,7 +293,7 @@ class PushProblem:
             if self.action_dim == 1:
                 g = predict(pose, self.random_angles(k_a, (k,)))
             else:
-                g = predict(pose, self.random_actions(k_a, pose[2], (k,)))
+                g = predict(pose, self.random_actions(k_a, pose[2], (k,), outline))
             if k > 1:  # one-hot select (cheaper than a gather under vmap on CPU)
                 score = self.greedy_score(compose(pose[None], g.mean))
                 pick = jax.nn.one_hot(jnp.argmax(score), k, dtype=g.mean.dtype)
@@ -315,3 +325,16 @@ def _discounted_sums(n: jax.Array, gamma: float) -> tuple[jax.Array, jax.Array]:
     else:
         s0, s1 = n, n * (n + 1.0) / 2.0
     return s0, s1
+
+
+def offset_range(outline: jax.Array, rel: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(lo [...], hi [...]): the extent of a shape's outline (properties [18]: n, vertices, hz)
+    across pushes at relative angles ``rel`` [...], along n = (-sin rel, cos rel) (jax
+    `sim.shapes.offset_range`; padded vertices masked out)."""
+    n_v = outline[0]
+    verts = outline[1:1 + 2 * SHAPE_VERTICES].reshape(SHAPE_VERTICES, 2)
+    mask = jnp.arange(SHAPE_VERTICES) < n_v
+    proj = -jnp.sin(rel)[..., None] * verts[:, 0] + jnp.cos(rel)[..., None] * verts[:, 1]  # [..., V]
+    lo = jnp.min(jnp.where(mask, proj, jnp.inf), axis=-1)
+    hi = jnp.max(jnp.where(mask, proj, -jnp.inf), axis=-1)
+    return lo, hi

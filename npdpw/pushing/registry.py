@@ -17,6 +17,7 @@ through the package (``from npdpw import pushing; pushing.make_agent(...)``).
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from typing import Any, NamedTuple
 
@@ -161,10 +162,11 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
     dpw = base_dpw if dpw is None else dpw
     action_dim = models.action_dim
     if action_dim == 2 and models.sim.family is not None:
-        raise ValueError(f"planner {name!r}: contact-offset actions (action_dim 2) are not supported for an object "
-                         "family (each object's face reach differs); use a single-block run")
+        raise ValueError(f"planner {name!r}: contact-offset actions (action_dim 2) are not supported for the box object "
+                         "family (each object's face reach differs); use a single-block run or the shape family")
+    shapes = {} if models.sim.shapes is None else {"yaw_period": 2 * math.pi}  # sampled outlines: no symmetry
     problem = PushProblem(table, models.sim.com_range, discount=dpw.discount, action_dim=action_dim,
-                          **{**base_rollout, **given})
+                          **{**base_rollout, **given}, **shapes)
 
     def need(model, what):
         if model is None:
@@ -184,10 +186,10 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
     if n is not None:
         # pft<N>rs resamples; so does pft<N> (N > 1) where the search says so (the lookahead preset,
         # issue 27) and no filter was given, except for a family (the jitter is for COMs only).
-        by_setting = (problem.resample_particles and n > 1 and sim.family is None
+        by_setting = (problem.resample_particles and n > 1 and sim.family is None and sim.shapes is None
                       and filter_config == ParticleFilterConfig())
         fcfg = RESAMPLING_FILTER if name.endswith("rs") or by_setting else filter_config
-        if name.endswith("rs") and sim.family is not None:
+        if name.endswith("rs") and (sim.family is not None or sim.shapes is not None):
             raise ValueError(f"planner {name!r}: the resampling filter's jitter is set for COM particles only, "
                              "not an object family's (COM, friction, mass)")
         agent = PFTAgent(problem, need(models.sup, "supervised"), n, dpw, budget, fcfg, sim=sim)
