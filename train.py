@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def load_or_generate(path: str, default_path: str, n_objects: int, n_pushes: int, seed: int, progress: bool,
-                     sim_preset: str = "default", offset_fraction: float = 0.0):
+                     sim_preset: str = "default", offset_fraction: float = 0.0, per_shape: int = 1):
     """Load `path`; when it is the preset's default file and missing, simulate it first."""
     from sim.dataset import DatasetError, load_dataset, save_dataset
 
@@ -87,7 +87,7 @@ def load_or_generate(path: str, default_path: str, n_objects: int, n_pushes: int
         raise DatasetError(f"no dataset at {path} and the simulator cannot generate one ({e})") from None
     print(f"generating {n_objects} objects x {n_pushes} pushes into {path} ...", file=sys.stderr)
     ds = datagen.generate(preset(sim_preset), n_objects, n_pushes, seed, progress=progress,
-                          offset_fraction=offset_fraction)
+                          offset_fraction=offset_fraction, per_shape=per_shape)
     save_dataset(path, ds)
     return ds
 
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         ds = load_or_generate(
             data_path, preset.data.path, args.objects or preset.data.n_objects, args.pushes or preset.data.n_pushes,
-            preset.data.seed, progress, preset.data.sim_preset, preset.data.offset_fraction,
+            preset.data.seed, progress, preset.data.sim_preset, preset.data.offset_fraction, preset.data.per_shape,
         )
         training.check_data_for_preset(ds, preset)
         overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("learning_rate", args.lr)) if v is not None}

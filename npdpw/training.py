@@ -69,6 +69,11 @@ class TrainConfig:
     grad_clip: float = 1.0  # global-norm clipping
     eval_every: int = 0  # validate every this many steps; 0: once per epoch
     seed: int = 0  # initialisation and training randomness
+    # Turn every object's frame by a random angle at every step (`rotate_frames`): outlines, COMs,
+    # push angles and outcomes turn together, the same push in a turned world (friction is
+    # isotropic: the elliptic cone). For the shape family, whose models can otherwise learn each
+    # training outline's outcomes by heart. A field added after checkpoints were written.
+    rotate_frames: bool = False
 
     def __post_init__(self):
         if self.steps < 1 or self.batch_size < 1 or self.warmup_steps < 0 or self.eval_every < 0:
@@ -90,6 +95,9 @@ class DataConfig:
     # Commanded contact offsets (issue 20): uniform in [-f, f] x `sim.push.offset_bound` per push
     # (`sim.datagen.generate`'s offset_fraction); 0: the paper's pushes through the centre.
     offset_fraction: float = 0.0
+    # The shape family: each outline drawn for this many objects with their own COM, friction and
+    # mass (`sim.shapes.sample_shapes`), so that no model can learn an outline's hidden values.
+    per_shape: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,6 +115,10 @@ class Preset:
     # order-free `npdpw.shape_encoder.ShapeEncoder` (`model_configs` sets their shape_vertices).
     shape_vertices: int = 0
 
+
+# The supervised model's label statistics when it reads all four hidden values (COM, friction,
+# mass) of a family's objects: raw units (the values are O(0.1-1)).
+HIDDEN4_STATS = pnp.FeatureStats(com_mean=(0.0,) * 4, com_std=(1.0,) * 4)
 
 PRESETS: dict[str, Preset] = {
     # Seconds on 2 CPU cores; for tests and smoke runs.
@@ -136,8 +148,7 @@ PRESETS: dict[str, Preset] = {
         name="box_family",
         data=DataConfig(path="data/box_family.npz", n_objects=2400, n_pushes=20, sim_preset="box_family"),
         pnp=pnp.PNPConfig(),
-        supervised=supervised.SupervisedConfig(n_hidden=4, stats=pnp.FeatureStats(com_mean=(0.0,) * 4,
-                                                                                  com_std=(1.0,) * 4)),
+        supervised=supervised.SupervisedConfig(n_hidden=4, stats=HIDDEN4_STATS),
         # 12000 steps (the default's) ended with the validation loss still falling (-2.75 at 6400,
         # -3.14 at 12000): twice as long, about 20 min.
         pnp_train=TrainConfig(steps=24000, batch_size=32, learning_rate=1e-3, warmup_steps=300),
@@ -159,15 +170,19 @@ PRESETS: dict[str, Preset] = {
     # Objects of any flat shape (issue 28, `sim.config.shape_family`): polygon outlines and height
     # observable, read by both models through the order-free shape encoder; COM, friction and mass
     # hidden (the supervised model gets all four). The box family's architecture and schedule,
-    # the PNP 20,000 steps, on 1,800 training objects x 20 angle-only pushes.
+    # the PNP 20,000 steps, on 1,800 training objects x 20 angle-only pushes: 500 outlines, each
+    # with 4 COMs, every object's frame turned by a random angle at every step (rotate_frames).
+    # Without both (one COM per outline, no turning) the models learnt the training outlines by
+    # heart: the PNP's validation loss was least at 9,000 steps (0.10) and 1.12 at 20,000 while
+    # its training loss fell to -1.13; the supervised model's least at 4,000 (0.69), 12.2 at 30,000.
     "shapes": Preset(
         name="shapes",
-        data=DataConfig(path="data/shapes.npz", n_objects=2000, n_pushes=20, sim_preset="shape_family"),
+        data=DataConfig(path="data/shapes.npz", n_objects=2000, n_pushes=20, sim_preset="shape_family", per_shape=4),
         pnp=pnp.PNPConfig(),
-        supervised=supervised.SupervisedConfig(n_hidden=4, stats=pnp.FeatureStats(com_mean=(0.0,) * 4,
-                                                                                  com_std=(1.0,) * 4)),
-        pnp_train=TrainConfig(steps=20000, batch_size=32, learning_rate=1e-3, warmup_steps=300),
-        supervised_train=TrainConfig(steps=30000, batch_size=32, learning_rate=1e-3, warmup_steps=200),
+        supervised=supervised.SupervisedConfig(n_hidden=4, stats=HIDDEN4_STATS),
+        pnp_train=TrainConfig(steps=20000, batch_size=32, learning_rate=1e-3, warmup_steps=300, rotate_frames=True),
+        supervised_train=TrainConfig(steps=30000, batch_size=32, learning_rate=1e-3, warmup_steps=200,
+                                     rotate_frames=True),
         shape_vertices=8,
     ),
     # The shape family with the contact-offset action: both models read (angle, offset), offsets
@@ -175,12 +190,13 @@ PRESETS: dict[str, Preset] = {
     "shapes_offset": Preset(
         name="shapes_offset",
         data=DataConfig(path="data/shapes_offset.npz", n_objects=2000, n_pushes=20, sim_preset="shape_family",
-                        offset_fraction=0.8),
+                        offset_fraction=0.8, per_shape=4),
         pnp=pnp.PNPConfig(action_dim=2),
         supervised=supervised.SupervisedConfig(n_hidden=4, action_dim=2,
-                                               stats=pnp.FeatureStats(com_mean=(0.0,) * 4, com_std=(1.0,) * 4)),
-        pnp_train=TrainConfig(steps=20000, batch_size=32, learning_rate=1e-3, warmup_steps=300),
-        supervised_train=TrainConfig(steps=30000, batch_size=32, learning_rate=1e-3, warmup_steps=200),
+                                               stats=HIDDEN4_STATS),
+        pnp_train=TrainConfig(steps=20000, batch_size=32, learning_rate=1e-3, warmup_steps=300, rotate_frames=True),
+        supervised_train=TrainConfig(steps=30000, batch_size=32, learning_rate=1e-3, warmup_steps=200,
+                                     rotate_frames=True),
         shape_vertices=8,
     ),
     # For tests and smoke runs of the shape family: "tiny" on polygons.
@@ -190,7 +206,7 @@ PRESETS: dict[str, Preset] = {
                         sim_preset="shape_family"),
         pnp=pnp.PNPConfig(latent_dim=3, hidden=16, embed_layers=1, attention_layers=1, heads=2, decoder_layers=2),
         supervised=supervised.SupervisedConfig(hidden=16, layers=2, n_hidden=4,
-                                               stats=pnp.FeatureStats(com_mean=(0.0,) * 4, com_std=(1.0,) * 4)),
+                                               stats=HIDDEN4_STATS),
         pnp_train=TrainConfig(steps=30, batch_size=8, learning_rate=3e-3, warmup_steps=5),
         supervised_train=TrainConfig(steps=30, batch_size=8, learning_rate=3e-3, warmup_steps=5),
         shape_vertices=8,
@@ -242,10 +258,18 @@ MODELS: dict[str, ModelSpec] = {
 # Data.
 
 
-def split_objects(n_objects: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Disjoint (train [N_train], validation [N_val]) object indices, sorted, at least one each."""
+def split_objects(n_objects: int, val_fraction: float, seed: int, group: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Disjoint (train [N_train], validation [N_val]) object indices, sorted, at least one each.
+
+    ``group`` k > 1: consecutive runs of k objects (one outline each, `sim.shapes.sample_shapes`'
+    per_shape) go to the same side, so validation outlines are never trained on."""
     if not 0.0 < val_fraction < 1.0:
         raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
+    if group > 1:
+        n_groups = -(-n_objects // group)
+        g_train, g_val = split_objects(n_groups, val_fraction, seed)
+        expand = lambda g: np.array([i for j in g for i in range(j * group, min((j + 1) * group, n_objects))], int)
+        return expand(g_train), expand(g_val)
     n_val = min(max(1, int(round(n_objects * val_fraction))), n_objects - 1)
     if n_val < 1:
         raise ValueError(f"need at least 2 objects to split, got {n_objects}")
@@ -374,7 +398,28 @@ class TrainState(NamedTuple):
     step: jax.Array  # [] int32, steps taken
 
 
-@functools.partial(jax.jit, static_argnames=("spec", "optimizer"))
+def rotate_frames(batch: pnp.PushBatch, key: jax.Array) -> pnp.PushBatch:
+    """Each object of a batch of shapes (properties [B, 18]: n, outline, hz; `sim.shapes`) in its
+    frame turned by its own random angle theta [B]: the outline's vertices and the COM (the
+    label's first two values) turn by theta, relative push angles gain theta, outcomes' (dx, dy)
+    turn by theta; dyaw, offsets (along the turned push's normal), friction and mass stay."""
+    th = jax.random.uniform(key, batch.angles.shape[:1], jnp.float32, 0.0, 2 * np.pi)
+    c, s = jnp.cos(th), jnp.sin(th)
+
+    def turn(x, y, cc, ss):
+        return cc * x - ss * y, ss * x + cc * y
+
+    dx, dy = turn(batch.outcomes[..., 0], batch.outcomes[..., 1], c[:, None], s[:, None])
+    outcomes = jnp.stack([dx, dy, batch.outcomes[..., 2]], axis=-1)
+    vx, vy = turn(batch.properties[:, 1:-1:2], batch.properties[:, 2:-1:2], c[:, None], s[:, None])
+    verts = jnp.stack([vx, vy], axis=-1).reshape(vx.shape[0], -1)
+    properties = jnp.concatenate([batch.properties[:, :1], verts, batch.properties[:, -1:]], axis=1)
+    cx, cy = turn(batch.coms[:, 0], batch.coms[:, 1], c, s)
+    coms = jnp.concatenate([jnp.stack([cx, cy], axis=1), batch.coms[:, 2:]], axis=1)
+    return batch._replace(angles=batch.angles + th[:, None], outcomes=outcomes, properties=properties, coms=coms)
+
+
+@functools.partial(jax.jit, static_argnames=("spec", "optimizer", "rotate"))
 def train_step(
     spec: ModelSpec,
     optimizer: OptimizerConfig,
@@ -384,14 +429,18 @@ def train_step(
     idx: jax.Array,
     base_key: jax.Array,
     learning_rate: jax.Array,
+    rotate: bool = False,
 ) -> tuple[TrainState, dict[str, jax.Array]]:
     """One optimiser step on the objects `idx` [B] of `data` (the whole training split on device).
 
-    learning_rate: [] this step's learning rate, `schedule(cfg)(state.step)`.
+    learning_rate: [] this step's learning rate, `schedule(cfg)(state.step)`. rotate: turn each
+    object's frame by a random angle first (`rotate_frames`, `TrainConfig.rotate_frames`).
     """
     tx = make_optimizer(optimizer)
     key = jax.random.fold_in(base_key, state.step)
     batch = jax.tree.map(lambda a: a[idx], data)
+    if rotate:
+        batch = rotate_frames(batch, jax.random.fold_in(key, 0x707))
 
     def loss_of(params):
         return spec.loss(nnx.merge(graphdef, params), batch, key)
@@ -581,7 +630,8 @@ def fit(
     try:
         while step < total and (stop_at_step is None or step < stop_at_step):
             idx = jnp.asarray(batch_indices(train_config.seed, step, n_train, bs, perm_cache))
-            new_state, metrics = train_step(spec, opt_cfg, graphdef, state, train, idx, base_key, lr_table[step])
+            new_state, metrics = train_step(spec, opt_cfg, graphdef, state, train, idx, base_key, lr_table[step],
+                                            train_config.rotate_frames)
             loss = float(metrics["loss"])
             if not _finite(loss):
                 raise TrainingDiverged(
@@ -683,7 +733,8 @@ def train_run(
                 shutil.rmtree(os.path.join(out_dir, kind), ignore_errors=True)
     elif resume and any(os.path.exists(os.path.join(out_dir, k)) for k in MODELS):
         raise CheckpointError(f"cannot resume {out_dir}: it has no {DATA_CONFIG}")
-    train_idx, val_idx = split_objects(ds.n_objects, val_fraction, split_seed)
+    per_shape = int(((ds.config or {}).get("generation") or {}).get("per_shape", 1)) if isinstance(ds.config, dict) else 1
+    train_idx, val_idx = split_objects(ds.n_objects, val_fraction, split_seed, group=per_shape)
     os.makedirs(out_dir, exist_ok=True)
     _write_json(dc_path, {**info, "sim_config": ds.config, "train_objects": train_idx.tolist(), "val_objects": val_idx.tolist()})
     train_ds, val_ds = ds.subset(train_idx), ds.subset(val_idx)

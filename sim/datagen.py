@@ -105,12 +105,15 @@ def generate(
     chunk: int = 256,
     progress: bool = True,
     offset_fraction: float = 0.0,
+    per_shape: int = 1,
 ) -> PushDataset:
     """Simulate `n_objects` x `n_pushes` pushes and return them as a PushDataset.
 
     `offset_fraction` f in [0, 1]: commanded offsets uniform in [-f, f] * `sim.push.offset_bound`
     (`sample_offsets`); 0 (the default) pushes through the centre and gives the dataset of the
-    generator before offsets existed, bit for bit.
+    generator before offsets existed, bit for bit. `per_shape` k > 1 (the shape family only): each
+    outline is drawn for k objects with their own COM, friction and mass
+    (`sim.shapes.sample_shapes`).
     """
     if n_objects < 1 or n_pushes < 1:
         raise ValueError(f"need at least one object and one push, got {n_objects} x {n_pushes}")
@@ -124,7 +127,12 @@ def generate(
     shapes = cfg.shapes is not None
     com_cols, prop_cols, dyn_cols = ((sim_shapes.SHAPE_COM, sim_shapes.SHAPE_PROPERTIES, sim_shapes.SHAPE_DYNAMICS)
                                      if shapes else (sim_objects.COM, sim_objects.PROPERTIES, sim_objects.DYNAMICS))
-    if cfg.family is not None or shapes:  # a family samples whole objects (the single-block COM draw is kept as it was)
+    if per_shape != 1 and not shapes:
+        raise ValueError(f"per_shape applies to the shape family only, got {per_shape} for a box config")
+    if shapes:
+        objects = sim_shapes.sample_shapes(cfg, n_objects, seed, per_shape=per_shape)
+        coms = objects[:, com_cols].astype(np.float32)
+    elif cfg.family is not None:  # a family samples whole objects (the single-block COM draw is kept as it was)
         objects = sim_objects.sample_objects(cfg, n_objects, seed)
         coms = objects[:, com_cols].astype(np.float32)
     else:
@@ -173,6 +181,8 @@ def generate(
     }
     if offsets is not None:  # recorded only when on: angle-only configs stay as they were
         config["generation"]["offset_fraction"] = offset_fraction
+    if per_shape != 1:
+        config["generation"]["per_shape"] = per_shape
     ok = valid.reshape(n_objects, n_pushes)
     angles_out = np.where(ok, angles, 0.0).astype(np.float32)
     ds = PushDataset(
@@ -213,6 +223,9 @@ def main(argv=None) -> int:
     p.add_argument("--offset-fraction", type=float, default=0.0, metavar="F",
                    help="commanded push offsets uniform in [-F, F] of the contacted face's reach "
                         "(sim.push.offset_bound), e.g. 0.8; default 0: every push through the centre")
+    p.add_argument("--per-shape", type=int, default=1, metavar="K",
+                   help="shape family only: each outline is drawn for K objects with their own COM, friction and "
+                        "mass (default 1; the shapes training preset uses 4)")
     p.add_argument("--chunk", type=int, default=256, help="pushes per batch (memory stays flat)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -229,7 +242,7 @@ def main(argv=None) -> int:
             cfg = cfg.replace(noise=dict(contact_offset_std=0.0, friction_rel_std=0.0, obs_xy_std=0.0, obs_yaw_std=0.0))
         enable_compilation_cache()
         ds = generate(cfg, args.objects, args.pushes, args.seed, args.backend, args.chunk, not args.quiet,
-                      offset_fraction=args.offset_fraction)
+                      offset_fraction=args.offset_fraction, per_shape=args.per_shape)
         save_dataset(args.out, ds, overwrite=args.force)
     except (ValueError, ConfigError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -33,6 +33,13 @@ def block_inertia(cfg: SimConfig) -> tuple[float, float, float]:
     return (m * (y * y + z * z) / 12, m * (x * x + z * z) / 12, m * (x * x + y * y) / 12)
 
 
+def _option(cfg: SimConfig) -> str:
+    """The MJCF `<option>` of the solver settings (`PhysicsConfig`)."""
+    ph = cfg.physics
+    return (f'<option timestep="{ph.timestep}" iterations="{ph.iterations}" ls_iterations="{ph.ls_iterations}" '
+            f'tolerance="{ph.tolerance}"\n          solver="{ph.solver}" cone="{ph.cone}"/>')
+
+
 def mjcf(cfg: SimConfig, com=(0.0, 0.0), friction_scale=(1.0, 1.0)) -> str:
     """The MJCF XML of the world for one block.
 
@@ -42,7 +49,6 @@ def mjcf(cfg: SimConfig, com=(0.0, 0.0), friction_scale=(1.0, 1.0)) -> str:
       friction_scale: [2] multipliers of the block-table and pusher-block friction.
     """
     hx, hy, hz = cfg.block.half
-    ph = cfg.physics
     r = cfg.pusher.radius
     half_len = max(0.5 * hz, 1e-3)
     z_push = cfg.pusher.height * cfg.block.size[2]
@@ -51,8 +57,7 @@ def mjcf(cfg: SimConfig, com=(0.0, 0.0), friction_scale=(1.0, 1.0)) -> str:
     ixx, iyy, izz = block_inertia(cfg)
     return f"""
 <mujoco model="npdpw_block_push">
-  <option timestep="{ph.timestep}" iterations="{ph.iterations}" ls_iterations="{ph.ls_iterations}" tolerance="{ph.tolerance}"
-          solver="{ph.solver}" cone="{ph.cone}"/>
+  {_option(cfg)}
   <worldbody>
     <geom name="table" type="plane" size="0 0 0.1" contype="0" conaffinity="0"/>
     <body name="{BLOCK_BODY}" pos="0 0 {hz}">
@@ -158,7 +163,6 @@ def shape_mjcf(cfg: SimConfig, row, friction_scale=(1.0, 1.0)) -> str:
     row = np.asarray(row, np.float64)
     shape = sh.shape_from_row(row)
     hz = shape.hz
-    ph = cfg.physics
     r = cfg.pusher.radius
     half_len = max(0.5 * hz, 1e-3)
     z_push = cfg.pusher.height * shape.height
@@ -177,8 +181,7 @@ def shape_mjcf(cfg: SimConfig, row, friction_scale=(1.0, 1.0)) -> str:
     nl = "\n      "
     return f"""
 <mujoco model="npdpw_shape_push">
-  <option timestep="{ph.timestep}" iterations="{ph.iterations}" ls_iterations="{ph.ls_iterations}" tolerance="{ph.tolerance}"
-          solver="{ph.solver}" cone="{ph.cone}"/>
+  {_option(cfg)}
   <asset>
       {nl.join(meshes)}
   </asset>

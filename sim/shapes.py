@@ -576,14 +576,31 @@ def sample_outline(cls: str, size: float, rng: np.random.Generator, n_vertices: 
     return v * (size / diameter(v))
 
 
-def sample_shapes(cfg, n: int, seed) -> np.ndarray:
+def sample_shapes(cfg, n: int, seed, per_shape: int = 1) -> np.ndarray:
     """Shape rows [n, SHAPE_ROW_DIM] of n objects of `cfg.shapes` (a `ShapeFamilyConfig`): class,
     size, rotation, height, a COM uniform over the footprint, friction and mass (that class's
-    docstring). Seeded by `seed` alone (an int >= 0 or a sequence of them)."""
+    docstring). Seeded by `seed` alone (an int >= 0 or a sequence of them).
+
+    ``per_shape`` k > 1: every outline is drawn once for k consecutive objects, each with its own
+    COM, friction and mass (training data: a model that could tell an object by its outline could
+    otherwise learn the outline's hidden values by heart, which a new object does not share).
+    """
     fam = cfg.shapes
     if fam is None:
         raise ConfigError("sample_shapes needs a config with a shape family (e.g. preset('shape_family'))")
-    rng = np.random.default_rng([*np.atleast_1d(np.asarray(seed, np.int64)).tolist(), 0x5A0E])
+    if per_shape < 1:
+        raise ConfigError(f"per_shape must be >= 1, got {per_shape}")
+    seeds = np.atleast_1d(np.asarray(seed, np.int64)).tolist()
+    if per_shape > 1:
+        rng = np.random.default_rng([*seeds, 0x5A0F])  # a stream of its own, apart from the outlines'
+
+        shapes = sample_shapes(cfg, -(-n // per_shape), seed)
+        rows = np.repeat(shapes, per_shape, axis=0)[:n]
+        for i in range(n):
+            rows[i, SHAPE_COM] = sample_in_polygon(row_vertices(rows[i]), rng, 1)[0]
+            rows[i, SHAPE_DYNAMICS] = (rng.uniform(*fam.friction), rng.uniform(*fam.mass))
+        return rows
+    rng = np.random.default_rng([*seeds, 0x5A0E])
     rows = np.empty((n, SHAPE_ROW_DIM))
     for i in range(n):
         cls, size = rng.choice(fam.classes), rng.uniform(*fam.size)

@@ -241,3 +241,50 @@ def test_mjx_and_mujoco_c_agree_on_a_shape():
     assert np.asarray(m.valid).all() and c.valid.all()
     assert np.hypot(d[:, 0], d[:, 1]).max() < 3e-3 and np.abs(d[:, 2]).max() < 2 * DEG
     assert np.hypot(c.pose[:, 0], c.pose[:, 1]).min() > 0.05  # they moved
+
+
+def test_a_turned_object_frame_is_the_same_push_turned():
+    """What `npdpw.training.rotate_frames` assumes (friction is isotropic): the outline and COM
+    turned by theta in the object frame, pushed at the relative angle + theta, give the outcome's
+    (dx, dy) turned by theta and the same dyaw (MuJoCo C, no noise)."""
+    cfg = preset("shape_family").replace(noise=QUIET)
+    shape, _ = sh.canonical(L_SHAPE, 0.04)
+    com = np.array([0.012, -0.008])
+    rows, rel, turns = [], [], [0.0, 0.7, 2.4]
+    for th in turns:
+        c, s = math.cos(th), math.sin(th)
+        rot = np.array([[c, -s], [s, c]])
+        turned = sh.Shape(tuple(map(tuple, (shape.array @ rot.T).tolist())), shape.height)
+        rows.append(turned.row(rot @ com, 0.5, 0.3))
+        rel.append(0.4 + th)
+    res = _c_push(cfg, np.stack(rows), rel, None)
+    out = sim_push.block_frame_outcome(np.zeros((3, 3)), res.pose)
+    for k, th in enumerate(turns):
+        c, s = math.cos(th), math.sin(th)
+        np.testing.assert_allclose(out[k, :2], np.array([[c, -s], [s, c]]) @ out[0, :2], atol=2e-3)
+        assert abs(out[k, 2] - out[0, 2]) < 1.5 * DEG
+
+
+def test_rotate_frames_turns_outline_com_angles_and_outcomes_together():
+    import jax
+    import jax.numpy as jnp
+
+    from npdpw import pnp, training
+
+    shape, _ = sh.canonical(L_SHAPE, 0.04)
+    row = shape.row((0.01, -0.005), 0.5, 0.3)
+    batch = pnp.PushBatch(angles=jnp.array([[0.3, 1.0]]), outcomes=jnp.array([[[0.05, 0.02, 0.3], [0.0, -0.04, -0.1]]]),
+                          valid=jnp.ones((1, 2), bool), coms=jnp.asarray(row[sh.SHAPE_HIDDEN][None], jnp.float32),
+                          properties=jnp.asarray(row[sh.SHAPE_PROPERTIES][None], jnp.float32))
+    out = training.rotate_frames(batch, jax.random.key(3))
+    th = float(out.angles[0, 0] - batch.angles[0, 0])
+    np.testing.assert_allclose(out.angles - batch.angles, th, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(out.outcomes[..., :2], axis=-1),
+                               np.linalg.norm(batch.outcomes[..., :2], axis=-1), rtol=1e-5)
+    np.testing.assert_allclose(out.outcomes[..., 2], batch.outcomes[..., 2])
+    v = np.asarray(out.properties[0, 1:17]).reshape(8, 2)[:6]
+    c, s = math.cos(th), math.sin(th)
+    np.testing.assert_allclose(v, shape.array @ np.array([[c, -s], [s, c]]).T, atol=1e-6)
+    np.testing.assert_allclose(out.coms[0, :2], np.array([[c, -s], [s, c]]) @ np.array([0.01, -0.005]), atol=1e-6)
+    np.testing.assert_allclose(out.coms[0, 2:], batch.coms[0, 2:])
+    assert out.properties[0, 0] == 6 and out.properties[0, -1] == batch.properties[0, -1]
