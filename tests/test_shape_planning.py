@@ -1,0 +1,144 @@
+"""Learning and planning on objects of any flat shape (issue 28), on the shipped checkpoints
+(`checkpoints/shapes`: `train.py --preset shapes`; `checkpoints/shapes_offset`: `--preset
+shapes_offset`): the models read the outline, PFT-DPW's particles lie in the footprint's
+material, centred assumes the area centroid, 2-D actions stay within the outline's extent, and a
+trial draws a whole shape."""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from npdpw import pushing
+from npdpw import experiment as ex
+from npdpw.pushing.problem import offset_range
+from sim import shapes as sh
+from sim.tables import get_table
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RUN, OFFSET_RUN = "checkpoints/shapes", "checkpoints/shapes_offset"
+DPW = pushing.DEFAULT_DPW.replace(num_simulations=24, time_budget=None, batch_size=4)
+
+
+@pytest.fixture(scope="module")
+def models():
+    return pushing.load_models(RUN)
+
+
+@pytest.fixture(scope="module")
+def offset_models():
+    return pushing.load_models(OFFSET_RUN)
+
+
+@pytest.fixture(scope="module")
+def table():
+    return get_table("strip")
+
+
+@pytest.fixture(scope="module")
+def obj(models):
+    return ex.trial_object(0, "strip", 3, models.sim)
+
+
+def test_shipped_shape_models(models, offset_models):
+    for m, a in ((models, 1), (offset_models, 2)):
+        assert m.sim.shapes is not None and not m.sim.shapes.heldout
+        assert m.pnp.config.shape_vertices == sh.SHAPE_VERTICES and m.sup.config.shape_vertices == sh.SHAPE_VERTICES
+        assert m.sup.config.n_hidden == 4 and m.action_dim == a
+
+
+def test_trial_shapes_are_seeded_and_in_the_family(models, obj):
+    assert obj.shape == (sh.SHAPE_ROW_DIM,)
+    np.testing.assert_array_equal(obj, ex.trial_object(0, "strip", 3, models.sim))
+    assert not np.array_equal(obj, ex.trial_object(0, "strip", 4, models.sim))
+    sh.check_shape_rows(obj[None])
+    assert 0.05 <= sh.shape_from_row(obj).diameter <= 0.15
+
+
+def test_particles_lie_in_the_footprint_and_baselines_read_the_row(models, table, obj):
+    agent = pushing.make_agent("pft16", table, models, dpw=DPW)
+    belief = agent.reset(jax.random.key(0), np.asarray(table.start), obj)
+    parts = np.asarray(belief.particles)
+    assert parts.shape == (16, 7)
+    assert sh.contains(sh.row_vertices(obj), parts[:, 3:5]).all()
+    f = models.sim.shapes
+    assert np.all((parts[:, 5] >= f.friction[0]) & (parts[:, 5] <= f.friction[1]))
+    assert np.ptp(parts[:, 6]) > 0.05  # mass is uncertain
+    oracle = pushing.make_agent("oracle", table, models, dpw=DPW).reset(None, np.asarray(table.start), obj)
+    np.testing.assert_allclose(np.asarray(oracle.particles)[0, 3:], obj[sh.SHAPE_HIDDEN], rtol=1e-6)
+    centred = pushing.make_agent("centred", table, models, dpw=DPW).reset(None, np.asarray(table.start), obj)
+    np.testing.assert_allclose(np.asarray(centred.particles)[0, 3:], sh.prior_middle(models.sim), atol=1e-7)
+
+
+def test_npt_conditions_on_the_outline(models, table):
+    """The same empty history, a triangle and an L of one size: q(z | x) and the predictions differ."""
+    agent = pushing.make_agent("npt", table, models, dpw=DPW)
+    tri = sh.canonical([[0, 0], [0.1, 0], [0.05, 0.08]], 0.04)[0].row((0.0, 0.01), 0.5, 0.3)
+    ell = sh.canonical([[0, 0], [0.1, 0], [0.1, 0.03], [0.03, 0.03], [0.03, 0.08], [0, 0.08]], 0.04)[0].row(
+        (0.0, 0.0), 0.5, 0.3)
+    a = agent.reset(None, np.asarray(table.start), tri)
+    b = agent.reset(None, np.asarray(table.start), ell)
+    assert not np.allclose(np.asarray(a.z_mean), np.asarray(b.z_mean), atol=1e-3)
+
+
+@pytest.mark.parametrize("name", ["npt", "pft16", "oracle", "centred", "greedy"])
+def test_each_planner_plans_a_shape_with_offsets_inside_its_extent(offset_models, table, obj, name):
+    agent = pushing.make_agent(name, table, offset_models, dpw=DPW)
+    pose = np.asarray(table.start, np.float64)
+    belief = agent.reset(jax.random.key(0), pose, obj)
+    d = agent.act(jax.random.key(1), belief)
+    lo, hi = sh.offset_range(sh.row_vertices(obj), d.action - pose[2])
+    assert lo - 1e-6 <= d.offset <= hi + 1e-6, (d.offset, lo, hi)
+
+
+def test_the_jitted_offset_range_is_the_geometrys():
+    row = sh.canonical([[0, 0], [0.1, 0], [0.1, 0.03], [0.03, 0.03], [0.03, 0.08], [0, 0.08]], 0.04)[0].row()
+    rel = np.linspace(-3, 3, 11)
+    lo, hi = offset_range(jnp.asarray(row[sh.SHAPE_PROPERTIES], jnp.float32), jnp.asarray(rel, jnp.float32))
+    want = sh.offset_range(sh.row_vertices(row), rel)
+    np.testing.assert_allclose(lo, want[0], atol=1e-6)
+    np.testing.assert_allclose(hi, want[1], atol=1e-6)
+
+
+def test_yaw_period_counts_a_shapes_symmetry():
+    square = sh.canonical([[0, 0], [0.1, 0], [0.1, 0.1], [0, 0.1]], 0.04)[0].row()
+    hexagon = sh.canonical([[math.cos(k * math.pi / 3), math.sin(k * math.pi / 3)] for k in range(6)], 0.04)[0]
+    ell = sh.canonical([[0, 0], [0.1, 0], [0.1, 0.03], [0.03, 0.03], [0.03, 0.08], [0, 0.08]], 0.04)[0].row()
+    assert sh.yaw_period(square) == pytest.approx(math.pi / 2)
+    assert sh.yaw_period(hexagon.row()) == pytest.approx(math.pi / 3)
+    assert sh.yaw_period(ell) == pytest.approx(2 * math.pi)
+
+
+def test_a_shape_trial_runs_in_the_mujoco_world(models, tmp_path):
+    config = ex.ExperimentConfig(tables=("strip",), planners=("oracle",), budgets=(24,), budget_unit="simulations",
+                                 trials=1, max_steps=2, engine="mujoco", checkpoint=RUN,
+                                 search={"preset": "lookahead", "batch_size": 4})
+    ctx = ex.TrialContext(config)
+    try:
+        rec = ctx.run(ex.TrialSpec("strip", "oracle", 24.0, 0))
+    finally:
+        ctx.close()
+    assert len(rec["object"]) == sh.SHAPE_ROW_DIM and rec["steps"] >= 1
+    np.testing.assert_allclose(rec["com"], np.asarray(rec["object"])[sh.SHAPE_COM], atol=1e-6)
+
+
+def test_the_readme_shape_snippet_runs():
+    text = open(os.path.join(ROOT, "README.md")).read()
+    first = re.search(r"<!-- library-snippet -->\s*```python\n(.*?)```", text, re.S).group(1)
+    m = re.search(r"<!-- shape-snippet -->\s*```python\n(.*?)```", text, re.S)
+    assert m, "README has no shape snippet"
+    cwd = os.getcwd()
+    os.chdir(ROOT)
+    try:
+        scope = {}
+        exec(compile(first.replace("budget=0.5", "budget=0.05"), "README.md", "exec"), scope)
+        exec(compile(m.group(1).replace("budget=0.5", "budget=0.05"), "README.md", "exec"), scope)
+    finally:
+        os.chdir(cwd)
+    assert 0.0 <= float(scope["decision"].action) < 2 * math.pi
