@@ -119,10 +119,11 @@ def block_body_id(model: mujoco.MjModel) -> int:
     return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, BLOCK_BODY)
 
 
-def pair_friction(cfg: SimConfig, friction_scale) -> np.ndarray:
-    """[..., 2, 5] pair friction rows for given [..., 2] friction multipliers (as `mjcf` writes)."""
+def pair_friction(cfg: SimConfig, friction_scale, friction: float | None = None) -> np.ndarray:
+    """[..., 2, 5] pair friction rows for given [..., 2] friction multipliers (as `mjcf` writes);
+    ``friction``: the block-table coefficient (None: `cfg.block`'s)."""
     s = np.asarray(friction_scale, np.float64)
-    base = np.array([cfg.block.friction, cfg.pusher.friction])
+    base = np.array([cfg.block.friction if friction is None else friction, cfg.pusher.friction])
     mu = s * base
     rest = np.broadcast_to(np.array([0.005, 0.0001, 0.0001]), mu.shape + (3,))
     return np.concatenate([mu[..., None], mu[..., None], rest], axis=-1)
@@ -214,12 +215,10 @@ def shape_model(cfg: SimConfig, row) -> mujoco.MjModel:
     return _shape_model(cfg, tuple(float(v) for v in np.asarray(row, np.float64)))
 
 
-def shape_pair_friction(cfg: SimConfig, row, friction_scale, n_parts: int) -> np.ndarray:
-    """[2 n_parts, 5] pair friction rows of a shape model (table, pusher per part, as `shape_mjcf`
-    writes them) for friction multipliers [2]."""
-    from sim.shapes import SHAPE_DYNAMICS
+def shape_pair_friction(cfg: SimConfig, row, friction_scale) -> np.ndarray:
+    """[2 P, 5] pair friction rows of a shape model with P convex parts (table, pusher per part,
+    as `shape_mjcf` writes them) for friction multipliers [2]."""
+    from sim.shapes import SHAPE_DYNAMICS, signature
 
-    s = np.asarray(friction_scale, np.float64)
-    mu = np.array([float(np.asarray(row)[SHAPE_DYNAMICS][0]), cfg.pusher.friction]) * s
-    one = np.stack([np.array([m, m, 0.005, 0.0001, 0.0001]) for m in mu])
-    return np.tile(one, (n_parts, 1))
+    one = pair_friction(cfg, friction_scale, friction=float(np.asarray(row)[SHAPE_DYNAMICS][0]))
+    return np.tile(one, (len(signature(row)), 1))

@@ -347,17 +347,6 @@ def _make_shape_push_fn(cfg: SimConfig):
     return jax.jit(jax.vmap(one))
 
 
-def _shape_setup(cfg: SimConfig, poses, angles, rows, line, fscale):
-    """Per push of shape rows: the pusher path [T, 3] from the origin, hz and pair friction."""
-    from sim import shapes as sh
-
-    rel = np.asarray(angles, np.float64) - np.asarray(poses, np.float64)[:, 2]
-    paths = np.stack([shape_pusher_path(cfg, rel[i], float(line[i]), rows[i]) for i in range(len(rows))])
-    n_parts = [len(sh.signature(r)) for r in rows]
-    fr = [sim_model.shape_pair_friction(cfg, rows[i], fscale[i], n_parts[i]) for i in range(len(rows))]
-    return paths, sh.row_hz(rows), fr
-
-
 def _mjx_shape_push(cfg: SimConfig, poses, angles, rows, noise: PushNoise, offsets) -> PushResult:
     """`push_batch` of shape rows [B, 22]: one jitted call per structure, its models stacked."""
     from sim import shapes as sh
@@ -365,14 +354,14 @@ def _mjx_shape_push(cfg: SimConfig, poses, angles, rows, noise: PushNoise, offse
     line = np.asarray(noise.contact_offset, np.float64)
     if offsets is not None:
         line = line + np.asarray(offsets, np.float64)
-    paths, hz, fr = _shape_setup(cfg, poses, angles, rows, line, np.asarray(noise.friction_scale, np.float64))
+    rel = np.asarray(angles, np.float64) - np.asarray(poses, np.float64)[:, 2]
+    paths = np.stack([shape_pusher_path(cfg, rel[i], float(line[i]), rows[i]) for i in range(len(rows))])
+    fscale = np.asarray(noise.friction_scale, np.float64)
+    hz = sh.row_hz(rows)
     b = len(rows)
     qpos, worst = np.zeros((b, 7)), np.zeros((b, 2))
-    groups: dict[tuple[int, ...], list[int]] = {}
-    for i, r in enumerate(rows):
-        groups.setdefault(sh.signature(r), []).append(i)
     fn = _make_shape_push_fn(cfg)
-    for idx in groups.values():
+    for idx in sh.by_structure(rows).values():
         n_real = len(idx)
         idx = idx + [idx[-1]] * ((1 << (n_real - 1).bit_length()) - n_real)  # a power of two: few compiles
         mxs = [_mjx_shape_model(cfg, tuple(float(v) for v in rows[i])) for i in idx]
@@ -384,7 +373,7 @@ def _mjx_shape_push(cfg: SimConfig, poses, angles, rows, noise: PushNoise, offse
         stacked = jax.tree_util.tree_unflatten(treedef, [jnp.stack(xs) for xs in zip(*leaves)])
         dt = stacked.qpos0.dtype  # float32, or float64 under jax_enable_x64
         q, w = fn(stacked, jnp.asarray(paths[idx], dt), jnp.asarray(hz[idx], dt),
-                  jnp.asarray(np.stack([fr[i] for i in idx]), dt))
+                  jnp.asarray(np.stack([sim_model.shape_pair_friction(cfg, rows[i], fscale[i]) for i in idx]), dt))
         qpos[idx[:n_real]], worst[idx[:n_real]] = np.asarray(q)[:n_real], np.asarray(w)[:n_real]
     poses = jnp.asarray(poses, jnp.float32)
     return _finish(cfg, poses, jnp.asarray(qpos, jnp.float32), noise.obs, jnp.asarray(worst, jnp.float32))
@@ -451,7 +440,7 @@ def _check_batch(poses, angles, coms):
     if angles.shape != (b,):
         raise ValueError(f"angles must be [B] = [{b}], got shape {tuple(angles.shape)}")
     shape = tuple(np.shape(coms))
-    if len(shape) != 2 or shape[0] != b or shape[1] not in (2, sim_objects.OBJECT_DIM) and not _is_shapes(coms):
+    if len(shape) != 2 or shape[0] != b or (shape[1] not in (2, sim_objects.OBJECT_DIM) and not _is_shapes(coms)):
         raise ValueError(f"coms must be [B, 2] = [{b}, 2] (or object rows [{b}, {sim_objects.OBJECT_DIM}], or "
                          f"shape rows [{b}, 22]), got shape {shape}")
 
@@ -481,24 +470,28 @@ class CEngine:
         self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         self._nstate = mujoco.mj_stateSize(base, self._spec)
         self._by_com: dict[tuple[float, ...], mujoco.MjModel] = {}
+        self._shape_datas: dict[tuple[int, ...], list[mujoco.MjData]] = {}  # per shape structure
 
     def _model(self, com, friction_scale) -> mujoco.MjModel:
-        """A model with this COM [2] or object row [7] (compiled once per COM or object, set in the
-        MJCF) and this push's friction.
+        """A model with this COM [2], object row [7] or shape row [22] (compiled once per COM or
+        object, set in the MJCF) and this push's friction.
 
         Pair friction is read as is at every collision (no derived constants), so it is set on a
         copy of the COM's compiled model instead of compiling again.
         """
         key = tuple(float(c) for c in com)
-        cfg = self.cfg if len(key) == 2 else sim_objects.object_config(self.cfg, key)
+        shaped = _is_shapes([key])
+        cfg = self.cfg if len(key) == 2 or shaped else sim_objects.object_config(self.cfg, key)
         base = self._by_com.pop(key, None)
         if base is None:
-            base = sim_model.model_for(cfg, key[:2] if len(key) == 2 else key[3:5])
+            base = (sim_model.shape_model(cfg, key) if shaped
+                    else sim_model.model_for(cfg, key[:2] if len(key) == 2 else key[3:5]))
             if len(self._by_com) >= _MODEL_CACHE:
                 self._by_com.pop(next(iter(self._by_com)))
         self._by_com[key] = base  # most recent last
         m = copy.copy(base)
-        m.pair_friction[:] = sim_model.pair_friction(cfg, friction_scale)
+        m.pair_friction[:] = (sim_model.shape_pair_friction(cfg, key, friction_scale) if shaped
+                              else sim_model.pair_friction(cfg, friction_scale))
         return m
 
     def close(self):
@@ -517,7 +510,7 @@ class CEngine:
         d.qpos[:3] = (pose[0], pose[1], hz)
         d.qpos[3:7] = (np.cos(pose[2] / 2), 0.0, 0.0, np.sin(pose[2] / 2))
         d.mocap_pos[0] = path0
-        state = np.empty(self._nstate)
+        state = np.empty(mujoco.mj_stateSize(m, self._spec))  # a shape's model has its own size
         mujoco.mj_getState(m, d, state, self._spec)
         return state
 
@@ -565,18 +558,6 @@ class CEngine:
         return _finish(self.cfg, poses, final_qpos, np.asarray(noise.obs, np.float64), worst)
 
 
-    def _shape_model(self, row, friction_scale, n_parts: int) -> mujoco.MjModel:
-        key = tuple(float(c) for c in row)
-        base = self._by_com.pop(key, None)
-        if base is None:
-            base = sim_model.shape_model(self.cfg, key)
-            if len(self._by_com) >= _MODEL_CACHE:
-                self._by_com.pop(next(iter(self._by_com)))
-        self._by_com[key] = base
-        m = copy.copy(base)
-        m.pair_friction[:] = sim_model.shape_pair_friction(self.cfg, row, friction_scale, n_parts)
-        return m
-
     def _push_shapes(self, poses, angles, rows, noise: PushNoise, offsets) -> PushResult:
         """`push` of shape rows [B, 22] (`sim.shapes`): one rollout per structure and chunk."""
         from sim import shapes as sh
@@ -588,40 +569,26 @@ class CEngine:
         fscale = np.asarray(noise.friction_scale, np.float64)
         b = len(rows)
         final_qpos, worst = np.empty((b, 7)), np.empty((b, 2))
-        groups: dict[tuple[int, ...], list[int]] = {}
-        for i, r in enumerate(rows):
-            groups.setdefault(sh.signature(r), []).append(i)
-        if not hasattr(self, "_shape_datas"):
-            self._shape_datas = {}
         hz = sh.row_hz(rows)
-        for sig, idx in groups.items():
+        for sig, idx in sh.by_structure(rows).items():
             for lo in range(0, len(idx), self.chunk):
                 part = idx[lo:lo + self.chunk]
-                models = [self._shape_model(rows[i], fscale[i], len(sig)) for i in part]
+                models = [self._model(rows[i], fscale[i]) for i in part]
                 if sig not in self._shape_datas:
                     self._shape_datas[sig] = [mujoco.MjData(models[0]) for _ in range(self.nthread)]
                 datas = self._shape_datas[sig]
-                nstate = mujoco.mj_stateSize(models[0], self._spec)
                 controls = [shape_pusher_path(self.cfg, angles[i] - poses[i, 2], line[i], rows[i]) for i in part]
-                states = []
-                for m, i, path in zip(models, part, controls):
-                    mujoco.mj_resetData(m, datas[0])
-                    datas[0].qpos[:3] = (0.0, 0.0, hz[i])
-                    datas[0].qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
-                    datas[0].mocap_pos[0] = path[0]
-                    st = np.empty(nstate)
-                    mujoco.mj_getState(m, datas[0], st, self._spec)
-                    states.append(st)
+                initial = np.stack([self._initial_state(m, datas[0], _ORIGIN, path[0], hz[i])
+                                    for m, i, path in zip(models, part, controls)])
                 control = np.stack(controls)
-                state = np.empty((len(part), control.shape[1], nstate))
-                self._rollout.rollout(models, datas, np.stack(states), control,
+                state = np.empty((len(part), control.shape[1], initial.shape[1]))
+                self._rollout.rollout(models, datas, initial, control,
                                       control_spec=mujoco.mjtState.mjSTATE_MOCAP_POS, nstep=control.shape[1],
                                       state=state)
                 final_qpos[part] = state[:, -1, 1:8]
                 tilt, lift = _tilt_and_lift(self.cfg, state[:, :, 1:8], hz[part, None])
                 worst[part, 0], worst[part, 1] = tilt.max(axis=1), lift.max(axis=1)
         return _finish(self.cfg, poses, final_qpos, np.asarray(noise.obs, np.float64), worst)
-
 
 def block_frame_outcome(start, end):
     """Block-frame displacement (dx, dy, dyaw) [..., 3] from world poses start, end [..., 3]."""

@@ -417,8 +417,22 @@ def row_hz(rows) -> np.ndarray:
 
 def signature(row) -> tuple[int, ...]:
     """The vertex counts of a shape row's convex parts: rows with equal signatures compile to MJX
-    models of one structure (one jitted push, vmapped over their geometry)."""
-    return tuple(len(p) for p in shape_from_row(row).parts())
+    models of one structure (one jitted push, vmapped over their geometry). Cached per outline
+    (every push of an object asks)."""
+    return _signature(tuple(float(v) for v in np.asarray(row, np.float64)[SHAPE_PROPERTIES]))
+
+
+@functools.lru_cache(maxsize=4096)
+def _signature(properties: tuple[float, ...]) -> tuple[int, ...]:
+    return tuple(len(p) for p in shape_from_row(properties).parts())
+
+
+def by_structure(rows) -> dict[tuple[int, ...], list[int]]:
+    """The indices of shape rows [B, 22] grouped by `signature`, in order of first appearance."""
+    groups: dict[tuple[int, ...], list[int]] = {}
+    for i, r in enumerate(rows):
+        groups.setdefault(signature(r), []).append(i)
+    return groups
 
 
 def check_shape_rows(rows, where: str = "objects") -> np.ndarray:
