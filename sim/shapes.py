@@ -219,13 +219,10 @@ def contains(v, points) -> np.ndarray:
 
 def boundary_distance(v, points) -> np.ndarray:
     """Distance [...] from points [..., 2] to the polygon's outline v [n, 2]."""
+    from sim.tables import segment_distance
+
     v = np.asarray(v, np.float64)
-    p = np.asarray(points, np.float64)[..., None, :]
-    a, b = v, np.roll(v, -1, axis=0)
-    ab = b - a
-    t = np.clip(np.sum((p - a) * ab, axis=-1) / np.sum(ab * ab, axis=-1), 0.0, 1.0)
-    d = p - (a + t[..., None] * ab)
-    return np.sqrt(np.min(np.sum(d * d, axis=-1), axis=-1))
+    return segment_distance(points, v, np.roll(v, -1, axis=0))
 
 
 def sample_in_polygon(v, rng: np.random.Generator, n: int) -> np.ndarray:

@@ -60,6 +60,19 @@ def yaw_error(yaw, goal_yaw: float, symmetry: float):
     return xp.abs(d)
 
 
+def segment_distance(points, starts, ends) -> np.ndarray:
+    """[...] distance [m] from points [..., 2] to the nearest of E segments starts [E, 2] -> ends
+    [E, 2] (numpy): a table's edges (`Table.edge_distance`) or a shape's outline
+    (`sim.shapes.boundary_distance`)."""
+    pts = np.asarray(points, np.float64)
+    flat = pts.reshape(-1, 2)
+    p = np.asarray(starts, np.float64)
+    e = np.asarray(ends, np.float64) - p
+    t = np.clip(np.einsum("nek,ek->ne", flat[:, None] - p[None], e) / np.sum(e * e, 1), 0.0, 1.0)
+    proj = p[None] + t[..., None] * e[None]
+    return np.min(np.linalg.norm(flat[:, None] - proj, axis=-1), axis=1).reshape(pts.shape[:-1])
+
+
 class TableError(ValueError):
     """A table file or definition is invalid; the message names the field."""
 
@@ -115,13 +128,8 @@ class Table:
     def edge_distance(self, xy) -> np.ndarray:
         """[...] distance [m] from points [..., 2] to the nearest edge of the table's polygons and
         holes (numpy only; `sim.falls.near_edge_pushes` reads it)."""
-        pts = np.asarray(xy, np.float64)
-        flat = pts.reshape(-1, 2)
         edges, _, _ = self._edges()
-        p, e = edges[:, :2], edges[:, 2:] - edges[:, :2]
-        t = np.clip(np.einsum("nek,ek->ne", flat[:, None] - p[None], e) / np.sum(e * e, 1), 0.0, 1.0)
-        proj = p[None] + t[..., None] * e[None]
-        return np.min(np.linalg.norm(flat[:, None] - proj, axis=-1), axis=1).reshape(pts.shape[:-1])
+        return segment_distance(xy, edges[:, :2], edges[:, 2:])
 
     def goal_distance(self, xy):
         xp = array_module(xy)
