@@ -125,16 +125,15 @@ def generate(
     engine = resolve_backend(backend)
     coms, angles = sample_problem(cfg, n_objects, n_pushes, seed)
     shapes = cfg.shapes is not None
-    com_cols, prop_cols, dyn_cols = ((sim_shapes.SHAPE_COM, sim_shapes.SHAPE_PROPERTIES, sim_shapes.SHAPE_DYNAMICS)
-                                     if shapes else (sim_objects.COM, sim_objects.PROPERTIES, sim_objects.DYNAMICS))
+    layout = sim_objects.row_layout(cfg)
     if per_shape != 1 and not shapes:
         raise ValueError(f"per_shape applies to the shape family only, got {per_shape} for a box config")
     if shapes:
         objects = sim_shapes.sample_shapes(cfg, n_objects, seed, per_shape=per_shape)
-        coms = objects[:, com_cols].astype(np.float32)
+        coms = objects[:, layout.com].astype(np.float32)
     elif cfg.family is not None:  # a family samples whole objects (the single-block COM draw is kept as it was)
         objects = sim_objects.sample_objects(cfg, n_objects, seed)
-        coms = objects[:, com_cols].astype(np.float32)
+        coms = objects[:, layout.com].astype(np.float32)
     else:
         objects = sim_objects.object_rows(cfg, coms)
     total = n_objects * n_pushes
@@ -190,8 +189,8 @@ def generate(
         outcomes=outcomes.reshape(n_objects, n_pushes, 3),
         valid=valid.reshape(n_objects, n_pushes),
         coms=coms,
-        properties=objects[:, prop_cols].astype(np.float32),
-        dynamics=objects[:, dyn_cols].astype(np.float32),
+        properties=objects[:, layout.properties].astype(np.float32),
+        dynamics=objects[:, layout.dynamics].astype(np.float32),
         offsets=None if offsets is None else np.where(ok, offsets, 0.0).astype(np.float32),
         config=config,
     )

@@ -12,8 +12,11 @@ presets) or object rows [B, 7] (`sim.push`). `sample_objects` draws rows from a 
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
+from sim import shapes as sim_shapes
 from sim.config import ConfigError, SimConfig
 
 OBJECT_FIELDS = ("hx", "hy", "hz", "com_x", "com_y", "friction", "mass")
@@ -23,6 +26,27 @@ PROPERTIES = slice(0, 3)
 COM = slice(3, 5)
 DYNAMICS = slice(5, 7)
 HIDDEN = slice(3, 7)
+
+
+class RowLayout(NamedTuple):
+    """Where the rows of one kind of object keep their values (`row_layout`)."""
+
+    dim: int  # row width
+    properties: slice  # observable: the models' x
+    com: slice  # hidden COM (x, y) [m]
+    dynamics: slice  # hidden (friction, mass)
+    hidden: slice  # COM then dynamics: what a full particle filter estimates
+
+
+BOX_ROWS = RowLayout(OBJECT_DIM, PROPERTIES, COM, DYNAMICS, HIDDEN)
+SHAPE_ROWS = RowLayout(sim_shapes.SHAPE_ROW_DIM, sim_shapes.SHAPE_PROPERTIES, sim_shapes.SHAPE_COM,
+                       sim_shapes.SHAPE_DYNAMICS, sim_shapes.SHAPE_HIDDEN)
+
+
+def row_layout(cfg: SimConfig) -> RowLayout:
+    """The layout of a config's object rows: shape rows [22] (`sim.shapes`) for a shape family,
+    else the box rows [7] of this module."""
+    return SHAPE_ROWS if cfg.shapes is not None else BOX_ROWS
 
 
 def object_rows(cfg: SimConfig, coms, properties=None, dynamics=None) -> np.ndarray:
@@ -88,9 +112,7 @@ def sample_objects(cfg: SimConfig, n: int, seed) -> np.ndarray:
     [n, SHAPE_ROW_DIM] (`sim.shapes.sample_shapes`). Seeded by `seed` alone (an int >= 0 or a
     sequence of them)."""
     if cfg.shapes is not None:  # extruded polygons: shape rows (`sim.shapes`)
-        from sim.shapes import sample_shapes
-
-        return sample_shapes(cfg, n, seed)
+        return sim_shapes.sample_shapes(cfg, n, seed)
     rng = np.random.default_rng([*np.atleast_1d(np.asarray(seed, np.int64)).tolist(), 0x0B1EC7])
     if cfg.family is None:
         half = np.broadcast_to(np.asarray(cfg.block.half), (n, 3))

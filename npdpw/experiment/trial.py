@@ -142,14 +142,15 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
 
     from sim import shapes as sim_shapes
 
-    obj = None
+    from sim.objects import row_layout
+
+    obj = layout = None
     if isinstance(com_range, SimConfig):
         if com_range.family is not None or com_range.shapes is not None:
-            obj = trial_object(config.seed, spec.table, spec.trial, com_range)
+            obj, layout = trial_object(config.seed, spec.table, spec.trial, com_range), row_layout(com_range)
         com_range = com_range.com_range
     shaped = obj is not None and sim_shapes.is_shape_rows(obj)
-    com = (trial_com(config.seed, spec.table, spec.trial, com_range) if obj is None
-           else obj[sim_shapes.SHAPE_COM] if shaped else obj[3:5])
+    com = trial_com(config.seed, spec.table, spec.trial, com_range) if obj is None else obj[layout.com]
     truth = com if obj is None else obj
     pose = np.asarray(table.start, np.float64)
     # the true block's: what its yaw counts modulo

@@ -55,13 +55,12 @@ def object_properties(sim: SimConfig, true_object) -> jax.Array | None:
     (`sim.shapes`); None (the training mean) for a single block."""
     if sim.family is None and sim.shapes is None:
         return None
-    dim, cols = ((sim_shapes.SHAPE_ROW_DIM, sim_shapes.SHAPE_PROPERTIES) if sim.shapes is not None
-                 else (sim_objects.OBJECT_DIM, sim_objects.PROPERTIES))
+    layout = sim_objects.row_layout(sim)
     row = np.ravel(np.asarray(true_object, np.float64)) if true_object is not None else None
-    if row is None or row.shape != (dim,):
-        raise ValueError(f"an object family's agents need the trial's object row [{dim}] "
+    if row is None or row.shape != (layout.dim,):
+        raise ValueError(f"an object family's agents need the trial's object row [{layout.dim}] "
                          f"(sim.objects, sim.shapes), got {None if row is None else row.shape}")
-    return jnp.asarray(row[cols], jnp.float32)
+    return jnp.asarray(row[layout.properties], jnp.float32)
 
 
 def shape_outline(params):

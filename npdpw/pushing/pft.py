@@ -242,7 +242,7 @@ class PFTAgent:
             if true_com is None:
                 raise ValueError("the oracle needs the true COM")
             hidden = np.ravel(np.asarray(true_com, np.float64))
-            cols = sim_shapes.SHAPE_HIDDEN if self.sim.shapes is not None else sim_objects.HIDDEN
+            cols = sim_objects.row_layout(self.sim).hidden
             coms = jnp.asarray(hidden if x is None else hidden[cols], jnp.float32).reshape(1, -1)
         elif self.centred:  # a uniform block: COM (0, 0); a family's friction and mass at the prior's middle
             coms = jnp.zeros((1, 2), jnp.float32)
