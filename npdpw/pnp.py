@@ -343,7 +343,19 @@ def _masked_mean(h: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
     return jnp.sum(h * m, axis=-2) / jnp.maximum(count, 1.0), count
 
 
-class PNP(nnx.Module):
+class ReadsProperties:
+    """What the PNP and the supervised model share of reading x: a module with a ``config`` (its
+    ``stats`` and ``shape_vertices``) and, for a polygon model, a ``shape_encoder``."""
+
+    def property_input(self, properties: jax.Array) -> jax.Array:
+        """What the networks read of raw properties [..., n_properties]: `property_features`
+        [..., P], or for a polygon model the `ShapeEncoder` embedding [..., shape_embed]."""
+        if self.config.shape_vertices:
+            return self.shape_encoder(properties)
+        return property_features(self.config.stats, properties)
+
+
+class PNP(ReadsProperties, nnx.Module):
     """Encoder q(z | x, D_t) and decoder p(o | a, x, z), all in normalised units.
 
     Call through the pure functions of this module (`encode`, `decode`, ...) rather than directly.
@@ -369,13 +381,6 @@ class PNP(nnx.Module):
             self.cross_attention = nnx.MultiHeadAttention(c.heads, H, decode=False, keep_rngs=False, rngs=rngs)
             decoder_in += H
         self.decoder = MLP([decoder_in] + [H] * c.decoder_layers + [2 * OUTCOME_DIM], rngs=rngs)
-
-    def property_input(self, properties: jax.Array) -> jax.Array:
-        """What the networks read of raw properties [..., n_properties]: `property_features`
-        [..., P], or for a polygon model the `ShapeEncoder` embedding [..., shape_embed]."""
-        if self.config.shape_vertices:
-            return self.shape_encoder(properties)
-        return property_features(self.config.stats, properties)
 
     def _tokens(self, feats: jax.Array, mask: jax.Array, props: jax.Array) -> jax.Array:
         # Zero padded rows so that garbage (NaN, inf) in them cannot leak through 0 * x.

@@ -36,6 +36,7 @@ from npdpw.pnp import (
     Gaussian,
     InferenceBundle,
     PushBatch,
+    ReadsProperties,
     float32_constant,
     action_feature_dim,
     action_features,
@@ -47,7 +48,6 @@ from npdpw.pnp import (
     make_shape_encoder,
     module_abstract_params,
     normalize_outcome,
-    property_features,
     property_width,
     require_properties,
 )
@@ -94,7 +94,7 @@ class SupervisedConfig:
             )
 
 
-class ObservationModel(nnx.Module):
+class ObservationModel(ReadsProperties, nnx.Module):
     """MLP (cos a, sin a[, normalised offset], normalised COM, normalised x) -> Gaussian over
     normalised outcomes; for a polygon model the ShapeEncoder's embedding in place of normalised x."""
 
@@ -104,13 +104,6 @@ class ObservationModel(nnx.Module):
             self.shape_encoder = make_shape_encoder(config, rngs)
         sizes = [action_feature_dim(config.action_dim) + config.n_hidden + property_width(config)] + [config.hidden] * config.layers + [2 * OUTCOME_DIM]
         self.net = MLP(sizes, rngs=rngs)
-
-    def property_input(self, properties: jax.Array) -> jax.Array:
-        """Raw properties [..., n_properties] -> what the MLP reads: `property_features` [..., P],
-        or the ShapeEncoder's embedding [..., shape_embed] for a polygon model."""
-        if self.config.shape_vertices:
-            return self.shape_encoder(properties)
-        return property_features(self.config.stats, properties)
 
     def __call__(self, com: jax.Array, action: jax.Array, props: jax.Array) -> Gaussian:
         """com [..., H], action features [..., 2 (+1)], props [..., P] (normalised, same leading shape)
