@@ -296,10 +296,15 @@ def dataset_fingerprint(ds) -> str:
     return h.hexdigest()
 
 
+def _config_section(ds, name: str) -> dict:
+    """A section ("sim", "generation") of a dataset's config; {} where it has none."""
+    return (ds.config.get(name) or {}) if isinstance(ds.config, dict) else {}
+
+
 def _has_family(ds) -> bool:
     """Whether a dataset's objects are sampled whole (the box or the shape family: friction and
     mass hidden and varying)."""
-    sim = ds.config.get("sim", {}) if isinstance(ds.config, dict) else {}
+    sim = _config_section(ds, "sim")
     return sim.get("family") is not None or sim.get("shapes") is not None
 
 
@@ -733,7 +738,7 @@ def train_run(
                 shutil.rmtree(os.path.join(out_dir, kind), ignore_errors=True)
     elif resume and any(os.path.exists(os.path.join(out_dir, k)) for k in MODELS):
         raise CheckpointError(f"cannot resume {out_dir}: it has no {DATA_CONFIG}")
-    per_shape = int(((ds.config or {}).get("generation") or {}).get("per_shape", 1)) if isinstance(ds.config, dict) else 1
+    per_shape = int(_config_section(ds, "generation").get("per_shape", 1))
     train_idx, val_idx = split_objects(ds.n_objects, val_fraction, split_seed, group=per_shape)
     os.makedirs(out_dir, exist_ok=True)
     _write_json(dc_path, {**info, "sim_config": ds.config, "train_objects": train_idx.tolist(), "val_objects": val_idx.tolist()})
