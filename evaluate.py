@@ -237,6 +237,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="worker processes, each pinned to its share of the cores; 0: in this process "
                         "(default: 2 for the quick preset on a machine with 2+ cores, else 0)")
     p.add_argument("--ray", metavar="ADDRESS", help="run trials on a Ray cluster (auto: the running one, else a local one)")
+    p.add_argument("--lockstep", type=_int_at_least(0), default=0, metavar="N",
+                   help="run N trials at a time in each process, their searches' model calls as one jitted call "
+                        "per round (records equal the one-at-a-time ones bit for bit, but for their clocks); "
+                        "simulation or paper budgets only (default: 0, one trial at a time)")
     p.add_argument("--trial-timeout", type=_positive_float, metavar="SECONDS",
                    help="with --workers: a trial running longer is failed and its worker killed and replaced "
                         "(count a planner's first compilation, tens of seconds; default: no limit)")
@@ -284,6 +288,9 @@ def run_run(args: argparse.Namespace) -> int:
                             search=dict(args.search) if args.search else None, fall_test=args.fall_test,
                             fall_penalty=args.fall_penalty)
     experiment.check_preset_checkpoint(args.preset, cfg)  # a preset's own models not trained yet: say how
+    if args.lockstep and cfg.budget_unit == "seconds":
+        raise UsageError(f"--lockstep needs simulation budgets: the {args.preset} preset plans in seconds here; "
+                         "add --budget-unit simulations or paper (with --budgets)")
     out = args.out or os.path.join("out", args.preset)
     workers = experiment.default_workers(args.preset) if args.workers is None and not args.ray else (args.workers or 0)
     prepared = experiment.prepare_sweep(cfg, out)  # checkpoint and folder checked before anything is written
@@ -291,11 +298,12 @@ def run_run(args: argparse.Namespace) -> int:
     n = len(cfg.specs())
     print(f"{n} trials ({len(cfg.tables)} tables x {len(cfg.planners)} planners x {len(cfg.budgets)} budgets x "
           f"{cfg.trials}), {len(prepared[2])} already in {out}; "
-          f"{f'{workers} worker processes' if workers else 'Ray' if args.ray else 'in this process'}; "
+          f"{f'{workers} worker processes' if workers else 'Ray' if args.ray else 'in this process'}"
+          f"{f', {args.lockstep} trials in lockstep each' if args.lockstep else ''}; "
           f"{_budget_line(cfg)}", file=sys.stderr)
     outcome = experiment.run_sweep(cfg, out, workers=workers, ray_address=args.ray,
                                    progress=not args.no_progress, retry_failed=args.retry_failed, prepared=prepared,
-                                   trial_timeout=args.trial_timeout)
+                                   trial_timeout=args.trial_timeout, lockstep=args.lockstep)
     figures = [] if args.no_figures else report.write_figures(out, outcome.rows, outcome.records, paired=outcome.paired)
     stream = sys.stderr if args.json else sys.stdout
     print(experiment.summary_markdown(outcome.rows), file=stream, end="")

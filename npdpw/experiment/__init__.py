@@ -56,5 +56,5 @@ from npdpw.experiment.summary import (BOOTSTRAP_RESAMPLES, CLAIM_FIELDS, PAIRED_
 from npdpw.experiment.rejudge import (CENSORED_VARIANTS, REPLAY_TOL, censored_variant, folder_verdicts, rejudge_folder,
                                       replay_pushes)
 from npdpw.experiment.sweep import SweepOutcome, prepare_sweep, run_sweep
-from npdpw.experiment.trial import (TrialContext, World, execute, failed_record, run_trial, support_point, trial_com, trial_key,
+from npdpw.experiment.trial import (TrialContext, World, execute, execute_lockstep, failed_record, run_trial, support_point, trial_com, trial_key,
                                     trial_object)

@@ -47,6 +47,32 @@ class InProcessRunner:
         pass
 
 
+class LockstepRunner:
+    """Trials in this process, ``width`` at a time in lockstep: ``execute_fn(spec_dicts, config)``
+    (`npdpw.experiment.execute_lockstep` with its width bound) yields ``(index, ok, payload)``."""
+
+    def __init__(self, config: dict[str, Any], execute_fn: Callable):
+        self.config, self.execute_fn = config, execute_fn
+
+    def run(self, specs) -> Iterator[tuple[Any, bool, Any]]:
+        specs = list(specs)
+        done = set()
+        try:
+            for i, ok, payload in self.execute_fn([s.to_dict() for s in specs], self.config):
+                done.add(i)
+                yield specs[i], ok, payload
+        except Exception as e:  # noqa: BLE001 - the group itself failed: its unfinished trials did
+            for i, s in enumerate(specs):
+                if i not in done:
+                    yield s, False, error_text(e)
+
+    def close(self):
+        pass
+
+
+LOCKSTEP_CHUNK = 4  # a pool worker in lockstep is sent this many groups' worth of trials at once
+
+
 def core_shares(workers: int, cores: list[int] | None = None) -> list[list[int]]:
     """Split the usable cores into ``workers`` disjoint shares (round-robin when there are more
     workers than cores: then shares repeat)."""
@@ -88,6 +114,21 @@ def _worker_main(cores: list[int], conn) -> None:
         if item is None:
             return
         task_id, spec, config, fn = item  # unpickling fn may import modules: not the trial's time
+        if isinstance(spec, list):  # a lockstep chunk: fn(specs, config) yields (index, ok, payload)
+            try:
+                conn.send(("start", task_id))
+                for i, ok, payload in fn(spec, config):
+                    conn.send(("trial", task_id, i, ok, payload))
+                out = ("done", task_id, True, None)
+            except (EOFError, OSError):
+                return
+            except Exception as e:  # noqa: BLE001 - the group failed: its unfinished trials did
+                out = ("done", task_id, False, error_text(e))
+            try:
+                conn.send(out)
+            except (EOFError, OSError):
+                return
+            continue
         try:
             conn.send(("start", task_id))  # the trial's clock (``trial_timeout``) starts now
             out = ("done", task_id, True, fn(spec, config))
@@ -184,10 +225,15 @@ class PoolRunner:
     the planners of one block share one core at one moment and whatever else loads the machine
     falls on all of them alike; otherwise trials go by what a worker has compiled (`_pick`).
     ``poll_s`` bounds how long the parent sleeps between checks.
+    ``lockstep`` N > 0: a worker is sent ``LOCKSTEP_CHUNK`` x N trials at once (of one (table,
+    planner) where it can) and ``execute_fn(spec_dicts, config)`` runs them N at a time in
+    lockstep, sending each record as its trial finishes; a worker that dies fails the chunk's
+    unfinished trials, and ``trial_timeout`` then bounds the time between two of its records.
     """
 
     def __init__(self, config: dict[str, Any], workers: int, execute_fn: Callable,
-                 trial_timeout: float | None = None, poll_s: float = 0.5, keep_blocks: bool = False):
+                 trial_timeout: float | None = None, poll_s: float = 0.5, keep_blocks: bool = False,
+                 lockstep: int = 0):
         import multiprocessing as mp
 
         if workers < 1:
@@ -196,6 +242,9 @@ class PoolRunner:
             raise ValueError(f"trial_timeout must be > 0 seconds, got {trial_timeout!r}")
         self.config, self.execute_fn = config, execute_fn
         self.trial_timeout, self.poll_s, self.keep_blocks = trial_timeout, poll_s, keep_blocks
+        if lockstep and keep_blocks:
+            raise ValueError("lockstep needs simulation budgets: it cannot keep time-budget blocks together")
+        self.chunk = LOCKSTEP_CHUNK * lockstep if lockstep > 0 else 0
         self.ctx = mp.get_context("spawn")  # never fork a process that has started XLA
         self.shares = core_shares(workers)
         self.workers: list[_Worker | None] = [None] * workers
@@ -255,12 +304,18 @@ class PoolRunner:
                 else:
                     s = pending.pop(_pick(pending, [x.seen for x in self.workers], i))
                 w.seen.add((s.table, s.planner))
+                if self.chunk:  # a lockstep chunk: more of the same (table, planner), then any
+                    s = [s]
+                    while pending and len(s) < self.chunk:
+                        k = next((k for k, x in enumerate(pending) if (x.table, x.planner) == (s[0].table, s[0].planner)), 0)
+                        s.append(pending.pop(k))
                 # until the worker says it started the trial (a new worker first starts Python and
                 # imports), the limit is generous; from then on it is ``trial_timeout``
-                w.task = [next_id, s, time.monotonic() + max(self.trial_timeout or 0.0, STARTUP_GRACE_S)]
+                w.task = [next_id, s, time.monotonic() + max(self.trial_timeout or 0.0, STARTUP_GRACE_S), set()]
                 next_id += 1
+                payload = [x.to_dict() for x in s] if self.chunk else s.to_dict()
                 try:
-                    w.conn.send((w.task[0], s.to_dict(), self.config, self.execute_fn))
+                    w.conn.send((w.task[0], payload, self.config, self.execute_fn))
                 except Exception:  # noqa: BLE001 - a dead worker: found below, its trial failed
                     pass
             timeout = self.poll_s
@@ -286,29 +341,47 @@ class PoolRunner:
                     elif msg[0] == "start":
                         if self.trial_timeout is not None:
                             w.task[2] = time.monotonic() + self.trial_timeout
+                    elif msg[0] == "trial":  # one record of a lockstep chunk
+                        w.task[3].add(msg[2])
+                        if self.trial_timeout is not None:
+                            w.task[2] = time.monotonic() + self.trial_timeout
+                        yield w.task[1][msg[2]], bool(msg[3]), msg[4]
                     else:
-                        s = w.task[1]
+                        s, finished = w.task[1], w.task[3]
                         w.task = None
-                        yield s, bool(msg[2]), msg[3]
+                        if not self.chunk:
+                            yield s, bool(msg[2]), msg[3]
+                        else:  # the chunk ended; a group that failed failed its unfinished trials
+                            for k in range(len(s)):
+                                if k not in finished:
+                                    yield s[k], False, msg[3] or "the lockstep group ended without this trial's record"
                 if lost or not w.proc.is_alive():
                     code = w.proc.exitcode
                     if w.task is not None:
-                        s = w.task[1]
+                        lost_specs = self._unfinished(w.task)
                         w.task = None
                         self._replace(i)
                         how = f"exited with code {code}" if code is not None else "sent an unreadable message"
-                        yield s, False, f"WorkerDied: worker {i} {how} during the trial (replaced)"
+                        for s in lost_specs:
+                            yield s, False, f"WorkerDied: worker {i} {how} during the trial (replaced)"
                     else:
                         self._replace(i)
             if self.trial_timeout is not None:
                 now = time.monotonic()
                 for i, w in enumerate(self.workers):
                     if w.task is not None and now >= w.task[2]:
-                        s = w.task[1]
+                        lost_specs = self._unfinished(w.task)
                         w.task = None
                         self._replace(i)
-                        yield s, False, (f"TrialTimeout: the trial ran over {self.trial_timeout:g} s; "
-                                         f"worker {i} was killed and replaced")
+                        for s in lost_specs:
+                            yield s, False, (f"TrialTimeout: the trial ran over {self.trial_timeout:g} s; "
+                                             f"worker {i} was killed and replaced")
+
+    def _unfinished(self, task: list) -> list:
+        """The trials of a worker's task in flight that have no record yet."""
+        if not self.chunk:
+            return [task[1]]
+        return [s for k, s in enumerate(task[1]) if k not in task[3]]
 
     def close(self):
         for w in self.workers:
@@ -324,6 +397,11 @@ class PoolRunner:
 
 
 def _ray_execute(execute_fn, spec, config):
+    if isinstance(spec, list):  # a lockstep group: a list of (index, ok, payload)
+        try:
+            return True, list(execute_fn(spec, config))
+        except Exception as e:  # noqa: BLE001
+            return False, error_text(e)
     try:
         return True, execute_fn(spec, config)
     except Exception as e:  # noqa: BLE001
@@ -333,15 +411,17 @@ def _ray_execute(execute_fn, spec, config):
 class RayRunner:
     """Trials as Ray tasks (``address``: a cluster address, or "auto": the running cluster, else a
     new local one). Each task asks for ``cpus_per_trial`` CPUs; a Ray worker process keeps its
-    models and compiled agents across the tasks it runs. Needs the ``ray`` extra."""
+    models and compiled agents across the tasks it runs. Needs the ``ray`` extra. ``lockstep`` N > 0:
+    a task is a lockstep group of N trials (``execute_fn(spec_dicts, config)``, as `PoolRunner`)."""
 
-    def __init__(self, config: dict[str, Any], address: str, execute_fn: Callable, cpus_per_trial: int = 1):
+    def __init__(self, config: dict[str, Any], address: str, execute_fn: Callable, cpus_per_trial: int = 1,
+                 lockstep: int = 0):
         try:
             import ray
         except ImportError:
             raise ValueError("--ray needs Ray: pip install -e '.[ray]'") from None
         self.ray = ray
-        self.config, self.execute_fn = config, execute_fn
+        self.config, self.execute_fn, self.lockstep = config, execute_fn, lockstep
         env = {"env_vars": {k: v for k, v in worker_env(list(range(cpus_per_trial))).items()
                             if v and k != "NPDPW_WORKER_CORES"}}
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -363,7 +443,12 @@ class RayRunner:
 
     def run(self, specs) -> Iterator[tuple[Any, bool, Any]]:
         ray = self.ray
-        refs = {self.remote.remote(self.execute_fn, s.to_dict(), self.config): s for s in specs}
+        specs = list(specs)
+        if self.lockstep:
+            groups = [specs[k:k + self.lockstep] for k in range(0, len(specs), self.lockstep)]
+            refs = {self.remote.remote(self.execute_fn, [s.to_dict() for s in g], self.config): g for g in groups}
+        else:
+            refs = {self.remote.remote(self.execute_fn, s.to_dict(), self.config): s for s in specs}
         while refs:
             done, _ = ray.wait(list(refs), num_returns=1)
             for ref in done:
@@ -372,7 +457,12 @@ class RayRunner:
                     ok, payload = ray.get(ref)
                 except Exception as e:  # noqa: BLE001 - the worker died or Ray failed the task
                     ok, payload = False, error_text(e)
-                yield s, ok, payload
+                if not self.lockstep:
+                    yield s, ok, payload
+                    continue
+                got = {i: (o, p) for i, o, p in payload} if ok else {}
+                for k, spec in enumerate(s):
+                    yield (spec, *got[k]) if k in got else (spec, False, payload if not ok else "no record")
 
     def close(self):
         if self._owns:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import sys
 from typing import Any, Callable
 
@@ -10,7 +11,7 @@ from npdpw.experiment import runners
 from npdpw.experiment.config import ExperimentConfig, TrialSpec
 from npdpw.experiment.folder import ResultsFolder, config_document, latest_by_trial
 from npdpw.experiment.summary import claim_verdicts, paired_differences, summarize, write_summary
-from npdpw.experiment.trial import execute, failed_record
+from npdpw.experiment.trial import execute, execute_lockstep, failed_record
 
 
 @dataclasses.dataclass
@@ -37,7 +38,8 @@ def prepare_sweep(config: ExperimentConfig, out: str) -> tuple[ResultsFolder, di
 
 def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_address: str | None = None,
               progress: bool = True, retry_failed: bool = False, execute_fn: Callable | None = None,
-              prepared: tuple | None = None, trial_timeout: float | None = None) -> SweepOutcome:
+              prepared: tuple | None = None, trial_timeout: float | None = None,
+              lockstep: int = 0) -> SweepOutcome:
     """Run the trials of ``config`` not yet in folder ``out``; return the folder's summary.
 
     ``workers`` 0 runs in this process, N > 0 on N pinned worker processes; ``ray_address`` runs on
@@ -48,6 +50,9 @@ def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_addre
     At time budgets (``budget_unit`` "seconds") the trials run block by block, each block's
     planners back to back on one worker (`runners.block_order`, ``keep_blocks``), so that load
     falls on all planners alike; other budgets do not depend on load and go by compilation.
+    ``lockstep`` N > 0 (simulation or paper budgets): each process runs N trials at a time in
+    lockstep (`npdpw.experiment.execute_lockstep`; ``execute_fn`` is then such a function of a list
+    of specs); the records are the one-at-a-time ones bit for bit but for their clocks.
     """
     if trial_timeout is not None and (workers <= 0 or ray_address):
         raise ValueError("a trial timeout needs worker processes (--workers N with N >= 1, not --ray)")
@@ -55,16 +60,23 @@ def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_addre
     latest = latest_by_trial(records)
     todo = [s for s in config.specs() if s.key not in latest or (retry_failed and latest[s.key].get("failed"))]
     fair = config.budget_unit == "seconds"  # time budgets: each block's planners back to back (`block_order`)
+    if lockstep < 0:
+        raise ValueError(f"lockstep must be >= 0 trials, got {lockstep}")
+    if lockstep and fair:
+        raise ValueError("lockstep needs simulation budgets (--budget-unit simulations or paper), not seconds")
     if fair:
         todo = runners.block_order(todo, config.planners)
     skipped = len(config.specs()) - len(todo)
     runner = None
     if todo:  # before anything is written: a Ray that cannot start is bad input
-        fn = execute_fn or execute
+        fn = execute_fn or (functools.partial(execute_lockstep, width=lockstep) if lockstep else execute)
         if ray_address:
-            runner = runners.RayRunner(config.to_dict(), ray_address, fn)
+            runner = runners.RayRunner(config.to_dict(), ray_address, fn, lockstep=lockstep)
         elif workers > 0:
-            runner = runners.PoolRunner(config.to_dict(), workers, fn, trial_timeout, keep_blocks=fair)
+            runner = runners.PoolRunner(config.to_dict(), workers, fn, trial_timeout, keep_blocks=fair,
+                                        lockstep=lockstep)
+        elif lockstep:
+            runner = runners.LockstepRunner(config.to_dict(), fn)
         else:
             runner = runners.InProcessRunner(config.to_dict(), fn)
     failed = ran = 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 import zlib
@@ -248,12 +249,15 @@ class TrialContext:
         self.models = pushing.load_models(config.checkpoint)
         self.tables = config.tables_by_name
         self.world = World(self.models.sim, config.engine)
+        self._worlds: dict[int, World] = {}  # lockstep slots' own worlds (slot 0 is ``world``)
         self._agents: dict[tuple, Any] = {}
 
-    def agent(self, spec: TrialSpec):
+    def agent(self, spec: TrialSpec, slot: int = 0):
+        """The agent of ``spec``'s (table, planner, budget); lockstep slots (`execute_lockstep`)
+        each keep their own, as an agent holds its trial's state between pushes."""
         from npdpw import pushing
 
-        k = (spec.table, spec.planner, spec.budget)
+        k = (spec.table, spec.planner, spec.budget) + ((slot,) if slot else ())
         if k not in self._agents:
             table = self.tables[spec.table]
             dpw, rollout = pushing.search_settings(self.config.search)
@@ -261,20 +265,27 @@ class TrialContext:
             self._agents[k] = pushing.make_agent(spec.planner, table, self.models, dpw=dpw, **rollout)
         return self._agents[k]
 
-    def run(self, spec: TrialSpec) -> dict[str, Any]:
-        return run_trial(spec, self.agent(spec), self.world, self.tables[spec.table], self.config, self.models.sim)
+    def run(self, spec: TrialSpec, slot: int = 0) -> dict[str, Any]:
+        """One trial's record; ``slot`` > 0: with that lockstep slot's own agent and world."""
+        if slot and slot not in self._worlds:
+            self._worlds[slot] = World(self.models.sim, self.config.engine)
+        world = self._worlds[slot] if slot else self.world
+        return run_trial(spec, self.agent(spec, slot), world, self.tables[spec.table], self.config, self.models.sim)
 
     def close(self) -> None:
-        """Release the world's engine and drop the agents."""
+        """Release the worlds' engines and drop the agents."""
         self.world.close()
+        for w in self._worlds.values():
+            w.close()
+        self._worlds.clear()
         self._agents.clear()
 
 
 _CONTEXTS: dict[str, TrialContext] = {}
 
 
-def execute(spec: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
-    """Run one trial from plain dicts (what workers receive), with a per-process `TrialContext`."""
+def _context(config: dict[str, Any]) -> TrialContext:
+    """This process's `TrialContext` of a sweep's config (plain dict), made once."""
     cfg = ExperimentConfig.from_dict(config)
     k = json.dumps(cfg.to_dict(), sort_keys=True)
     if k not in _CONTEXTS:
@@ -285,5 +296,32 @@ def execute(spec: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
             ctx.close()
         _CONTEXTS.clear()
         _CONTEXTS[k] = TrialContext(cfg)
-    return _CONTEXTS[k].run(TrialSpec(**spec))
+    return _CONTEXTS[k]
+
+
+def execute(spec: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
+    """Run one trial from plain dicts (what workers receive), with a per-process `TrialContext`."""
+    return _context(config).run(TrialSpec(**spec))
+
+
+def execute_lockstep(specs: list[dict[str, Any]], config: dict[str, Any], width: int):
+    """Run trials (plain dicts) ``width`` at a time in lockstep (`npdpw.search.lockstep`): their
+    searches' model calls go together, each equal bit for bit to the call made alone, so every
+    record equals its one-at-a-time record but for the clocks (``plan_time``, ``wall_time``,
+    ``reset_s``, ``trial_s``: a lockstep trial's clocks run while the others' work runs too).
+    Yields ``(index in specs, ok, record or error text)`` as trials finish. Simulation budgets
+    only: a time budget would buy a search less the others' share of the machine."""
+    from npdpw.experiment.runners import error_text
+    from npdpw.search import lockstep
+
+    ctx = _context(config)
+    if ctx.config.budget_unit == "seconds":
+        raise ValueError("lockstep needs simulation budgets (--budget-unit simulations or paper), not seconds")
+    tasks = [functools.partial(_run_slot, ctx, TrialSpec(**s)) for s in specs]
+    for i, ok, out in lockstep.run_in_lockstep(tasks, width):
+        yield i, ok, out if ok else error_text(out)
+
+
+def _run_slot(ctx: TrialContext, spec: TrialSpec, slot: int) -> dict[str, Any]:
+    return ctx.run(spec, slot + 1)
 

@@ -66,6 +66,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from npdpw.search import lockstep
 from npdpw.search.base import BeliefModel, DPWConfig, Params, PlanResult, PRNGKey, TreeStats
 from npdpw.search.store import BeliefStore, RowStore
 
@@ -303,6 +304,30 @@ class DPWPlanner:
                                     static_argnames="treedef")
         if not callable(getattr(model, "prepare", None)):
             self._prepare = None
+        # The same functions unjitted, for a lockstep group (`npdpw.search.lockstep`): it maps
+        # them over the searches that call them with one signature in one jitted call.
+        try:
+            hash(model)
+            ident = model
+        except TypeError:
+            ident = id(self)
+        self._impls = (("expand", ident, num), functools.partial(_expand_impl, model=model, num=num),
+                       ("propose", ident, num), functools.partial(_propose_impl, model=model, num=num),
+                       ("prepare", ident), functools.partial(_prepare_impl, model=model))
+
+    def lockstep_fns(self, group) -> tuple:
+        """(expand, propose, prepare or None) with the signatures of ``_expand`` / ``_propose`` /
+        ``_prepare``, whose calls go to ``group`` (a `npdpw.search.lockstep.Group`)."""
+        ke, fe, kp, fp, kq, fq = self._impls
+
+        def bind(key, impl, direct):
+            def call(params, *args, treedef):
+                return group.call((*key, treedef), functools.partial(impl, treedef=treedef), params, *args,
+                                  direct=functools.partial(direct, treedef=treedef))
+            return call
+
+        return (bind(ke, fe, self._expand), bind(kp, fp, self._propose),
+                None if self._prepare is None else bind(kq, fq, self._prepare))
 
     def buckets(self) -> list[int]:
         """Padded batch sizes the model is called with (each compiles once)."""
@@ -334,6 +359,8 @@ class DPWPlanner:
         """Search from ``belief`` (pytree, leaves without batch axis) and return a `PlanResult`."""
         # The tree is many small lists: Python's cyclic GC would rescan them all repeatedly
         # (pauses of tens of ms on big trees). Nothing in it forms cycles, so pause GC.
+        if lockstep.current() is not None:  # its runner pauses GC for all its threads at once
+            return _search(self, params, key, belief)
         enabled = gc.isenabled()
         gc.disable()
         try:
@@ -436,8 +463,12 @@ class _Search:
         self.merge = cfg.merge_repeated_observations
         self.depth_value = cfg.value_at_depth_limit
         self.normalize = cfg.normalize_q
-        self.expand_fn, self.propose_fn = planner._expand, planner._propose
-        self.prepare_fn = prepare_fn = planner._prepare
+        group = lockstep.current()
+        if group is None:
+            self.expand_fn, self.propose_fn, prepare_fn = planner._expand, planner._propose, planner._prepare
+        else:  # calls go with the other searches' of its lockstep group (results the same, bit for bit)
+            self.expand_fn, self.propose_fn, prepare_fn = planner.lockstep_fns(group)
+        self.prepare_fn = prepare_fn
 
         root_leaves, treedef = _root_leaves(belief)
         self.treedef = treedef

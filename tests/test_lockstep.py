@@ -1,0 +1,141 @@
+"""Lockstep evaluation (issue 29): N trials' searches in one process, their model calls as one
+jitted ``lax.map`` per signature, each member's result the call made alone bit for bit.
+
+The end-to-end check replays committed trials (docs/paper_equiv_cal_seed0, the paper preset at
+paper budget 0.5 s in the MuJoCo C world, as tests/test_offset_planners.py does one at a time)
+four at a time in lockstep, NPT-DPW and PFT-DPW(10) side by side: every push must be the
+committed one. The group is also tested on its own: shapes that differ, parameters shared or per
+member, a failing call, members that leave.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from npdpw import experiment as ex
+from npdpw import pushing
+from npdpw.experiment import runners
+from npdpw.search import lockstep
+
+COMMITTED = os.path.join(os.path.dirname(__file__), "..", "docs", "paper_equiv_cal_seed0")
+# (table, planner, trial): two planners, so one dispatch holds calls of two signatures
+TRIALS = [("strip", "pft10", 0), ("strip", "npt", 5), ("strip", "npt", 1), ("strip", "pft10", 2)]
+CLOCKS = ("plan_time", "wall_time", "reset_s", "trial_s")
+
+
+def test_lockstep_trials_push_the_committed_pushes_bit_for_bit(monkeypatch):
+    monkeypatch.setattr(pushing, "use_sync_dispatch", lambda: None)  # no process-wide JAX setting
+    with open(os.path.join(COMMITTED, "results.jsonl")) as f:
+        committed = {ex.record_key(r): r for r in map(json.loads, f)}
+    with open(os.path.join(COMMITTED, "config.json")) as f:
+        cfg = ex.ExperimentConfig.from_dict(json.load(f)["experiment"])
+    cfg = cfg.replace(tables=("strip",), planners=("npt", "pft10"), budgets=(0.5,))
+    specs = [ex.TrialSpec(t, p, 0.5, i).to_dict() for t, p, i in TRIALS]
+    try:
+        out = list(ex.execute_lockstep(specs, cfg.to_dict(), width=4))
+    finally:
+        for ctx in ex.trial._CONTEXTS.values():
+            ctx.close()
+        ex.trial._CONTEXTS.clear()
+    assert sorted(i for i, _, _ in out) == [0, 1, 2, 3]
+    for i, ok, rec in out:
+        assert ok, rec
+        old = committed[(*TRIALS[i][:2], 0.5, TRIALS[i][2])]
+        assert rec["actions"] == old["actions"] and rec["poses"] == old["poses"], TRIALS[i]
+        assert rec["simulations"] == old["simulations"] and rec["tree"] == old["tree"]
+        assert {k: v for k, v in rec.items() if k not in CLOCKS} == {k: v for k, v in old.items() if k not in CLOCKS}
+
+
+def _affine(params, x, k):
+    """A model call: params (w [3, 3], b [3]) applied to x [B, 3], plus noise from key k."""
+    w, b = params
+    return x @ w + b + jax.random.normal(k, x.shape)
+
+
+def test_group_maps_members_exactly_with_shared_and_own_parameters():
+    g = lockstep.Group()
+    w = jnp.arange(9.0).reshape(3, 3) / 7
+    rng = np.random.default_rng(0)
+    xs = [rng.normal(size=(b, 3)).astype(np.float32) for b in (4, 4, 4, 2, 4)]
+    bs = [jnp.full(3, 0.1 * i) for i in range(5)]  # per member: mapped, the shared w closed over
+    keys = [jax.random.key(i, impl="unsafe_rbg") for i in range(5)]
+    alone = jax.jit(_affine)
+    want = [np.asarray(alone((w, bs[i]), xs[i], keys[i])) for i in range(5)]
+    got = {}
+
+    def task(i, slot):
+        got[i] = lockstep.current().call(("affine",), _affine, (w, bs[i]), xs[i], keys[i])
+        return i
+
+    out = list(lockstep.run_in_lockstep([lambda s, i=i: task(i, s) for i in range(5)], 5, g))
+    assert sorted(i for i, ok, _ in out if ok) == list(range(5))
+    for i in range(5):
+        np.testing.assert_array_equal(got[i], want[i])
+    st = g.stats()
+    assert st["dispatches"] == 1 and st["calls"] == 2 and st["members"] == 5  # [4, 3]: 4 of B=4, 1 of B=2
+    assert st["padded"] == 0  # 4 members of one signature: a power of two
+
+
+def test_a_failing_call_fails_its_members_only_and_members_may_leave_early():
+    g = lockstep.Group()
+
+    def bad(params, x):
+        raise ValueError("bad call")
+
+    def task(i, slot):
+        grp = lockstep.current()
+        if i == 0:
+            return "left"  # leaves at once: nobody waits for it
+        if i == 1:
+            return grp.call(("bad",), bad, None, np.zeros(2, np.float32))
+        for _ in range(3):
+            y = grp.call(("ok",), lambda p, x: x + 1, None, np.zeros(2, np.float32))
+        return float(y[0])
+
+    out = {i: (ok, r) for i, ok, r in lockstep.run_in_lockstep([lambda s, i=i: task(i, s) for i in range(4)], 4, g)}
+    assert out[0] == (True, "left")
+    assert not out[1][0] and isinstance(out[1][1], ValueError)
+    assert out[2] == (True, 1.0) and out[3] == (True, 1.0)
+    assert lockstep.current() is None and threading.active_count() >= 1
+
+
+def test_the_pool_runs_lockstep_chunks_and_fails_only_a_dead_workers_unfinished_trials(tmp_path):
+    cfg = ex.preset("quick", budget_unit="simulations", budgets=(5,), trials=5, tables=("open",), planners=("greedy",))
+    res = ex.run_sweep(cfg, str(tmp_path / "l"), workers=2, progress=False, execute_fn=scripted_lockstep, lockstep=2)
+    assert res.ran == 5 and res.failed == 1  # trial 3 kills its worker on both attempts
+    recs = {r["trial"]: r for r in res.records}
+    assert sorted(recs) == [0, 1, 2, 3, 4]
+    assert recs[3]["failed"] and "WorkerDied" in recs[3]["error"]
+    assert all(not recs[i]["failed"] and recs[i]["lockstep"] for i in (0, 1, 2, 4))
+    with pytest.raises(ValueError, match="simulation budgets"):
+        ex.run_sweep(ex.preset("quick", budget_unit="seconds", budgets=(0.1,)), str(tmp_path / "s"), lockstep=2)
+
+
+def scripted_lockstep(specs, config):
+    """A lockstep group's function for the pool (importable by name): one record per spec, in
+    reverse order, trial 3 last: it kills its worker once the others' records are sent."""
+    for i in sorted(range(len(specs)), key=lambda i: (specs[i]["trial"] == 3, -i)):
+        s = specs[i]
+        if s["trial"] == 3:
+            os._exit(3)
+        yield i, True, {**s, "budget_unit": "simulations", "seed": 0, "engine": "mujoco", "failed": False,
+                        "progress": 0.5, "fell": False, "goal": False, "tipped": False, "steps": 1,
+                        "simulations": [1], "plan_time": [0.0], "wall_time": [0.0], "lockstep": len(specs)}
+
+
+def test_lockstep_runner_reports_a_group_that_fails_as_its_unfinished_trials():
+    def group(specs, config):
+        yield 0, True, {"ok": 1}
+        raise RuntimeError("group died")
+
+    specs = [ex.TrialSpec("open", "greedy", 5.0, i) for i in range(3)]
+    out = list(runners.LockstepRunner({}, group).run(specs))
+    assert [ok for _, ok, _ in out] == [True, False, False]
+    assert "group died" in out[1][2]
