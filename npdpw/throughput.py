@@ -45,8 +45,10 @@ def measure(make, budgets, plans: int, seed: int = 0, progress=None) -> list[dic
     ``make(budget) -> (agent, belief)`` builds the agent for a budget (compiled, warmed up).
     """
     rows = []
+    rates: dict = {}
     for budget in budgets:
         agent, belief = make(budget)
+        cost = model_cost(agent, belief, agent.planner.config.batch_size, rates)
         sims, model, elapsed, trees = [], [], [], []
         for i in range(plans):
             res = agent.act(jax.random.key(seed * 100_003 + i), belief).plan
@@ -58,13 +60,55 @@ def measure(make, budgets, plans: int, seed: int = 0, progress=None) -> list[dic
                 progress.update(1)
         sims_a, el = np.asarray(sims, float), np.asarray(elapsed)
         tree = (el - np.asarray(model)) / np.maximum(sims_a, 1)
+        per_sim = np.mean([t["prepared"] for t in trees]) / max(float(sims_a.mean()), 1.0)  # encoder calls
+        flops_sim = cost["flops_per_expansion"] + per_sim * cost["flops_per_prepare"]
+        floor_s = cost["matmul_s_per_expansion"] + per_sim * cost["matmul_s_per_prepare"]
+        rate = float(sims_a.sum() / el.sum())  # simulations per second of planning
         rows.append({
             "budget": float(budget), "sims_mean": float(sims_a.mean()), "sims_std": float(sims_a.std()),
             "elapsed_mean": float(el.mean()), "model_share": float(np.sum(model) / np.sum(el)),
             "tree_us_per_sim": float(1e6 * tree.mean()), "plans": plans,
             "tree": {k: float(np.mean([t[k] for t in trees])) for k in trees[0]},
+            # FLOPs per simulation counted from the jaxprs, the rate they ran at, and the matmul
+            # ceiling: simulations per second if the matmuls ran at this machine's measured rate
+            # for their shapes and everything else were free
+            "mflops_per_sim": flops_sim / 1e6, "gflops_per_s": rate * flops_sim / 1e9,
+            "ceiling_sims_per_s": 1.0 / max(floor_s, 1e-12), "share_of_ceiling": rate * floor_s,
         })
     return rows
+
+
+def model_cost(agent, belief, batch: int, rates: dict | None = None) -> dict[str, float]:
+    """What one simulation asks of the machine: FLOPs of an expansion row (the step and its
+    rollout) at search batch ``batch`` and of one node's ``prepare`` (NPT-DPW's encoder), counted
+    from their jaxprs (`npdpw.flops`), and the least seconds their matmuls take at this machine's
+    measured matmul rate for the same shapes (``rates``: a cache shared between calls)."""
+    from npdpw import flops
+    from npdpw.search.dpw import belief_leaves
+
+    pl = agent.planner
+    leaves, treedef = belief_leaves(belief)
+    fns = pl.model_functions()
+    expand, prepare = fns["expand"], fns["prepare"]
+    rows = np.zeros(batch, np.int64)
+    act = np.asarray(fns["propose"](agent.params, pushing_key(), 0, leaves, treedef=treedef))[0, :1][rows]
+    e = flops.count_flops(lambda p, k, l, a, d: expand(p, k, 0, l, a, d, treedef=treedef), agent.params,
+                          pushing_key(), [x[rows] for x in leaves], act, np.zeros(batch, np.int32))
+    e_s, rates = flops.matmul_seconds(e["dots"], rates)
+    out = {"flops_per_expansion": e["total"] / batch, "matmul_flops_per_expansion": e["matmul"] / batch,
+           "matmul_s_per_expansion": e_s / batch, "flops_per_prepare": 0.0, "matmul_s_per_prepare": 0.0}
+    if prepare is not None:
+        q = flops.count_flops(lambda p, l: prepare(p, l, treedef=treedef), agent.params, leaves)
+        out["flops_per_prepare"] = float(q["total"])
+        out["matmul_s_per_prepare"] = flops.matmul_seconds(q["dots"], rates)[0]
+    return out
+
+
+def pushing_key():
+    """The planners' key type (the FLOPs do not depend on its value)."""
+    from npdpw.pushing import planner_key
+
+    return planner_key(None)
 
 
 def tree_summary(stats) -> dict[str, float]:
@@ -134,6 +178,17 @@ def format_table(results: dict[str, Any]) -> str:
             t = c["tree"]
             lines.append(f"| {r['planner']} | {r['batch']} | {c['budget']:g} s | {t['depth']:.2f} | {t['visited']:.1f} "
                          f"| {t['revisited']:.1f} | {t['root_actions']:.1f} | {t['outcomes']:.1f} | {t['prepared']:.1f} |")
+    lines += ["", "Model FLOPs per simulation (counted from the jaxprs: the expansion row with its rollout, plus "
+              "the encoder calls per simulation) and how close each planner runs to this machine's matmul "
+              "ceiling (its measured rate at the same matmul shapes, everything else free):", "",
+              "| planner | batch | budget | MFLOP / sim | GFLOP/s | sims/s | ceiling sims/s | share of ceiling |",
+              "|---|---|---|---|---|---|---|---|"]
+    for r in results["rows"]:
+        for c in r["cells"]:
+            if "mflops_per_sim" in c:
+                lines.append(f"| {r['planner']} | {r['batch']} | {c['budget']:g} s | {c['mflops_per_sim']:.2f} | "
+                             f"{c['gflops_per_s']:.1f} | {c['sims_mean'] / max(c['elapsed_mean'], 1e-9):.0f} | "
+                             f"{c['ceiling_sims_per_s']:.0f} | {c['share_of_ceiling']:.1%} |")
     lines.append("")
     for name, ratios in results["batched_over_batch1"].items():
         lines.append(f"{name}: batched / batch 1 = " + ", ".join(f"{x:.1f}x at {b:g} s" for b, x in zip(budgets, ratios)))

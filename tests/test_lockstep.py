@@ -139,3 +139,22 @@ def test_lockstep_runner_reports_a_group_that_fails_as_its_unfinished_trials():
     out = list(runners.LockstepRunner({}, group).run(specs))
     assert [ok for _, ok, _ in out] == [True, False, False]
     assert "group died" in out[1][2]
+
+
+def test_flop_count_of_matmuls_scans_and_elementwise():
+    from npdpw import flops
+
+    w = np.ones((8, 16), np.float32)
+
+    def f(x):  # [4, 8] @ [8, 16], a scan of 3 such (vmapped, so batched dots), then tanh
+        def body(c, _):
+            return jnp.tanh(c @ w @ w.T), None
+        y, _ = jax.lax.scan(body, x, None, length=3)
+        return jax.vmap(lambda r: r @ w)(y)
+
+    d = flops.count_flops(f, np.ones((4, 8), np.float32))
+    assert d["matmul"] == 2 * 4 * 8 * 16 * (2 * 3 + 1)
+    assert d["dots"] == {(4, 8, 16): 4, (4, 16, 8): 3}
+    assert d["elementwise"] == 3 * 4 * 8  # the tanh, three times
+    secs, rates = flops.matmul_seconds({(64, 96, 96): 10})
+    assert secs > 0 and rates[(64, 96, 96)] > 1e6

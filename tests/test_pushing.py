@@ -180,6 +180,12 @@ def test_throughput_cli_prints_table_and_json(capsys):
     cell = res["rows"][1]["cells"][0]
     assert cell["plans"] == 2 and cell["sims_mean"] > 0 and 0.04 < cell["elapsed_mean"] < 0.1
     assert "npt" in res["batched_over_batch1"] and "| npt | 4 |" in out
+    # FLOPs counted from the jaxprs: an expansion row at batch 4 costs what it costs at batch 1
+    # (the rows are independent), and no planner runs faster than its matmul ceiling
+    one, four = res["rows"][0]["cells"][0], cell
+    assert one["mflops_per_sim"] > 0.1 and "MFLOP / sim" in out
+    assert 0 < cell["share_of_ceiling"] < 1 and cell["ceiling_sims_per_s"] > cell["sims_mean"] / cell["elapsed_mean"]
+    assert abs(four["mflops_per_sim"] - one["mflops_per_sim"]) < 0.2 * one["mflops_per_sim"]
     assert throughput.main(["--budgets", "0"]) == 2
     assert throughput.main(["--planners", "random"]) == 2
     assert "error" in capsys.readouterr().out

@@ -16,9 +16,12 @@ Public API:
   particles                     generic weighted-particle belief: `init`, `update`, `reweight`,
                                 `resample`, `sample`, `mean`, `weights`, `compact`, ...
   ParticleBelief, ParticleModel, ParticleFilterConfig, ParticleBeliefModel
+  lockstep                      many searches in threads of one process, their model calls run as
+                                one jitted `lax.map` per signature (results equal bit for bit):
+                                `Group`, `run_in_lockstep`, `current`
 """
 
-from npdpw.search import particles
+from npdpw.search import lockstep, particles
 from npdpw.search.base import BeliefModel, DPWConfig, PlanResult, Transition, TreeStats
 from npdpw.search.dpw import DPWPlanner, Tree, tree_stats
 from npdpw.search.particles import (
@@ -42,6 +45,7 @@ __all__ = (
     "Transition",
     "Tree",
     "TreeStats",
+    "lockstep",
     "particles",
     "tree_stats",
 )

@@ -104,8 +104,9 @@ def _key_seed(key: PRNGKey) -> int:
     return int.from_bytes(np.asarray(key).astype(np.uint32).tobytes(), "little")
 
 
-def _root_leaves(belief: Any) -> tuple[list[np.ndarray], Any]:
-    """Flat leaves [1, ...] of one belief, in JAX's canonical dtypes (as the model returns)."""
+def belief_leaves(belief: Any) -> tuple[list[np.ndarray], Any]:
+    """(flat leaves [1, ...], treedef) of one belief, in JAX's canonical dtypes (as the model
+    returns): the argument layout of the planner's model calls (`DPWPlanner.model_functions`)."""
     leaves, treedef = jax.tree.flatten(belief)
     if not leaves:
         raise ValueError("belief must have at least one array leaf")
@@ -315,6 +316,15 @@ class DPWPlanner:
                        ("propose", ident, num), functools.partial(_propose_impl, model=model, num=num),
                        ("prepare", ident), functools.partial(_prepare_impl, model=model))
 
+    def model_functions(self) -> dict:
+        """The planner's model calls unjitted, static arguments bound: ``expand(params, key,
+        counter, leaves, actions [B, A], depths [B], *, treedef)``, ``propose(params, key, counter,
+        leaves, *, treedef)`` and ``prepare(params, leaves, *, treedef)`` (None without the
+        model's ``prepare``); ``leaves`` and ``treedef`` as `belief_leaves` gives them, with a
+        leading batch axis. For measuring them (FLOPs, batching) outside a search."""
+        _, fe, _, fp, _, fq = self._impls
+        return {"expand": fe, "propose": fp, "prepare": fq if self._prepare is not None else None}
+
     def lockstep_fns(self, group) -> tuple:
         """(expand, propose, prepare or None) with the signatures of ``_expand`` / ``_propose`` /
         ``_prepare``, whose calls go to ``group`` (a `npdpw.search.lockstep.Group`)."""
@@ -342,7 +352,7 @@ class DPWPlanner:
     def compile(self, params: Params, belief: Any, key: PRNGKey | None = None) -> None:
         """Compile every jitted call for this belief's shapes and ``key``'s type (default
         `jax.random.key`), so that a time budget buys search, not compilation."""
-        leaves, treedef = _root_leaves(belief)
+        leaves, treedef = belief_leaves(belief)
         key = jax.random.key(0) if key is None else key
         pool = np.asarray(self._propose(params, key, 0, leaves, treedef=treedef))
         if self._prepare is not None:  # prepare batches are always padded to a power of two
@@ -470,7 +480,7 @@ class _Search:
             self.expand_fn, self.propose_fn, prepare_fn = planner.lockstep_fns(group)
         self.prepare_fn = prepare_fn
 
-        root_leaves, treedef = _root_leaves(belief)
+        root_leaves, treedef = belief_leaves(belief)
         self.treedef = treedef
         prepare_time = 0.0
         if prepare_fn is not None:  # the root is prepared before the search (and counted in time)
