@@ -95,7 +95,7 @@ def matmul_seconds(dots: dict, rates: dict | None = None) -> tuple[float, dict]:
     t = 0.0
     for shape, c in dots.items():
         if shape not in rates:
-            rates[shape] = matmul_rate(*shape, seconds=0.1)
+            rates[shape] = matmul_rate(*shape, seconds=0.05)
         t += c * 2.0 * math.prod(shape) / rates[shape]
     return t, rates
 
@@ -105,7 +105,7 @@ def matmul_rate(m: int, k: int, n: int, seconds: float = 0.3) -> float:
     jitted scan (each on its own lhs, summed into the carry), so that neither the dispatch of a
     call nor its transfers count, only the matmul as it runs inside a planner's XLA program.
     Best of the repeats within ``seconds``, after one warm-up call."""
-    reps = max(1, min(4096, int(2e8 // max(2 * m * k * n, 1))))  # about 0.2 GFLOP per call
+    reps = max(1, min(4096, int(5e7 // max(2 * m * k * n, 1))))  # about 0.05 GFLOP per call (a few ms)
     rng = np.random.default_rng(0)
     a = jax.device_put(rng.normal(size=(reps, m, k)).astype(np.float32))
     b = jax.device_put(rng.normal(size=(k, n)).astype(np.float32))

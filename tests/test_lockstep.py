@@ -106,24 +106,29 @@ def test_a_failing_call_fails_its_members_only_and_members_may_leave_early():
     assert lockstep.current() is None and threading.active_count() >= 1
 
 
-def test_the_pool_runs_lockstep_chunks_and_fails_only_a_dead_workers_unfinished_trials(tmp_path):
+def test_the_pool_runs_lockstep_chunks_and_fails_only_a_dead_workers_unfinished_trials(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("NPDPW_TEST_DIE_ONCE", str(tmp_path / "died"))  # the spawned worker reads it
     cfg = ex.preset("quick", budget_unit="simulations", budgets=(5,), trials=5, tables=("open",), planners=("greedy",))
-    res = ex.run_sweep(cfg, str(tmp_path / "l"), workers=2, progress=False, execute_fn=scripted_lockstep, lockstep=2)
-    assert res.ran == 5 and res.failed == 1  # trial 3 kills its worker on both attempts
+    res = ex.run_sweep(cfg, str(tmp_path / "l"), workers=1, progress=False, execute_fn=scripted_lockstep, lockstep=2)
+    assert res.ran == 5 and res.failed == 0
     recs = {r["trial"]: r for r in res.records}
-    assert sorted(recs) == [0, 1, 2, 3, 4]
-    assert recs[3]["failed"] and "WorkerDied" in recs[3]["error"]
-    assert all(not recs[i]["failed"] and recs[i]["lockstep"] for i in (0, 1, 2, 4))
+    assert sorted(recs) == [0, 1, 2, 3, 4] and all(r["lockstep"] for r in recs.values())
+    assert recs[3]["lockstep"] == 1  # retried alone: the only trial the dead worker had not finished
+    retries = [line for line in capsys.readouterr().err.splitlines() if "retrying once" in line]
+    assert len(retries) == 1 and "3" in retries[0].split("failed")[0] and "WorkerDied" in retries[0]
     with pytest.raises(ValueError, match="simulation budgets"):
         ex.run_sweep(ex.preset("quick", budget_unit="seconds", budgets=(0.1,)), str(tmp_path / "s"), lockstep=2)
 
 
 def scripted_lockstep(specs, config):
     """A lockstep group's function for the pool (importable by name): one record per spec, in
-    reverse order, trial 3 last: it kills its worker once the others' records are sent."""
+    reverse order, trial 3 last; the first time trial 3 comes, it kills its worker once the
+    others' records are sent."""
     for i in sorted(range(len(specs)), key=lambda i: (specs[i]["trial"] == 3, -i)):
         s = specs[i]
-        if s["trial"] == 3:
+        marker = os.environ["NPDPW_TEST_DIE_ONCE"]
+        if s["trial"] == 3 and not os.path.exists(marker):
+            open(marker, "w").close()
             os._exit(3)
         yield i, True, {**s, "budget_unit": "simulations", "seed": 0, "engine": "mujoco", "failed": False,
                         "progress": 0.5, "fell": False, "goal": False, "tipped": False, "steps": 1,
