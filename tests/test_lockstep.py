@@ -163,3 +163,19 @@ def test_flop_count_of_matmuls_scans_and_elementwise():
     assert d["elementwise"] == 3 * 4 * 8  # the tanh, three times
     secs, rates = flops.matmul_seconds({(64, 96, 96): 10})
     assert secs > 0 and rates[(64, 96, 96)] > 1e6
+
+
+def test_a_caller_that_stops_early_starts_no_new_task():
+    started, gate = [], threading.Event()
+
+    def task(i, slot):
+        started.append(i)
+        if i:  # every task but the first holds its thread until the caller has stopped
+            gate.wait(10)
+        return i
+
+    gen = lockstep.run_in_lockstep([lambda s, i=i: task(i, s) for i in range(50)], 2)
+    assert next(gen)[0] == 0
+    threading.Timer(0.2, gate.set).start()  # opens after close() has emptied the queue
+    gen.close()  # the threads finish the tasks they hold and start no other
+    assert set(started) <= {0, 1, 2}

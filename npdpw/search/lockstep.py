@@ -183,18 +183,24 @@ class Group:
         """Run every waiting call (the lock is held; every live thread is waiting)."""
         pending, self._pending = self._pending, []
         self.dispatches += 1
-        by_sig: dict[tuple, list[_Request]] = {}
-        for r in pending:
-            by_sig.setdefault(r.signature(), []).append(r)
-        for sig, reqs in by_sig.items():
-            try:
-                self._run(sig, reqs)
-            except Exception as e:  # noqa: BLE001 - each member raises it in its own thread
-                for r in reqs:
+        try:
+            by_sig: dict[tuple, list[_Request]] = {}
+            for r in pending:
+                by_sig.setdefault(r.signature(), []).append(r)
+            for sig, reqs in by_sig.items():
+                try:
+                    self._run(sig, reqs)
+                except Exception as e:  # noqa: BLE001 - each member raises it in its own thread
+                    for r in reqs:
+                        r.error = e
+        except BaseException as e:  # noqa: BLE001 - never leave a member waiting
+            for r in pending:
+                if r.result is None and r.error is None:
                     r.error = e
-            for r in reqs:
+        finally:
+            for r in pending:
                 r.done = True
-        self._cv.notify_all()
+            self._cv.notify_all()
 
     def _run(self, sig: tuple, reqs: list[_Request]) -> None:
         n = len(reqs)
@@ -294,7 +300,12 @@ def run_in_lockstep(tasks: Iterable[Callable[[int], Any]], width: int,
             th.start()
         for _ in range(len(tasks)):
             yield done.get()
-    finally:
+    finally:  # the caller stopped early (or is done): no new task starts, running ones finish
+        while True:
+            try:
+                todo.get_nowait()
+            except queue.Empty:
+                break
         for th in threads:
             th.join()
         if enabled:
