@@ -45,10 +45,9 @@ def measure(make, budgets, plans: int, seed: int = 0, progress=None) -> list[dic
     ``make(budget) -> (agent, belief)`` builds the agent for a budget (compiled, warmed up).
     """
     rows = []
-    rates: dict = {}
     for budget in budgets:
         agent, belief = make(budget)
-        cost = model_cost(agent, belief, agent.planner.config.batch_size, rates)
+        cost = model_cost(agent, belief, agent.planner.config.batch_size, _MATMUL_RATES)
         sims, model, elapsed, trees = [], [], [], []
         for i in range(plans):
             res = agent.act(jax.random.key(seed * 100_003 + i), belief).plan
@@ -76,6 +75,9 @@ def measure(make, budgets, plans: int, seed: int = 0, progress=None) -> list[dic
             "ceiling_sims_per_s": 1.0 / max(floor_s, 1e-12), "share_of_ceiling": rate * floor_s,
         })
     return rows
+
+
+_MATMUL_RATES: dict = {}  # this process's measured matmul rate per (M, K, N), shared by every cell
 
 
 def model_cost(agent, belief, batch: int, rates: dict | None = None) -> dict[str, float]:

@@ -26,7 +26,7 @@ from npdpw.search import lockstep
 
 COMMITTED = os.path.join(os.path.dirname(__file__), "..", "docs", "paper_equiv_cal_seed0")
 # (table, planner, trial): two planners, so one dispatch holds calls of two signatures
-TRIALS = [("strip", "pft10", 0), ("strip", "npt", 5), ("strip", "npt", 1), ("strip", "pft10", 2)]
+TRIALS = [("strip", "pft10", 0), ("strip", "npt", 5), ("strip", "npt", 1), ("strip", "pft10", 14)]
 CLOCKS = ("plan_time", "wall_time", "reset_s", "trial_s")
 
 
