@@ -288,9 +288,7 @@ def run_run(args: argparse.Namespace) -> int:
                             search=dict(args.search) if args.search else None, fall_test=args.fall_test,
                             fall_penalty=args.fall_penalty)
     experiment.check_preset_checkpoint(args.preset, cfg)  # a preset's own models not trained yet: say how
-    if args.lockstep and cfg.budget_unit == "seconds":
-        raise UsageError(f"--lockstep needs simulation budgets: the {args.preset} preset plans in seconds here; "
-                         "add --budget-unit simulations or paper (with --budgets)")
+    experiment.check_lockstep(cfg, args.lockstep)
     out = args.out or os.path.join("out", args.preset)
     workers = experiment.default_workers(args.preset) if args.workers is None and not args.ray else (args.workers or 0)
     prepared = experiment.prepare_sweep(cfg, out)  # checkpoint and folder checked before anything is written

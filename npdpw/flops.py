@@ -7,8 +7,9 @@ times, a ``cond`` its most expensive branch, a ``while`` its body once (its trip
 in the jaxpr: none of the planners' hot paths has one). XLA's own ``cost_analysis`` counts a
 scan's body once, which undercounts the rollouts (a scan of 3-5 pushes) several times over.
 
-`matmul_rate(m, k, n)` is the measured float32 rate of one jitted [m, k] @ [k, n] on this
-machine's default device, the ceiling a network of that layer width can reach here.
+`matmul_rate(m, k, n)` is the measured float32 rate of [m, k] @ [k, n] on this machine's
+default device, run many times inside one jitted scan (no dispatch counted): the ceiling a
+network of that layer width can reach here.
 """
 
 from __future__ import annotations

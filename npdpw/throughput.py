@@ -86,16 +86,18 @@ def model_cost(agent, belief, batch: int, rates: dict | None = None) -> dict[str
     from their jaxprs (`npdpw.flops`), and the least seconds their matmuls take at this machine's
     measured matmul rate for the same shapes (``rates``: a cache shared between calls)."""
     from npdpw import flops
+    from npdpw.pushing import planner_key
     from npdpw.search.dpw import belief_leaves
 
+    key = planner_key(None)  # the planners' key type (the FLOPs do not depend on its value)
     pl = agent.planner
     leaves, treedef = belief_leaves(belief)
     fns = pl.model_functions()
     expand, prepare = fns["expand"], fns["prepare"]
     rows = np.zeros(batch, np.int64)
-    act = np.asarray(fns["propose"](agent.params, pushing_key(), 0, leaves, treedef=treedef))[0, :1][rows]
+    act = np.asarray(fns["propose"](agent.params, key, 0, leaves, treedef=treedef))[0, :1][rows]
     e = flops.count_flops(lambda p, k, l, a, d: expand(p, k, 0, l, a, d, treedef=treedef), agent.params,
-                          pushing_key(), [x[rows] for x in leaves], act, np.zeros(batch, np.int32))
+                          key, [x[rows] for x in leaves], act, np.zeros(batch, np.int32))
     e_s, rates = flops.matmul_seconds(e["dots"], rates)
     out = {"flops_per_expansion": e["total"] / batch, "matmul_flops_per_expansion": e["matmul"] / batch,
            "matmul_s_per_expansion": e_s / batch, "flops_per_prepare": 0.0, "matmul_s_per_prepare": 0.0}
@@ -104,13 +106,6 @@ def model_cost(agent, belief, batch: int, rates: dict | None = None) -> dict[str
         out["flops_per_prepare"] = float(q["total"])
         out["matmul_s_per_prepare"] = flops.matmul_seconds(q["dots"], rates)[0]
     return out
-
-
-def pushing_key():
-    """The planners' key type (the FLOPs do not depend on its value)."""
-    from npdpw.pushing import planner_key
-
-    return planner_key(None)
 
 
 def tree_summary(stats) -> dict[str, float]:

@@ -55,6 +55,6 @@ from npdpw.experiment.summary import (BOOTSTRAP_RESAMPLES, CLAIM_FIELDS, PAIRED_
                                       summary_markdown, write_summary)
 from npdpw.experiment.rejudge import (CENSORED_VARIANTS, REPLAY_TOL, censored_variant, folder_verdicts, rejudge_folder,
                                       replay_pushes)
-from npdpw.experiment.sweep import SweepOutcome, prepare_sweep, run_sweep
+from npdpw.experiment.sweep import SweepOutcome, check_lockstep, prepare_sweep, run_sweep
 from npdpw.experiment.trial import (TrialContext, World, execute, execute_lockstep, failed_record, run_trial, support_point, trial_com, trial_key,
                                     trial_object)

@@ -36,6 +36,15 @@ def prepare_sweep(config: ExperimentConfig, out: str) -> tuple[ResultsFolder, di
     return folder, doc, folder.check(doc)
 
 
+def check_lockstep(config: ExperimentConfig, lockstep: int) -> None:
+    """ValueError unless ``config`` can run ``lockstep`` trials at a time: N >= 0, and for N > 0 a
+    simulation or paper budget (a time budget would buy a search less the others' share)."""
+    if lockstep < 0:
+        raise ValueError(f"lockstep must be >= 0 trials, got {lockstep}")
+    if lockstep and config.budget_unit == "seconds":
+        raise ValueError("lockstep needs simulation budgets (--budget-unit simulations or paper), not seconds")
+
+
 def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_address: str | None = None,
               progress: bool = True, retry_failed: bool = False, execute_fn: Callable | None = None,
               prepared: tuple | None = None, trial_timeout: float | None = None,
@@ -60,10 +69,7 @@ def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_addre
     latest = latest_by_trial(records)
     todo = [s for s in config.specs() if s.key not in latest or (retry_failed and latest[s.key].get("failed"))]
     fair = config.budget_unit == "seconds"  # time budgets: each block's planners back to back (`block_order`)
-    if lockstep < 0:
-        raise ValueError(f"lockstep must be >= 0 trials, got {lockstep}")
-    if lockstep and fair:
-        raise ValueError("lockstep needs simulation budgets (--budget-unit simulations or paper), not seconds")
+    check_lockstep(config, lockstep)
     if fair:
         todo = runners.block_order(todo, config.planners)
     skipped = len(config.specs()) - len(todo)

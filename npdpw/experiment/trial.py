@@ -312,11 +312,11 @@ def execute_lockstep(specs: list[dict[str, Any]], config: dict[str, Any], width:
     Yields ``(index in specs, ok, record or error text)`` as trials finish. Simulation budgets
     only: a time budget would buy a search less the others' share of the machine."""
     from npdpw.experiment.runners import error_text
+    from npdpw.experiment.sweep import check_lockstep
     from npdpw.search import lockstep
 
     ctx = _context(config)
-    if ctx.config.budget_unit == "seconds":
-        raise ValueError("lockstep needs simulation budgets (--budget-unit simulations or paper), not seconds")
+    check_lockstep(ctx.config, width)
     tasks = [functools.partial(_run_slot, ctx, TrialSpec(**s)) for s in specs]
     for i, ok, out in lockstep.run_in_lockstep(tasks, width):
         yield i, ok, out if ok else error_text(out)

@@ -291,30 +291,27 @@ class DPWPlanner:
         self.model = model
         self.config = config
         num = config.num_proposed_actions
+        # The model calls unjitted, static arguments bound (`model_functions`; a lockstep group maps
+        # them over the searches that share a signature, `npdpw.search.lockstep`), then jitted.
+        impls = {"expand": functools.partial(_expand_impl, model=model, num=num),
+                 "propose": functools.partial(_propose_impl, model=model, num=num),
+                 "prepare": functools.partial(_prepare_impl, model=model)}
         try:  # one compilation per (model, num, shapes), shared by planners of the same model
             hash(model)
+            ident = model
             self._expand = functools.partial(_expand_jit, model=model, num=num)
             self._propose = functools.partial(_propose_jit, model=model, num=num)
             self._prepare = functools.partial(_prepare_jit, model=model)
         except TypeError:  # an unhashable model: compile per planner
-            self._expand = jax.jit(functools.partial(_expand_impl, model=model, num=num),
-                                   static_argnames="treedef")
-            self._propose = jax.jit(functools.partial(_propose_impl, model=model, num=num),
-                                    static_argnames="treedef")
-            self._prepare = jax.jit(functools.partial(_prepare_impl, model=model),
-                                    static_argnames="treedef")
-        if not callable(getattr(model, "prepare", None)):
-            self._prepare = None
-        # The same functions unjitted, for a lockstep group (`npdpw.search.lockstep`): it maps
-        # them over the searches that call them with one signature in one jitted call.
-        try:
-            hash(model)
-            ident = model
-        except TypeError:
             ident = id(self)
-        self._impls = (("expand", ident, num), functools.partial(_expand_impl, model=model, num=num),
-                       ("propose", ident, num), functools.partial(_propose_impl, model=model, num=num),
-                       ("prepare", ident), functools.partial(_prepare_impl, model=model))
+            self._expand, self._propose, self._prepare = (
+                jax.jit(impls[name], static_argnames="treedef") for name in ("expand", "propose", "prepare"))
+        if not callable(getattr(model, "prepare", None)):
+            self._prepare = impls["prepare"] = None
+        self._impls = impls
+        # what names each call in a lockstep group's signature (with the belief's treedef)
+        self._call_keys = {"expand": ("expand", ident, num), "propose": ("propose", ident, num),
+                           "prepare": ("prepare", ident)}
 
     def model_functions(self) -> dict:
         """The planner's model calls unjitted, static arguments bound: ``expand(params, key,
@@ -322,22 +319,21 @@ class DPWPlanner:
         leaves, *, treedef)`` and ``prepare(params, leaves, *, treedef)`` (None without the
         model's ``prepare``); ``leaves`` and ``treedef`` as `belief_leaves` gives them, with a
         leading batch axis. For measuring them (FLOPs, batching) outside a search."""
-        _, fe, _, fp, _, fq = self._impls
-        return {"expand": fe, "propose": fp, "prepare": fq if self._prepare is not None else None}
+        return dict(self._impls)
 
     def lockstep_fns(self, group) -> tuple:
         """(expand, propose, prepare or None) with the signatures of ``_expand`` / ``_propose`` /
         ``_prepare``, whose calls go to ``group`` (a `npdpw.search.lockstep.Group`)."""
-        ke, fe, kp, fp, kq, fq = self._impls
+        def bind(name, direct):
+            key, impl = self._call_keys[name], self._impls[name]
 
-        def bind(key, impl, direct):
             def call(params, *args, treedef):
                 return group.call((*key, treedef), functools.partial(impl, treedef=treedef), params, *args,
                                   direct=functools.partial(direct, treedef=treedef))
             return call
 
-        return (bind(ke, fe, self._expand), bind(kp, fp, self._propose),
-                None if self._prepare is None else bind(kq, fq, self._prepare))
+        return (bind("expand", self._expand), bind("propose", self._propose),
+                None if self._prepare is None else bind("prepare", self._prepare))
 
     def buckets(self) -> list[int]:
         """Padded batch sizes the model is called with (each compiles once)."""
