@@ -31,8 +31,6 @@ import io
 
 import mujoco
 import numpy as np
-with contextlib.redirect_stdout(io.StringIO()):  # mjx prints "Failed to import warp" to stdout
-    from mujoco import mjx
 
 from sim import model as sim_model
 from sim import objects as sim_objects
@@ -43,6 +41,16 @@ from sim.config import array_module as _xp
 MAX_TILT_COS = float(np.cos(np.deg2rad(10.0)))
 MAX_Z_ERROR = 0.5  # fraction of the block's half height
 _ORIGIN = np.zeros(3)
+
+
+@functools.cache
+def _mjx():
+    """``mujoco.mjx``, imported on first use: it takes about 1.2 s to import (scipy, trimesh), and
+    a process that runs only the MuJoCo C world (a pool worker, the CLI's C-world sweeps) never
+    needs it."""
+    with contextlib.redirect_stdout(io.StringIO()):  # mjx prints "Failed to import warp" to stdout
+        from mujoco import mjx
+    return mjx
 # Compiled models kept per COM by CEngine. A compiled MjModel holds ~300 kB; datagen visits the
 # objects in order and a closed-loop trial has one COM, so a short LRU keeps memory flat.
 _MODEL_CACHE = 64
@@ -241,22 +249,22 @@ def _finish(cfg: SimConfig, start_pose, qpos, obs_noise, worst=None) -> PushResu
 @functools.lru_cache(maxsize=8)
 def _mjx_model(cfg: SimConfig):
     m = sim_model.base_model(cfg)
-    return mjx.put_model(m), sim_model.block_body_id(m)
+    return _mjx().put_model(m), sim_model.block_body_id(m)
 
 
 def _mjx_run(cfg: SimConfig, mx, rel_angle, offset, half=None):
     """Final block-frame qpos [7] and worst (tilt, lift) [2] of one push from the origin in the
     (already edited) model ``mx``; ``half`` [3]: the object's half extents (None: `cfg.block`'s)."""
-    d = mjx.make_data(mx)
+    d = _mjx().make_data(mx)
     hz = cfg.block.half[2] if half is None else half[2]
     qpos = jnp.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], jnp.float32).at[2].set(hz)
     path = pusher_path(cfg, jnp.zeros(3, jnp.float32), rel_angle, offset, half=half)
     d = d.replace(qpos=qpos, mocap_pos=path[:1])
-    d = mjx.forward(mx, d)
+    d = _mjx().forward(mx, d)
 
     def step(carry, p):
         d, worst = carry
-        d = mjx.step(mx, d.replace(mocap_pos=p[None]))
+        d = _mjx().step(mx, d.replace(mocap_pos=p[None]))
         return (d, jnp.maximum(worst, jnp.stack(_tilt_and_lift(cfg, d.qpos, None if half is None else hz)))), None
 
     (d, worst), _ = jax.lax.scan(step, (d, jnp.zeros(2)), path)
@@ -321,7 +329,7 @@ def make_push_fn(cfg: SimConfig):
 @functools.lru_cache(maxsize=512)
 def _mjx_shape_model(cfg: SimConfig, row: tuple[float, ...]):
     with contextlib.redirect_stdout(io.StringIO()):
-        return mjx.put_model(sim_model.shape_model(cfg, row))
+        return _mjx().put_model(sim_model.shape_model(cfg, row))
 
 
 @functools.lru_cache(maxsize=16)
@@ -332,13 +340,13 @@ def _make_shape_push_fn(cfg: SimConfig):
 
     def one(mx, path, hz, friction):
         mx = mx.replace(pair_friction=friction)
-        d = mjx.make_data(mx)
+        d = _mjx().make_data(mx)
         qpos = jnp.zeros_like(d.qpos).at[3].set(1.0).at[2].set(hz)
-        d = mjx.forward(mx, d.replace(qpos=qpos, mocap_pos=path[:1]))
+        d = _mjx().forward(mx, d.replace(qpos=qpos, mocap_pos=path[:1]))
 
         def step(carry, p):
             d, worst = carry
-            d = mjx.step(mx, d.replace(mocap_pos=p[None]))
+            d = _mjx().step(mx, d.replace(mocap_pos=p[None]))
             return (d, jnp.maximum(worst, jnp.stack(_tilt_and_lift(cfg, d.qpos, hz)))), None
 
         (d, worst), _ = jax.lax.scan(step, (d, jnp.zeros(2, d.qpos.dtype)), path)

@@ -454,6 +454,35 @@ def test_prepare_runs_once_before_a_nodes_first_expansion(batch):
     assert leaves and all(ready[h] == 0.0 for h in leaves)  # leaves never paid for it
 
 
+@pytest.mark.parametrize("budget", [dict(num_simulations=5), dict(num_simulations=5, pad_to_batch_size=True),
+                                    dict(num_simulations=300), dict(time_budget=0.3)])
+def test_compile_covers_every_call_a_plan_makes_and_no_more(budget):
+    """After `DPWPlanner.compile` a plan traces nothing new; under a simulation budget below the
+    batch size the batch sizes above its bucket are not compiled (a round never holds them)."""
+    planner = make(PrepareToy(), batch_size=64, k_action=1.0, k_observation=1.0, alpha_observation=0.3, **budget)
+    belief = {**BELIEF, "ready": np.float32(0.0)}
+    traced = []
+
+    def listen(event, secs, **kw):
+        if event == "/jax/core/compile/jaxpr_trace_duration":
+            traced.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        planner.compile(None, belief, jax.random.key(0))
+        n = len(traced)
+        for seed in range(3):
+            planner.plan(None, jax.random.key(seed), belief)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert n > 0 and len(traced) == n  # compile traced; planning traced nothing new
+    want = ([64] if budget.get("pad_to_batch_size") else [1, 2, 4, 8]) if budget.get("num_simulations") == 5 else None
+    if want is not None:
+        assert planner.buckets() == want
+    else:
+        assert planner.buckets() == [1, 2, 4, 8, 16, 32, 64]
+
+
 def _stats_by_hand(res: PlanResult, max_depth: int) -> tuple[list[int], list[int], int]:
     """(nodes visited per depth, revisited per depth, deepest node) recounted from the tree."""
     tree = res.tree

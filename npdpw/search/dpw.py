@@ -336,14 +336,22 @@ class DPWPlanner:
                 None if self._prepare is None else bind("prepare", self._prepare))
 
     def buckets(self) -> list[int]:
-        """Padded batch sizes the model is called with (each compiles once)."""
-        if self.config.pad_to_batch_size:
-            return [self.config.batch_size]
+        """Padded batch sizes of the ``expand`` calls (each compiles once)."""
+        return [self.config.batch_size] if self.config.pad_to_batch_size else self._prepare_buckets()
+
+    def _prepare_buckets(self) -> list[int]:
+        """Padded sizes of the ``prepare`` calls (always a power of two, or ``batch_size``) and,
+        unpadded, of the ``expand`` calls. A round holds at most ``num_simulations`` simulations,
+        so under a simulation budget below ``batch_size`` the sizes above its bucket never occur
+        and are not compiled."""
+        cap = self.config.batch_size
+        if self.config.num_simulations is not None:
+            cap = _bucket(max(1, min(cap, self.config.num_simulations)), cap)
         out, b = [], 1
-        while b < self.config.batch_size:
+        while b < cap:
             out.append(b)
             b *= 2
-        return out + [self.config.batch_size]
+        return out + [cap]
 
     def compile(self, params: Params, belief: Any, key: PRNGKey | None = None) -> None:
         """Compile every jitted call for this belief's shapes and ``key``'s type (default
@@ -351,8 +359,8 @@ class DPWPlanner:
         leaves, treedef = belief_leaves(belief)
         key = jax.random.key(0) if key is None else key
         pool = np.asarray(self._propose(params, key, 0, leaves, treedef=treedef))
-        if self._prepare is not None:  # prepare batches are always padded to a power of two
-            for b in sorted({_bucket(n, self.config.batch_size) for n in range(1, self.config.batch_size + 1)}):
+        if self._prepare is not None:
+            for b in self._prepare_buckets():
                 jax.block_until_ready(self._prepare(params, [x[np.zeros(b, np.int64)] for x in leaves],
                                                     treedef=treedef))
         for b in self.buckets():
