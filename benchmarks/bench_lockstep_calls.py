@@ -49,18 +49,15 @@ def main(argv=None) -> int:
 
     from npdpw import pushing
     from npdpw.search.dpw import belief_leaves
+    from npdpw.throughput import start_agent
     from sim.cache import enable_compilation_cache
-    from sim.tables import get_table
 
     enable_compilation_cache()
     pushing.use_sync_dispatch()
     models = pushing.load_models("checkpoints/default")
-    table = get_table("open")
-    dpw, rollout = pushing.search_settings({"preset": args.search})
     n = args.members
     for name in args.planners:
-        agent = pushing.make_agent(name, table, models, budget=1.0, dpw=dpw, **rollout)
-        belief = agent.reset(jax.random.key(0), np.asarray(table.start, np.float32), np.zeros(2, np.float32))
+        agent, belief = start_agent(name, models, args.search)
         pl = agent.planner
         leaves, treedef = belief_leaves(belief)
         prepare = pl.model_functions()["prepare"]

@@ -80,6 +80,20 @@ def measure(make, budgets, plans: int, seed: int = 0, progress=None) -> list[dic
 _MATMUL_RATES: dict = {}  # this process's measured matmul rate per (M, K, N), shared by every cell
 
 
+def start_agent(name: str, models, search: str = "lookahead", table: str = "open", budget: float = 1.0):
+    """(agent, belief): planner ``name`` with the search preset ``search``, compiled, at
+    ``table``'s start pose with an empty history and the COM at the centre (what the throughput
+    table plans from, and the benchmarks' model calls are made at). ``models``:
+    `npdpw.pushing.load_models`."""
+    from npdpw import pushing
+    from sim.tables import get_table
+
+    t = get_table(table)
+    dpw, rollout = pushing.search_settings({"preset": search})
+    agent = pushing.make_agent(name, t, models, budget=budget, dpw=dpw, **rollout)
+    return agent, agent.reset(jax.random.key(0), np.asarray(t.start, np.float32), np.zeros(2, np.float32))
+
+
 def model_cost(agent, belief, batch: int, rates: dict | None = None) -> dict[str, float]:
     """What one simulation asks of the machine: FLOPs of an expansion row (the step and its
     rollout) at search batch ``batch`` and of one node's ``prepare`` (NPT-DPW's encoder), counted
