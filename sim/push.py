@@ -51,6 +51,8 @@ def _mjx():
     with contextlib.redirect_stdout(io.StringIO()):  # mjx prints "Failed to import warp" to stdout
         from mujoco import mjx
     return mjx
+
+
 # Compiled models kept per COM by CEngine. A compiled MjModel holds ~300 kB; datagen visits the
 # objects in order and a closed-loop trial has one COM, so a short LRU keeps memory flat.
 _MODEL_CACHE = 64
