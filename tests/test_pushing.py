@@ -70,11 +70,11 @@ def test_npt_step_appends_the_push_and_composes_the_pose(npt, models, table):
     model = npt.planner.model
     b0 = npt.reset(None, np.array([0.1, -0.2, 0.5], np.float32))
     batch = jax.tree.map(lambda x: jnp.stack([x, x]), b0)
-    prepared = model.prepare(models.pnp, batch)
+    prepared = jax.jit(model.prepare)(models.pnp, batch)  # jitted: eagerly, each op compiles on its own
     q = pnp_lib.encode(models.pnp, batch.history, batch.mask)
     np.testing.assert_allclose(prepared.z_mean, q.mean, atol=1e-6)
     action = jnp.array([[0.5], [0.5 + math.pi]], jnp.float32)
-    tr = model.step(models.pnp, jax.random.key(0), prepared, action)
+    tr = jax.jit(model.step)(models.pnp, jax.random.key(0), prepared, action)
     assert tr.observation.shape == (2, 3) and tr.belief.history.shape == batch.history.shape
     np.testing.assert_array_equal(np.asarray(tr.belief.mask).sum(axis=1), [1, 1])
     rows = np.asarray(tr.belief.history[:, 0])
