@@ -40,8 +40,11 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     cfg = ex.preset(args.preset, trials=args.trials, budget_unit=args.budget_unit,
                     budgets=tuple(args.budgets) if args.budgets else None)
-    if cfg.budget_unit == "seconds":
-        raise SystemExit("bench_lockstep: the preset plans in seconds; give --budget-unit simulations or paper")
+    try:
+        for m in args.lockstep:
+            ex.check_lockstep(cfg, m)
+    except ValueError as e:  # a time budget, a negative width
+        raise SystemExit(f"bench_lockstep: {e}") from None
     n = len(cfg.specs())
     modes = [0] + list(args.lockstep)
     name = {m: "pool" if m == 0 else f"lockstep {m}" for m in modes}

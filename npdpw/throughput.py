@@ -44,10 +44,11 @@ def measure(make, budgets, plans: int, seed: int = 0, progress=None) -> list[dic
 
     ``make(budget) -> (agent, belief)`` builds the agent for a budget (compiled, warmed up).
     """
-    rows = []
+    rows, cost = [], None
     for budget in budgets:
         agent, belief = make(budget)
-        cost = model_cost(agent, belief, agent.planner.config.batch_size, _MATMUL_RATES)
+        if cost is None:  # the same model calls at every budget: counted once
+            cost = model_cost(agent, belief, agent.planner.config.batch_size, _MATMUL_RATES)
         sims, model, elapsed, trees = [], [], [], []
         for i in range(plans):
             res = agent.act(jax.random.key(seed * 100_003 + i), belief).plan
