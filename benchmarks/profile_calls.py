@@ -13,7 +13,13 @@ under `jax.profiler.trace`, and the XLA CPU kernels' time is summed by kind:
   nested   kernels of computations the entry calls (loop bodies, branches), not classified.
 Kernel time is summed over XLA's threads, so it can exceed the call's wall time (printed beside
 it, measured without the profiler). Each kind's share says what a faster kernel of that kind
-could buy at most. Also prints the HLO's kernel count. The machine should be quiet.
+could buy at most. Also prints the HLO's kernel count and a digest of the call's outputs, so that
+an XLA flag can be checked for speed and exactness alike:
+
+    for f in "" --xla_cpu_use_xnnpack=true --xla_cpu_use_fusion_emitters=false; do
+        XLA_FLAGS="$f" python benchmarks/profile_calls.py; done
+
+The machine should be quiet.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import argparse
 import collections
 import functools
 import glob
+import hashlib
 import os
 import re
 import sys
@@ -76,13 +83,15 @@ def kernel_kinds(hlo: str) -> dict[str, str]:
     return kinds
 
 
-def profile(fn, args, calls: int) -> tuple[dict[str, float], float, int]:
-    """(kernel ms per call by kind, wall ms per call, kernels in the module) of jitted ``fn``."""
+def profile(fn, args, calls: int) -> tuple[dict[str, float], float, int, str]:
+    """(kernel ms per call by kind, wall ms per call, kernels in the module, sha1 of the outputs' bytes)
+    of jitted ``fn``."""
     import jax
     import numpy as np
 
     kinds = kernel_kinds(fn.lower(*args).compile().as_text())
     run = lambda: [np.asarray(x) for x in jax.tree_util.tree_leaves(fn(*args))]  # noqa: E731
+    digest = hashlib.sha1(b"".join(x.tobytes() for x in run())).hexdigest()[:12]
     for _ in range(5):
         run()
     best = float("inf")
@@ -105,7 +114,7 @@ def profile(fn, args, calls: int) -> tuple[dict[str, float], float, int]:
                         kind = "nested"  # a kernel inside a called computation (a loop body, a branch)
                     if kind is not None and kind != "inside":
                         per[kind] += ev.duration_ns / 1e6 / calls
-    return dict(per), best * 1e3, sum(k != "inside" for k in kinds.values())
+    return dict(per), best * 1e3, sum(k != "inside" for k in kinds.values()), digest
 
 
 def main(argv=None) -> int:
@@ -146,11 +155,11 @@ def main(argv=None) -> int:
         calls.append((f"expand at batch {b}", expand,
                       (agent.params, key, 0, [x[rows] for x in leaves], acts, np.full(b, 2, np.int32))))
         for label, fn, a in calls:
-            per, wall, n = profile(fn, a, args.calls)
+            per, wall, n, digest = profile(fn, a, args.calls)
             total = sum(per.values())
             shares = ", ".join(f"{k} {per.get(k, 0.0):.2f} ms ({100 * per.get(k, 0.0) / total:.0f}%)" for k in KINDS)
             print(f"{name} {args.search} {label}: {wall:.2f} ms a call, {n} kernels, kernel time {total:.2f} ms "
-                  f"(summed over threads): {shares}", flush=True)
+                  f"(summed over threads): {shares}; outputs sha1 {digest}", flush=True)
     return 0
 
 
