@@ -6,7 +6,7 @@
                                              planners push blocks to the goal in the simulated world
     python evaluate.py report DIR            one markdown page (report.md) of a results folder
     python evaluate.py context [--run checkpoints/default] [--json]   prediction error vs context pushes
-    python evaluate.py throughput ...        planner throughput (npdpw/throughput.py)
+    python evaluate.py throughput ...        planner throughput (npdpw/analysis/throughput.py)
 
 `run` writes one JSON line per finished trial to DIR/results.jsonl, DIR/config.json, the summary
 (DIR/summary.md, .csv) and the figures (results.png, example_plan.png, episode.gif); re-running
@@ -14,7 +14,7 @@ the same command on the same folder resumes (see `npdpw/experiment/`). The push 
 checkpoint: the paper's world angle, or (angle, contact offset) for models trained on offsets
 (`train.py --preset offset`; the offset preset), whose records hold each push's offset. `context` reproduces the
 paper's figure "error vs context pushes" on the run's held-out objects (see
-`npdpw/context_eval.py`), writes a PNG and, with --json, prints the results as the last line.
+`npdpw/analysis/context_eval.py`), writes a PNG and, with --json, prints the results as the last line.
 Bad input (unknown names, budgets <= 0, missing or mismatched checkpoint, dataset or results
 folder) prints one line and exits with 2, writing nothing.
 
@@ -85,10 +85,11 @@ def add_context_arguments(p: argparse.ArgumentParser) -> None:
 def run_context(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from npdpw import checkpoint, context_eval, training
-    from npdpw.checkpoint import CheckpointError
-    from npdpw.pnp import load_pnp
-    from npdpw.supervised import load_supervised
+    from npdpw.analysis import context_eval
+    from npdpw.models import checkpoint, training
+    from npdpw.models.checkpoint import CheckpointError
+    from npdpw.models.pnp import load_pnp
+    from npdpw.models.supervised import load_supervised
     from sim.cache import enable_compilation_cache
     from sim.dataset import load_dataset
 
@@ -270,11 +271,10 @@ def _budget_line(cfg) -> str:
 
 
 def run_run(args: argparse.Namespace) -> int:
-    from npdpw import experiment, report
+    from npdpw import experiment
+    from npdpw.analysis import report
     from sim.cache import enable_compilation_cache
 
-    if args.workers and args.ray:
-        raise UsageError("--workers and --ray exclude each other")
     preset_unit = experiment.PRESETS.get(args.preset, {}).get("budget_unit", "seconds")
     if args.budgets and args.budget_unit is None and preset_unit != "seconds":
         # a bare number reads as seconds to a new user; the preset's unit is something else
@@ -287,21 +287,19 @@ def run_run(args: argparse.Namespace) -> int:
                             max_steps=args.max_steps, engine=args.engine, checkpoint=args.checkpoint,
                             search=dict(args.search) if args.search else None, fall_test=args.fall_test,
                             fall_penalty=args.fall_penalty)
-    experiment.check_preset_checkpoint(args.preset, cfg)  # a preset's own models not trained yet: say how
-    experiment.check_lockstep(cfg, args.lockstep)
     out = args.out or os.path.join("out", args.preset)
     workers = experiment.default_workers(args.preset) if args.workers is None and not args.ray else (args.workers or 0)
-    prepared = experiment.prepare_sweep(cfg, out)  # checkpoint and folder checked before anything is written
+    # every check (the preset's own models trained, workers, lockstep, the checkpoint, the folder) before anything is written
+    plan = experiment.prepare_sweep(cfg, out, workers=workers, ray_address=args.ray, trial_timeout=args.trial_timeout,
+                                    lockstep=args.lockstep, preset=args.preset)
     enable_compilation_cache()  # JAX's persistent cache, shared with the simulator's CLIs
     n = len(cfg.specs())
     print(f"{n} trials ({len(cfg.tables)} tables x {len(cfg.planners)} planners x {len(cfg.budgets)} budgets x "
-          f"{cfg.trials}), {len(prepared[2])} already in {out}; "
+          f"{cfg.trials}), {len(plan.records)} already in {out}; "
           f"{f'{workers} worker processes' if workers else 'Ray' if args.ray else 'in this process'}"
           f"{f', {args.lockstep} trials in lockstep each' if args.lockstep else ''}; "
           f"{_budget_line(cfg)}", file=sys.stderr)
-    outcome = experiment.run_sweep(cfg, out, workers=workers, ray_address=args.ray,
-                                   progress=not args.no_progress, retry_failed=args.retry_failed, prepared=prepared,
-                                   trial_timeout=args.trial_timeout, lockstep=args.lockstep)
+    outcome = experiment.run_plan(plan, progress=not args.no_progress, retry_failed=args.retry_failed)
     figures = [] if args.no_figures else report.write_figures(out, outcome.rows, outcome.records, paired=outcome.paired)
     stream = sys.stderr if args.json else sys.stdout
     print(experiment.summary_markdown(outcome.rows), file=stream, end="")
@@ -334,23 +332,23 @@ def add_report_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from npdpw import report
+    from npdpw.analysis import report
 
     print(report.write_report(args.dir, figures=not args.no_figures))
     return 0
 
 
 # --------------------------------------------------------------------------------------------
-# throughput (npdpw/throughput.py owns its arguments; imported only when this command is chosen)
+# throughput (npdpw/analysis/throughput.py owns its arguments; imported only when this command is chosen)
 
 
 def _throughput_module():
     import importlib
 
     try:
-        return importlib.import_module("npdpw.throughput")
+        return importlib.import_module("npdpw.analysis.throughput")
     except ModuleNotFoundError as e:
-        if e.name != "npdpw.throughput":
+        if e.name != "npdpw.analysis.throughput":
             raise
         return None
 
@@ -364,7 +362,7 @@ def add_throughput_arguments(p: argparse.ArgumentParser) -> None:
 def run_throughput(args: argparse.Namespace) -> int:
     mod = _throughput_module()
     if mod is None:
-        raise UsageError("the throughput benchmark (npdpw/throughput.py) is not in this tree yet")
+        raise UsageError("the throughput benchmark (npdpw/analysis/throughput.py) is not in this tree yet")
     return mod.run(args)
 
 
@@ -374,7 +372,7 @@ SUBCOMMANDS: dict[str, tuple[str, Callable, Callable]] = {
     "run": ("closed-loop experiment: planners push blocks to the goal (paper Fig. results)", add_run_arguments, run_run),
     "report": ("assemble a results folder into one markdown page with its figures", add_report_arguments, run_report),
     "context": ("prediction error vs number of context pushes (paper figure)", add_context_arguments, run_context),
-    "throughput": ("planner throughput: simulations per second (npdpw/throughput.py)", add_throughput_arguments,
+    "throughput": ("planner throughput: simulations per second (npdpw/analysis/throughput.py)", add_throughput_arguments,
                    run_throughput),
 }
 # Subcommands whose arguments come from a module that is slow to import: added only when chosen.
@@ -399,7 +397,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    from npdpw.checkpoint import CheckpointError
+    from npdpw.models.checkpoint import CheckpointError
     from sim.dataset import DatasetError
 
     try:

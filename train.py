@@ -8,7 +8,7 @@
     python train.py --data my.npz --out runs/mine --overwrite
 
 The dataset is generated with the simulator (`sim.datagen.generate`) when the preset's default
-file is missing. The run folder layout is described in `npdpw/training.py`. The last line printed
+file is missing. The run folder layout is described in `npdpw/models/training.py`. The last line printed
 is a JSON summary. Exit codes: 0 done, 1 diverged (NaN loss), 2 bad input, 130 interrupted
 (``--resume`` continues).
 """
@@ -50,7 +50,7 @@ def _positive_float(s: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from npdpw.training import PRESETS  # cheap: no jit at import
+    from npdpw.models.training import PRESETS  # cheap: no jit at import
 
     p = _Parser(prog="train.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=sorted(PRESETS), default="default", help="model, data and schedule sizes (default: default)")
@@ -102,8 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         print("train.py: error: --resume and --overwrite exclude each other", file=sys.stderr)
         return 2
 
-    from npdpw import training
-    from npdpw.checkpoint import CheckpointError
+    from npdpw.models import training
+    from npdpw.models.checkpoint import CheckpointError
     from sim.cache import enable_compilation_cache
     from sim.dataset import DatasetError
 

@@ -25,14 +25,14 @@ Gaussian gives 68.3 / 95.4%) for
     sampled z (``--z-samples`` draws, each judged against its own Gaussian, share averaged over
     draws) and with the z mixture (the moment-matched Gaussian of those draws: the predictive the
     planner samples from, z ~ q then o ~ p); the true+1obs / true kinds build their history from
-    that kind's rows. Plus the held-out reference: 10 context pushes (`npdpw.context_eval.prepare`,
+    that kind's rows. Plus the held-out reference: 10 context pushes (`npdpw.analysis.context_eval.prepare`,
     seed 0), the object's other pushes as targets;
   * a candidate fix without retraining (rows ``+widen``): the observed kind scored with the predicted
     variance widened by the start pose's observation noise carried into the block frame
     (`start_noise_variance`), to first order, with and without the angle-input term.
 
 The fix that ships (issue 18): one factor per outcome component on the PNP decoder's sd
-(`npdpw.pnp.fit_std_scale`), chosen so that the z mixture's shares within 1 and 2 sd on closed-loop
+(`npdpw.models.pnp.fit_std_scale`), chosen so that the z mixture's shares within 1 and 2 sd on closed-loop
 pushes come closest to a Gaussian's. ``--fit`` fits it on the folders given (tune on seed 1's
 sweeps, judge on seed 0's), ``--save`` writes it beside the checkpoint (``pnp/calibration.json``,
 which the presets' ``decoder_calibration`` applies); rows ``observed, calibrated`` score the
@@ -69,11 +69,11 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from npdpw import context_eval  # noqa: E402
-from npdpw import pnp as pnp_lib  # noqa: E402
+from npdpw.analysis import context_eval  # noqa: E402
+from npdpw.models import pnp as pnp_lib  # noqa: E402
 from npdpw import pushing  # noqa: E402
-from npdpw import supervised as sup_lib  # noqa: E402
-from npdpw.checkpoint import load_run_split  # noqa: E402
+from npdpw.models import supervised as sup_lib  # noqa: E402
+from npdpw.models.checkpoint import load_run_split  # noqa: E402
 from npdpw.experiment.folder import read_config, read_records  # noqa: E402
 from sim.config import angle_wrap  # noqa: E402
 from sim.dataset import load_dataset  # noqa: E402
@@ -447,7 +447,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of the fresh noise, z draws and subsample (default 0)")
     p.add_argument("--fit", action="store_true",
                    help="fit the PNP decoder's sd factor per component on these folders' closed-loop pushes "
-                        "(maximum likelihood of the z mixture, `npdpw.pnp.fit_std_scale`) and print the rows with it; "
+                        "(maximum likelihood of the z mixture, `npdpw.models.pnp.fit_std_scale`) and print the rows with it; "
                         "without --fit the 'calibrated' rows use the checkpoint's pnp/calibration.json, if any")
     p.add_argument("--save", action="store_true",
                    help="with --fit: write the factor to <checkpoint>/pnp/calibration.json (refused if one exists)")

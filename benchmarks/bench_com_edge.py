@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from npdpw import pushing  # noqa: E402
-from npdpw import supervised as sup_lib  # noqa: E402
+from npdpw.models import supervised as sup_lib  # noqa: E402
 from npdpw.experiment import FolderError, read_config, read_records  # noqa: E402
 from sim import push as push_lib  # noqa: E402
 from sim.config import SimConfig  # noqa: E402

@@ -144,7 +144,7 @@ def print_a(a: dict) -> None:
 def part_b(models, offsets_mm, control_mm: float, n_angles: int, repeats: int, cube_mm: float, seed: int) -> dict:
     """`sim.inertia.push_study` of the run's simulator, the supervised model (at the true COM)
     scoring each variant's observed outcomes."""
-    from npdpw import supervised as sup_lib
+    from npdpw.models import supervised as sup_lib
 
     def fit(com, angles):
         g = sup_lib.predict(models.sup, np.asarray(com, np.float32)[None], np.asarray(angles, np.float32)[:, None])

@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from npdpw import pnp as pnp_lib
+    from npdpw.models import pnp as pnp_lib
     from npdpw import pushing
     from npdpw.pushing.model_inputs import model_rows, split_params
 

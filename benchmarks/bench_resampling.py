@@ -26,10 +26,10 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from npdpw import pushing  # noqa: E402
-from npdpw import supervised as sup_lib  # noqa: E402
+from npdpw.models import supervised as sup_lib  # noqa: E402
 from npdpw.search import ParticleFilterConfig  # noqa: E402
 from npdpw.search import particles as pf  # noqa: E402
-from npdpw.checkpoint import load_run_split  # noqa: E402
+from npdpw.models.checkpoint import load_run_split  # noqa: E402
 from sim.dataset import load_dataset  # noqa: E402
 from sim.push import compose  # noqa: E402
 from sim.tables import open_table  # noqa: E402

@@ -43,7 +43,7 @@ def main(argv=None) -> int:
 
     from npdpw import pushing
     from npdpw.experiment.config import paper_batch_size, paper_simulations
-    from npdpw.throughput import tree_summary
+    from npdpw.analysis.throughput import tree_summary
     from sim.cache import enable_compilation_cache
     from sim.tables import get_table
 

@@ -61,7 +61,7 @@ def main(argv=None) -> int:
 
     # 2. planner throughput at batches 64 / 256 / 1024
     t0 = time.perf_counter()
-    from npdpw import throughput
+    from npdpw.analysis import throughput
 
     tp_out = os.path.join(os.path.dirname(os.path.abspath(args.out)), "device_throughput.json")
     tp_args = ["--planners", "npt", "pft30", "--budgets", "0.2" if args.small else "1", "--plans", "1" if args.small else "2",

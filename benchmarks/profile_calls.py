@@ -131,7 +131,7 @@ def main(argv=None) -> int:
 
     from npdpw import pushing
     from npdpw.search.dpw import belief_leaves
-    from npdpw.throughput import start_agent
+    from npdpw.analysis.throughput import start_agent
     from sim.cache import enable_compilation_cache
 
     enable_compilation_cache()

@@ -112,7 +112,7 @@ def main(argv=None) -> int:
 
 def draw(records: list[dict], args, parser) -> None:
     """--figure: the same block under each --show planner (one panel each)."""
-    from npdpw import report
+    from npdpw.analysis import report
     from sim.tables import get_table
 
     if len(args.show) < 1:

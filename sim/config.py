@@ -2,7 +2,7 @@
 
 One `SimConfig` fixes the world: the block, the pusher, the physics settings and the noise a
 real robot has. Presets: `SimConfig()` is the default (a 10 x 10 x 5 cm block, chosen because it
-is well-conditioned, see README "Why this block"), `paper_block()` is the paper's
+is well-conditioned, see docs/simulator.md "Why this block"), `paper_block()` is the paper's
 2.5 x 2.5 x 1.5 cm block, `box_family()` a family of boxes whose extents are observable and whose
 COM, block-table friction and mass are hidden, all sampled per object (`FamilyConfig`), and
 `box_family_heldout()` the same family with extents outside the training range (generalisation),
@@ -74,7 +74,7 @@ class PusherConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PhysicsConfig:
-    """Solver settings; defaults chosen by `python -m sim.convergence` (see README)."""
+    """Solver settings; defaults chosen by `python -m sim.convergence` (see docs/simulator.md)."""
 
     timestep: float = 0.002  # [s]
     # 20 / 10: MJX and MuJoCo C then solve the same contact problem (float64: 0.0-0.1 mm apart);

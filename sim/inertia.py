@@ -259,7 +259,7 @@ def push_study(cfg: SimConfig, model: Callable, offsets_mm, control_mm: float, n
     a model's fit to each variant's observed outcomes. MuJoCo C on one thread per engine.
 
     `model(com [2], angles [A])` -> (mean [A, 3], sd [A, 3]): a Gaussian over the block-frame
-    outcome (dx, dy, dyaw) at the true COM (the supervised model, `npdpw.supervised.predict`).
+    outcome (dx, dy, dyaw) at the true COM (the supervised model, `npdpw.models.supervised.predict`).
     `progress(iterable, total, label)`, if given, wraps the loop over the cases (a progress bar).
 
     Returns {"angles", "repeats", "cube_mm", "s", "rows": one dict of figures per (case, variant),

@@ -95,7 +95,7 @@ def test_pft_dpw_scores_a_real_push_with_the_widened_likelihood():
     assert ll == pytest.approx(want, abs=1e-3) and ll > ll_trained + 0.05  # wider: a 1.5 sd miss costs less
 
 
-def _mixture_data(factor, n=40_000, s=8, seed=0):
+def _mixture_data(factor, n=20_000, s=8, seed=0):
     """Synthetic predictive: S latent draws per push, each N(mean, std); outcomes drawn from one
     of the S components with sd ``factor`` * std (a decoder overconfident by ``factor``)."""
     rng = np.random.default_rng(seed)
@@ -111,7 +111,7 @@ def _mixture_data(factor, n=40_000, s=8, seed=0):
 def test_fit_std_scale_recovers_the_decoders_overconfidence(factor):
     """With Gaussian components both criteria find the factor the outcomes were drawn with: the
     likelihood exactly (a proper scoring rule), the coverage one within its moment matching."""
-    from npdpw import pnp as pnp_lib
+    from npdpw.models import pnp as pnp_lib
 
     mean, std, out = _mixture_data(factor)
     ml, _ = pnp_lib.fit_std_scale(mean, std, out, criterion="loglik")
@@ -132,8 +132,9 @@ def test_the_decoder_calibration_scales_the_sd_the_pnp_planners_sample_from(tmp_
 
     import jax.numpy as jnp
 
-    from npdpw import checkpoint, pushing
-    from npdpw import pnp as pnp_lib
+    from npdpw import pushing
+    from npdpw.models import checkpoint
+    from npdpw.models import pnp as pnp_lib
     from sim.tables import get_table
 
     run = os.path.join(os.path.dirname(__file__), "..", "checkpoints", "default")

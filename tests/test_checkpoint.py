@@ -10,8 +10,8 @@ import jax
 import numpy as np
 import pytest
 
-from npdpw import checkpoint, pnp, supervised, training
-from npdpw.checkpoint import CheckpointError
+from npdpw.models import checkpoint, pnp, supervised, training
+from npdpw.models.checkpoint import CheckpointError
 from test_pnp import random_inference, tiny_configs, tiny_dataset
 
 

@@ -134,7 +134,7 @@ def test_c_engine_model_cache_is_bounded():
 
 # Recorded at fca2169, before commanded offsets: sha256 of each array of
 # generate(<preset>, 3, 4, seed=5, backend="mujoco"), of the saved file's config_json, and
-# npdpw.training.dataset_fingerprint of the saved file.
+# npdpw.models.training.dataset_fingerprint of the saved file.
 RECORDED = {
     "default": {
         "angles": "3bdb14ee9e5899907a040eec3c1ad7f97b9aa89e0446c6a9eb9cdeb45ed4a9e7",
@@ -165,7 +165,7 @@ def test_angle_only_datagen_is_as_recorded(name, tmp_path):
     """Without offsets, generation gives today's arrays and file fields exactly."""
     import hashlib
 
-    from npdpw.training import dataset_fingerprint
+    from npdpw.models.training import dataset_fingerprint
     from sim.config import preset
 
     sha = lambda b: hashlib.sha256(b).hexdigest()

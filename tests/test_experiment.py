@@ -14,7 +14,7 @@ import pytest
 import evaluate
 from npdpw import pushing
 from npdpw import experiment as ex
-from npdpw import report
+from npdpw.analysis import report
 from npdpw.pushing import Decision
 from sim.tables import get_table
 
@@ -47,10 +47,11 @@ def snapshot(path):
 
 @pytest.fixture(scope="module")
 def cli_run(tmp_path_factory):
-    """One tiny sweep through the CLI in the MJX world (the default on an accelerator): NPT, oracle, random."""
+    """One tiny sweep through the CLI in the MuJoCo C world: NPT-DPW and random, a planner that
+    searches and one that does not (the MJX world's trial: tests/test_sim_physics.py)."""
     out = str(tmp_path_factory.mktemp("cli") / "run")
-    argv = ["run", "--maps", "ring", "--planners", "npt", "oracle", "random", "--budgets", "8",
-            "--budget-unit", "simulations", "--trials", "1", "--max-steps", "2", "--engine", "mjx", "--out", out, "--run", CKPT, "--workers", "0",
+    argv = ["run", "--maps", "ring", "--planners", "npt", "random", "--budgets", "8",
+            "--budget-unit", "simulations", "--trials", "1", "--max-steps", "2", "--engine", "mujoco", "--out", out, "--run", CKPT, "--workers", "0",
             "--no-progress"]
     rc = evaluate.main(argv)
     return out, argv, rc
@@ -68,14 +69,14 @@ def test_trial_blocks_depend_only_on_seed_table_and_index():
     assert all(not np.array_equal(a, b) for b in others)
 
 
-def test_cli_run_records_every_trial_in_the_mjx_world(cli_run):
+def test_cli_run_records_every_trial(cli_run):
     out, _, rc = cli_run
     assert rc == 0
     records = ex.read_records(out)
-    assert sorted(r["planner"] for r in records) == ["npt", "oracle", "random"]
+    assert sorted(r["planner"] for r in records) == ["npt", "random"]
     assert len({tuple(r["com"]) for r in records}) == 1  # paired: the same block for every planner
     for r in records:
-        assert r["engine"] == "mjx" and not r["failed"]
+        assert r["engine"] == "mujoco" and not r["failed"]
         n = r["steps"]
         assert 1 <= n <= 2 and len(r["actions"]) == len(r["plan_time"]) == len(r["wall_time"]) == n
         assert len(r["poses"]) == n + 1 - r["tipped"] and r["poses"][0] == [-0.9, 0.0, 0.0]
@@ -85,7 +86,7 @@ def test_cli_run_records_every_trial_in_the_mjx_world(cli_run):
 
         assert r["progress"] == pytest.approx(float(get_table("ring").progress(np.asarray(r["final_pose"][:2]))), abs=1e-5)
     doc = json.load(open(os.path.join(out, "config.json")))
-    assert doc["experiment"]["planners"] == ["npt", "oracle", "random"] and "sim" in doc and "dpw" in doc
+    assert doc["experiment"]["planners"] == ["npt", "random"] and "sim" in doc and "dpw" in doc
     for f in ("summary.md", "summary.csv", "results.png", "example_plan.png", "episode.gif"):
         assert os.path.getsize(os.path.join(out, f)) > 0
 
@@ -94,7 +95,7 @@ def test_cli_rerun_skips_finished_trials(cli_run, capsys):
     out, argv, _ = cli_run
     before = open(os.path.join(out, "results.jsonl"), "rb").read()
     assert evaluate.main(argv) == 0
-    assert "ran 0 trials, skipped 3" in capsys.readouterr().out
+    assert "ran 0 trials, skipped 2" in capsys.readouterr().out
     assert open(os.path.join(out, "results.jsonl"), "rb").read() == before
 
 
@@ -114,7 +115,11 @@ def test_a_folder_resumes_on_the_search_that_ran_not_on_its_name(tmp_path):
     naming the setting that differs; so a committed sweep is never continued with another planner."""
     out = str(tmp_path / "old")
     cfg = small(search={"preset": "alg1"})
-    ex.run_sweep(cfg, out, workers=0, progress=False)
+
+    def scripted(spec, config):  # what the records hold is not what resuming reads: no planner runs
+        return {**_rec(spec["planner"], spec["trial"], 0.5), **spec, "budget_unit": "simulations"}
+
+    ex.run_sweep(cfg, out, workers=0, progress=False, execute_fn=scripted)
     doc = json.load(open(os.path.join(out, "config.json")))
     doc["experiment"]["search"] = {}  # as a folder from before the default changed records it
     json.dump(doc, open(os.path.join(out, "config.json"), "w"))
@@ -311,7 +316,7 @@ def test_two_entries_with_one_table_name_are_refused(tmp_path, which, message):
 
 
 def test_resume_after_interruption_loses_and_duplicates_nothing(tmp_path):
-    cfg = small()
+    cfg = small(planners=("random",), trials=4)  # real trials in the C world; random compiles nothing
     out = str(tmp_path / "r")
     calls = []
 
@@ -747,7 +752,7 @@ def test_world_close_releases_the_c_engine_and_contexts_are_closed_when_replaced
 
 
 def test_repeated_search_options_add_up_and_fall_test_parses():
-    """`--search preset=alg1 ... --search observed_start=false` keeps both (how the README resumes
+    """`--search preset=alg1 ... --search observed_start=false` keeps both (how docs/experiment.md resumes
     the folders from before issue 18); --fall-test takes com or centre only."""
     p = evaluate.build_parser("run")
     a = p.parse_args(["run", "--search", "preset=alg1", "--fall-test", "centre", "--search", "observed_start=false"])

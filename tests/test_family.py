@@ -120,7 +120,7 @@ def test_smaller_blocks_turn_more(c_results):
 
 def test_friction_changes_the_outcome_and_mass_does_not(c_results):
     """A kinematic pusher on a uniform-friction table: every force scales with the mass, so the
-    quasi-static outcome does not depend on it (README "The object family"); friction does matter."""
+    quasi-static outcome does not depend on it (docs/family.md, "Simulation"); friction does matter."""
     light, heavy = c_results["lightest"][0], c_results["heaviest"][0]
     assert np.abs(light - heavy).max() < 2e-4
     low, high = c_results["lowest_friction"][0], c_results["highest_friction"][0]
@@ -142,7 +142,7 @@ def test_mjx_and_mujoco_c_agree_at_the_extremes(fam):
     """Every extreme object, 6 pushes each, in one MJX batch: on the well-conditioned pushes (a
     1 um / 1 urad nudge moves the C outcome < 0.02 mm, 0.02 deg) float32 MJX is within 2.5 mm and
     1.5 degrees of float64 MuJoCo C on average (measured: 1.9 mm; the default block's pushes
-    agree to 0.75 mm, and to 0.79 mm through these object rows: README "The object family")."""
+    agree to 0.75 mm, and to 0.79 mm through these object rows: docs/family.md, "Simulation")."""
     ext = np.array(list(extremes(fam).values()))
     rng = np.random.default_rng(7)
     rows = np.repeat(ext, 6, 0)
@@ -165,12 +165,12 @@ def test_mjx_and_mujoco_c_agree_at_the_extremes(fam):
 
 
 def test_convergence_study_meets_the_bar_on_every_extreme(capsys):
-    """The README's claim, run as it states it (`python -m sim.convergence --preset box_family`: 32
+    """docs/family.md's claim, run as it states it (`python -m sim.convergence --preset box_family`: 32
     pushes, seed 0, MuJoCo C; 5-11 s on 2 shared cores): at the default settings each of the 6 extreme
     objects meets the bar, mean xy error <= 5% of the mean displacement and mean yaw error <= 2 deg
     against the reference (dt/4, 10x iterations). Measured: xy 1.3-3.4%, yaw 0.54-1.64 deg (the
     tightest: highest_friction's yaw, 0.36 deg under the bar); seeds 1-4 pass with more room. The
-    pushes must be the README's 32: at 8 pushes one chaotic push lifts the mean yaw error of
+    pushes must be the claim's 32: at 8 pushes one chaotic push lifts the mean yaw error of
     smallest (2.16 deg) and lowest_friction (2.06 deg) over the bar, and the study exits 1."""
     rc = convergence.main(["--preset", "box_family", "--json"])
     out = capsys.readouterr().out.strip().splitlines()

@@ -12,14 +12,16 @@ import numpy as np
 import pytest
 
 import evaluate
-from npdpw import context_eval, pushing, training
+from npdpw import pushing
+from npdpw.analysis import context_eval
+from npdpw.models import training
 from npdpw import experiment as ex
 from sim import objects as sim_objects
 from sim.dataset import load_dataset
 from sim.tables import get_table
 
 RUN = "checkpoints/box_family"
-DPW = pushing.DEFAULT_DPW.replace(num_simulations=32, time_budget=None, batch_size=4)
+DPW = pushing.DEFAULT_DPW.replace(num_simulations=32, time_budget=None, batch_size=1)  # one batch shape to compile
 
 
 @pytest.fixture(scope="module")
@@ -53,6 +55,7 @@ def test_trial_objects_are_seeded_and_in_the_family(models, obj):
 
 def test_pft_particles_span_the_hidden_prior(models, table, obj):
     agent = pushing.make_agent("pft16", table, models, dpw=DPW)
+    agent.precompile = False  # only the belief is looked at: no search to compile
     belief = agent.reset(jax.random.key(0), np.asarray(table.start), obj)
     parts = np.asarray(belief.particles)
     assert parts.shape == (16, 7)
@@ -60,6 +63,7 @@ def test_pft_particles_span_the_hidden_prior(models, table, obj):
     assert np.all(parts[:, 3:] >= lo - 1e-6) and np.all(parts[:, 3:] <= hi + 1e-6)
     assert np.ptp(parts[:, 5]) > 0.05 and np.ptp(parts[:, 6]) > 0.05  # friction and mass are uncertain
     oracle = pushing.make_agent("oracle", table, models, dpw=DPW)
+    oracle.precompile = False
     b = oracle.reset(None, np.asarray(table.start), obj)
     np.testing.assert_allclose(np.asarray(b.particles)[0, 3:], obj[3:], rtol=1e-6)
 
@@ -127,7 +131,7 @@ def test_family_preset_refuses_single_block_data():
 
 
 def test_figures_draw_each_trials_own_box():
-    from npdpw import report
+    from npdpw.analysis import report
 
     assert report._footprint({"object": [0.03, 0.045, 0.02, 0, 0, 0.5, 0.3]}) == (0.06, 0.09)
     assert report._footprint({"com": [0.0, 0.0]}) == report.BLOCK

@@ -2,7 +2,7 @@
 jitted ``lax.map`` per signature, each member's result the call made alone bit for bit.
 
 The end-to-end check replays committed trials (docs/paper_equiv_cal_seed0, the paper preset at
-paper budget 0.5 s in the MuJoCo C world, as tests/test_offset_planners.py does one at a time)
+paper budget 0.5 s in the MuJoCo C world, as tests/test_offset_models_and_planners.py does one at a time)
 four at a time in lockstep, NPT-DPW and PFT-DPW(10) side by side: every push must be the
 committed one. The group is also tested on its own: shapes that differ, parameters shared or per
 member, a failing call, members that leave.
@@ -147,7 +147,7 @@ def test_lockstep_runner_reports_a_group_that_fails_as_its_unfinished_trials():
 
 
 def test_flop_count_of_matmuls_scans_and_elementwise():
-    from npdpw import flops
+    from npdpw.analysis import flops
 
     w = np.ones((8, 16), np.float32)
 

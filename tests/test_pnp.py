@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from npdpw import pnp, supervised, training
+from npdpw.models import pnp, supervised, training
 from sim.dataset import PushDataset
 
 

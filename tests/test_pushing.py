@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from npdpw import pnp as pnp_lib
+from npdpw.models import pnp as pnp_lib
 from npdpw import pushing
 from npdpw.search import particles as pf
 from sim.dataset import load_dataset
@@ -74,7 +74,7 @@ def test_npt_step_appends_the_push_and_composes_the_pose(npt, models, table):
     q = pnp_lib.encode(models.pnp, batch.history, batch.mask)
     np.testing.assert_allclose(prepared.z_mean, q.mean, atol=1e-6)
     action = jnp.array([[0.5], [0.5 + math.pi]], jnp.float32)
-    tr = jax.jit(model.step)(models.pnp, jax.random.key(0), prepared, action)
+    tr = jax.jit(model.step)(models.pnp, jax.random.key(0), prepared, action, jnp.zeros((2,), jnp.int32))
     assert tr.observation.shape == (2, 3) and tr.belief.history.shape == batch.history.shape
     np.testing.assert_array_equal(np.asarray(tr.belief.mask).sum(axis=1), [1, 1])
     rows = np.asarray(tr.belief.history[:, 0])
@@ -89,6 +89,7 @@ def test_npt_step_appends_the_push_and_composes_the_pose(npt, models, table):
 
 def test_npt_history_keeps_the_first_real_pushes(models, table):
     agent = pushing.make_agent("npt", table, models, dpw=DPW, max_history=2)
+    agent.precompile = False  # only the belief is looked at: no search to compile
     belief = agent.reset(None, np.zeros(3, np.float32))
     assert belief.history.shape == (2 + DPW.max_depth, 4)  # room for the tree's own pushes
     poses = [np.array([0.1 * (i + 1), 0.0, 0.0], np.float32) for i in range(4)]
@@ -112,9 +113,10 @@ def test_pft_filter_moves_particles_and_finds_the_com(pft, models, pushes):
     """Ten real pushes per object: the posterior mean COM beats the prior mean (the centre)."""
     angles, outcomes, coms = pushes
     prior_err, post_err = [], []
+    agent = pushing.PFTAgent(pft.problem, models.sup, 64, dpw=DPW, compact=False)
+    agent.precompile = False  # only the filter is looked at: no search to compile
     for obj in range(len(coms)):
-        belief = pushing.PFTAgent(pft.problem, models.sup, 64, dpw=DPW, compact=False).reset(
-            jax.random.key(obj), np.zeros(3, np.float32))
+        belief = agent.reset(jax.random.key(obj), np.zeros(3, np.float32))
         pose = np.zeros(3, np.float32)
         for k in range(10):
             new = np.asarray(compose(pose, outcomes[obj, k]), np.float32)
@@ -128,7 +130,9 @@ def test_pft_filter_moves_particles_and_finds_the_com(pft, models, pushes):
     assert np.mean(post_err) < 0.6 * np.mean(prior_err), (post_err, prior_err)
 
 
-def test_pft_compacts_switched_off_particles(pft, models):
+def test_pft_compacts_switched_off_particles(models, table):
+    pft = pushing.make_agent("pft16", table, models, dpw=DPW)
+    pft.precompile = False  # only the belief is looked at: no search to compile
     belief = pft.reset(jax.random.key(0), np.zeros(3, np.float32))
     assert belief.particles.shape == (16, 5)
     # an observation far from every prediction but one: most particles switch off
@@ -139,6 +143,7 @@ def test_pft_compacts_switched_off_particles(pft, models):
 
 def test_oracle_has_one_particle_at_the_true_com(models, table):
     oracle = pushing.make_agent("oracle", table, models, dpw=DPW)
+    oracle.precompile = False  # only the belief is looked at: no search to compile
     with pytest.raises(ValueError, match="true COM"):
         oracle.reset(None, np.zeros(3))
     b = oracle.reset(None, np.zeros(3), np.array([0.02, -0.01]))
@@ -171,7 +176,7 @@ def test_terminal_off_table_and_in_goal(table):
 
 
 def test_throughput_cli_prints_table_and_json(capsys):
-    from npdpw import throughput
+    from npdpw.analysis import throughput
 
     assert throughput.main(["--budgets", "0.05", "--plans", "2", "--planners", "npt", "--batch", "1", "4", "--json"]) == 0
     out = capsys.readouterr().out
@@ -212,9 +217,10 @@ def test_npt_step_writes_and_decodes_the_relative_angle(npt, models):
     history[:, 0] = [0.4, 0.09, 0.01, 0.05]  # one earlier push: the new row goes to slot 1
     mask = np.zeros((2, npt.capacity), bool)
     mask[:, 0] = True
-    belief = model.prepare(pnp, pushing.NPTBelief(jnp.asarray(poses), jnp.asarray(history), jnp.asarray(mask),
-                                                  jnp.zeros((2, pnp.config.latent_dim)),
-                                                  jnp.ones((2, pnp.config.latent_dim))))
+    # jitted as in test_npt_step_appends_the_push_and_composes_the_pose (the same shapes: one compile)
+    belief = jax.jit(model.prepare)(pnp, pushing.NPTBelief(jnp.asarray(poses), jnp.asarray(history), jnp.asarray(mask),
+                                                           jnp.zeros((2, pnp.config.latent_dim)),
+                                                           jnp.ones((2, pnp.config.latent_dim))))
     belief = belief._replace(z_std=jnp.zeros_like(belief.z_std))  # z = z_mean exactly
     tr = jax.jit(model.step)(pnp, jax.random.key(3), belief, jnp.asarray(WORLD[:, None]), jnp.zeros((2,), jnp.int32))
     rows = np.asarray(tr.belief.history)
@@ -262,7 +268,7 @@ def test_npt_observe_stores_the_relative_angle_and_block_frame_outcome(npt, mode
 
 
 def test_pft_model_uses_the_relative_angle_and_block_frame_outcome(models, table):
-    from npdpw import supervised as sup_lib
+    from npdpw.models import supervised as sup_lib
     from sim.push import block_frame_outcome
 
     m = pushing.pft_model(pushing.PushProblem(table))
@@ -416,9 +422,35 @@ def test_planners_use_the_shipped_search_settings(models, table, monkeypatch):
         time_budget=0.5, num_simulations=None)
 
 
-def test_a_plan_with_the_shipped_settings(models, table):
-    """DEFAULT_DPW (batch 64, padded) at a budget of 96 simulations: 96 run, a valid world angle."""
+def test_the_readmes_library_snippet_runs(capsys):
+    """The README's library snippet runs as written: NPT-DPW with the shipped settings, 0.5 s on the
+    ring (a time budget: every batch size up to 64 compiles, which the next test reuses)."""
+    import os
+    import re
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    text = open(os.path.join(root, "README.md")).read()
+    m = re.search(r"<!-- library-snippet -->\s*```python\n(.*?)```", text, re.S)
+    assert m, "README has no library snippet"
+    code = m.group(1)
+    assert len(code.strip().splitlines()) <= 15
+    cwd = os.getcwd()
+    os.chdir(root)
+    try:
+        exec(compile(code, "README.md", "exec"), {})
+    finally:
+        os.chdir(cwd)
+    out = capsys.readouterr().out
+    m = re.search(r"push at ([0-9.]+) rad; (\d+) simulations", out)
+    assert m, out
+    assert 0.0 <= float(m.group(1)) < 6.2832 and int(m.group(2)) > 10
+
+
+def test_a_plan_with_the_shipped_settings(models):
+    """DEFAULT_DPW (batch 64, padded) at a budget of 96 simulations: 96 run, a valid world angle.
+    On the ring, as the README's snippet above: its search is compiled already."""
     sims = pushing.DEFAULT_DPW.replace(num_simulations=96, time_budget=None)
+    table = get_table("ring")
     agent = pushing.make_agent("npt", table, models, dpw=sims)
     belief = agent.reset(None, np.array(table.start, np.float32))
     d = agent.act(jax.random.key(0), belief)

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from npdpw import report
+from npdpw.analysis import report
 
 
 def _record(offsets=None, trial=0):

@@ -1,4 +1,4 @@
-"""The polygon encoder (`npdpw.shape_encoder`) and the models conditioned through it: the same
+"""The polygon encoder (`npdpw.models.shape_encoder`) and the models conditioned through it: the same
 outputs for every cyclic shift of the vertex list and whatever the padded slots hold, different
 shapes told apart, flat-property models and the shipped checkpoints unchanged, a jitted training
 smoke run on random polygons."""
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from npdpw import checkpoint, pnp, shape_encoder, supervised, training
+from npdpw.models import checkpoint, pnp, shape_encoder, supervised, training
 from test_pnp import random_inference, synthetic_dataset
 
 V = 8

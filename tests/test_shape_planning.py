@@ -23,7 +23,7 @@ from sim.tables import get_table
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RUN, OFFSET_RUN = "checkpoints/shapes", "checkpoints/shapes_offset"
-DPW = pushing.DEFAULT_DPW.replace(num_simulations=24, time_budget=None, batch_size=4)
+DPW = pushing.DEFAULT_DPW.replace(num_simulations=24, time_budget=None, batch_size=1)  # one batch shape to compile
 
 
 @pytest.fixture(scope="module")
@@ -63,6 +63,7 @@ def test_trial_shapes_are_seeded_and_in_the_family(models, obj):
 
 def test_particles_lie_in_the_footprint_and_baselines_read_the_row(models, table, obj):
     agent = pushing.make_agent("pft16", table, models, dpw=DPW)
+    agent.precompile = False  # only the belief is looked at: no search to compile
     belief = agent.reset(jax.random.key(0), np.asarray(table.start), obj)
     parts = np.asarray(belief.particles)
     assert parts.shape == (16, 7)
@@ -70,15 +71,18 @@ def test_particles_lie_in_the_footprint_and_baselines_read_the_row(models, table
     f = models.sim.shapes
     assert np.all((parts[:, 5] >= f.friction[0]) & (parts[:, 5] <= f.friction[1]))
     assert np.ptp(parts[:, 6]) > 0.05  # mass is uncertain
-    oracle = pushing.make_agent("oracle", table, models, dpw=DPW).reset(None, np.asarray(table.start), obj)
+    oracle, centred = (pushing.make_agent(name, table, models, dpw=DPW) for name in ("oracle", "centred"))
+    oracle.precompile = centred.precompile = False
+    oracle = oracle.reset(None, np.asarray(table.start), obj)
     np.testing.assert_allclose(np.asarray(oracle.particles)[0, 3:], obj[sh.SHAPE_HIDDEN], rtol=1e-6)
-    centred = pushing.make_agent("centred", table, models, dpw=DPW).reset(None, np.asarray(table.start), obj)
+    centred = centred.reset(None, np.asarray(table.start), obj)
     np.testing.assert_allclose(np.asarray(centred.particles)[0, 3:], sh.prior_middle(models.sim), atol=1e-7)
 
 
 def test_npt_conditions_on_the_outline(models, table):
     """The same empty history, a triangle and an L of one size: q(z | x) and the predictions differ."""
     agent = pushing.make_agent("npt", table, models, dpw=DPW)
+    agent.precompile = False  # only the belief is looked at: no search to compile
     tri = sh.canonical([[0, 0], [0.1, 0], [0.05, 0.08]], 0.04)[0].row((0.0, 0.01), 0.5, 0.3)
     ell = sh.canonical([[0, 0], [0.1, 0], [0.1, 0.03], [0.03, 0.03], [0.03, 0.08], [0, 0.08]], 0.04)[0].row(
         (0.0, 0.0), 0.5, 0.3)
@@ -118,7 +122,7 @@ def test_yaw_period_counts_a_shapes_symmetry():
 def test_a_shape_trial_runs_in_the_mujoco_world(models, tmp_path):
     config = ex.ExperimentConfig(tables=("strip",), planners=("oracle",), budgets=(24,), budget_unit="simulations",
                                  trials=1, max_steps=2, engine="mujoco", checkpoint=RUN,
-                                 search={"preset": "lookahead", "batch_size": 4})
+                                 search={"preset": "lookahead", "batch_size": 1})
     ctx = ex.TrialContext(config)
     try:
         rec = ctx.run(ex.TrialSpec("strip", "oracle", 24.0, 0))
@@ -129,16 +133,23 @@ def test_a_shape_trial_runs_in_the_mujoco_world(models, tmp_path):
 
 
 def test_the_readme_shape_snippet_runs():
+    """The README's shape block runs, continuing the first block's names (its imports, models and
+    table: the first block as a whole runs in tests/test_pushing.py)."""
     text = open(os.path.join(ROOT, "README.md")).read()
     first = re.search(r"<!-- library-snippet -->\s*```python\n(.*?)```", text, re.S).group(1)
     m = re.search(r"<!-- shape-snippet -->\s*```python\n(.*?)```", text, re.S)
     assert m, "README has no shape snippet"
+    setup = first.split("\nagent = ")[0]  # up to the first block's agent: what the shape block continues
+    assert "table = " in setup and "pushing" in setup
     cwd = os.getcwd()
     os.chdir(ROOT)
     try:
         scope = {}
-        exec(compile(first.replace("budget=0.5", "budget=0.05"), "README.md", "exec"), scope)
-        exec(compile(m.group(1).replace("budget=0.5", "budget=0.05"), "README.md", "exec"), scope)
+        small = "dpw=pushing.DEFAULT_DPW.replace(num_simulations=8, time_budget=None, batch_size=1)"
+        assert m.group(1).count("budget=0.5") == 1
+        # 8 simulations one at a time in place of 0.5 s, whose search compiles every batch size up to 64
+        exec(compile(setup, "README.md", "exec"), scope)
+        exec(compile(m.group(1).replace("budget=0.5", small), "README.md", "exec"), scope)
     finally:
         os.chdir(cwd)
     assert 0.0 <= float(scope["decision"].action) < 2 * math.pi

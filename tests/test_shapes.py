@@ -244,7 +244,7 @@ def test_mjx_and_mujoco_c_agree_on_a_shape():
 
 
 def test_a_turned_object_frame_is_the_same_push_turned():
-    """What `npdpw.training.rotate_frames` assumes (friction is isotropic): the outline and COM
+    """What `npdpw.models.training.rotate_frames` assumes (friction is isotropic): the outline and COM
     turned by theta in the object frame, pushed at the relative angle + theta, give the outcome's
     (dx, dy) turned by theta and the same dyaw (MuJoCo C, no noise)."""
     cfg = preset("shape_family").replace(noise=QUIET)
@@ -269,7 +269,7 @@ def test_rotate_frames_turns_outline_com_angles_and_outcomes_together():
     import jax
     import jax.numpy as jnp
 
-    from npdpw import pnp, training
+    from npdpw.models import pnp, training
 
     shape, _ = sh.canonical(L_SHAPE, 0.04)
     row = shape.row((0.01, -0.005), 0.5, 0.3)

@@ -7,6 +7,8 @@ towards the left (counter-clockwise); mirroring the COM mirrors the outcome; out
 frame do not depend on where the block is or how it is turned.
 """
 
+import os
+
 import numpy as np
 import pytest
 
@@ -40,7 +42,7 @@ def well_conditioned_pushes(cfg, n, with_offsets=False):
     (and the commanded offset) moves it by under 0.02 mm and 0.02 degrees in float64 MuJoCo C.
 
     Single-point pushing is unstable near the knife edge where the push line passes the COM: there
-    a 1 um nudge changes the outcome by millimetres in either engine (README, "Conditioning"), and
+    a 1 um nudge changes the outcome by millimetres in either engine (docs/simulator.md, "Conditioning"), and
     float32 MJX cannot agree with float64 C to better than that. The engine test uses pushes away
     from that edge; which ones is decided by this criterion, not by hand. `with_offsets`: other
     seeded pushes, each with a commanded offset uniform in 0.8 of its `offset_bound`, as a 4th value.
@@ -72,15 +74,25 @@ def well_conditioned_pushes(cfg, n, with_offsets=False):
 
 
 @pytest.fixture(scope="module")
-def cases(quiet_cfg):
-    return {**CASES, **well_conditioned_pushes(quiet_cfg, N_AGREE)}
+def cfg():
+    """The shipped models' simulator (`SimConfig()`). Every push here is given its noise (none:
+    `zero_noise`), so it is noise-free whatever the config says; and the batch-1 MJX push compiled
+    here is the MJX world's own (`test_a_trial_runs_in_the_mjx_world`), not another compile."""
+    from sim.config import SimConfig
+
+    return SimConfig()
 
 
 @pytest.fixture(scope="module")
-def mjx_results(quiet_cfg, cases):
+def cases(cfg):
+    return {**CASES, **well_conditioned_pushes(cfg, N_AGREE)}
+
+
+@pytest.fixture(scope="module")
+def mjx_results(cfg, cases):
     names = list(cases)
     poses, angles, coms = _inputs(cases, names)
-    res = sim_push.push_batch(quiet_cfg, poses, angles, coms)
+    res = sim_push.push_batch(cfg, poses, angles, coms)
     out = sim_push.block_frame_outcome(poses.astype(np.float64), np.asarray(res.pose, np.float64))
     return {n: (out[i], bool(res.valid[i]), np.asarray(res.pose[i])) for i, n in enumerate(names)}
 
@@ -128,15 +140,49 @@ def test_block_frame_outcome_independent_of_world_pose(mjx_results):
     assert_outcome_close(mjx_results["com_left_moved"][0], mjx_results["com_left"][0])
 
 
-def test_vmapped_equals_looped(quiet_cfg, cases, mjx_results):
+def test_vmapped_equals_looped(cfg, cases, mjx_results):
     """The batched push equals pushes simulated one at a time."""
     for name in ["agree_0", "com_left_moved"]:
         poses, angles, coms = _inputs(cases, [name])
-        res = sim_push.push_batch(quiet_cfg, poses, angles, coms)
+        res = sim_push.push_batch(cfg, poses, angles, coms)
         assert_outcome_close(np.asarray(res.pose[0]), mjx_results[name][2])
 
 
-def test_mjx_and_mujoco_c_agree(quiet_cfg, cases, mjx_results):
+def test_a_trial_runs_in_the_mjx_world():
+    """The MJX world (`npdpw.experiment.World`, the default on an accelerator) pushes one block at a
+    time with the trial's own noise (`sample_noise` of the trial's world key): a closed-loop trial's
+    record is what MJX gives for those pushes, with ``engine`` "mjx"."""
+    import jax
+
+    from npdpw import experiment as ex
+
+    ckpt = os.path.join(os.path.dirname(__file__), "..", "checkpoints", "default")
+    config = ex.ExperimentConfig(tables=("ring",), planners=("random",), budgets=(8,), budget_unit="simulations",
+                                 trials=1, max_steps=2, engine="mjx", checkpoint=ckpt)
+    ctx = ex.TrialContext(config)
+    calls, inner = [], ctx.world._push
+
+    def spy(*args, offsets=None):
+        calls.append(args)
+        return inner(*args, offsets=offsets)
+
+    ctx.world._push = spy
+    try:
+        rec = ctx.run(ex.TrialSpec("ring", "random", 8.0, 0))
+    finally:
+        ctx.close()
+    assert rec["engine"] == "mjx" and not rec["failed"] and rec["steps"] == len(calls) == 2 and not rec["tipped"]
+    k_world = jax.random.fold_in(ex.trial_key(0, "ring", 0), 1)
+    for step, (poses, angles, coms, noise) in enumerate(calls):
+        mine = sim_push.sample_noise(ctx.models.sim, jax.random.fold_in(k_world, step), 1)
+        jax.tree.map(np.testing.assert_array_equal, noise, mine)
+        assert [round(float(v), 6) for v in poses[0]] == rec["poses"][step]
+        res = sim_push.push_batch(ctx.models.sim, poses, angles, coms, noise=noise)
+        assert [round(float(v), 6) for v in res.pose[0]] == rec["poses"][step + 1]
+        assert [round(float(v), 6) for v in res.observed[0]] == rec["observed"][step]
+
+
+def test_mjx_and_mujoco_c_agree(cfg, cases, mjx_results):
     """MuJoCo C (mujoco.rollout) on the same MJCF: outcomes within 1.5 mm mean (of about 110 mm).
 
     float32 MJX's rounding depends on the CPU XLA compiles for: these 8 well-conditioned pushes
@@ -145,7 +191,7 @@ def test_mjx_and_mujoco_c_agree(quiet_cfg, cases, mjx_results):
     the test about agreement (1.4% of the displacement), not about one CPU's last bits."""
     AGREE = [n for n in cases if n.startswith("agree_")]
     poses, angles, coms = _inputs(cases, AGREE)
-    with sim_push.CEngine(quiet_cfg, nthread=2) as eng:
+    with sim_push.CEngine(cfg, nthread=2) as eng:
         res = eng.push(poses, angles, coms, sim_push.zero_noise(len(AGREE)))
     assert res.valid.all()
     mjx_pose = np.array([mjx_results[n][2] for n in AGREE])
@@ -155,17 +201,17 @@ def test_mjx_and_mujoco_c_agree(quiet_cfg, cases, mjx_results):
 
 
 @pytest.fixture(scope="module")
-def mjx_offset_results(quiet_cfg, cases):
+def mjx_offset_results(cfg, cases):
     """One MJX batch with commanded offsets, of `mjx_results`' size (one more compile, one run):
     the first rows are `CASES` in their slots with offset 0, the rest `N_AGREE` well-conditioned
     pushes with offsets (up to 0.8 of `offset_bound`) in place of the `agree_` pushes."""
-    offset_cases = well_conditioned_pushes(quiet_cfg, N_AGREE, with_offsets=True)
+    offset_cases = well_conditioned_pushes(cfg, N_AGREE, with_offsets=True)
     names = list(CASES) + list(offset_cases)
     assert len(names) == len(cases) and list(cases)[: len(CASES)] == list(CASES)
     all_cases = {**CASES, **offset_cases}
     poses, angles, coms = _inputs(all_cases, names)
     offsets = np.array([0.0] * len(CASES) + [c[3] for c in offset_cases.values()], np.float32)
-    res = sim_push.push_batch(quiet_cfg, poses, angles, coms, offsets=offsets)
+    res = sim_push.push_batch(cfg, poses, angles, coms, offsets=offsets)
     return {"names": names, "poses": poses, "angles": angles, "coms": coms, "offsets": offsets,
             "pose": np.asarray(res.pose), "valid": np.asarray(res.valid)}
 
@@ -178,18 +224,18 @@ def test_mjx_zero_offsets_are_the_angle_only_push_bit_for_bit(mjx_results, mjx_o
     np.testing.assert_array_equal(r["valid"][:k], [mjx_results[n][1] for n in CASES])
 
 
-def test_mjx_and_mujoco_c_agree_on_offset_pushes(quiet_cfg, mjx_offset_results):
+def test_mjx_and_mujoco_c_agree_on_offset_pushes(cfg, mjx_offset_results):
     """As `test_mjx_and_mujoco_c_agree`, for well-conditioned pushes with commanded offsets: 1.5 mm
     mean, 1 degree mean."""
     r, k = mjx_offset_results, len(CASES)
     poses, angles, coms, offsets = r["poses"][k:], r["angles"][k:], r["coms"][k:], r["offsets"][k:]
-    with sim_push.CEngine(quiet_cfg, nthread=2) as eng:
+    with sim_push.CEngine(cfg, nthread=2) as eng:
         ref = eng.push(poses, angles, coms, sim_push.zero_noise(len(offsets)), offsets=offsets)
     assert ref.valid.all() and r["valid"][k:].all()
     mjx_pose = r["pose"][k:].astype(np.float64)
     err = np.linalg.norm(mjx_pose[:, :2] - ref.pose[:, :2], axis=1)
     yaw_err = np.abs(mjx_pose[:, 2] - ref.pose[:, 2])
-    bound = sim_push.offset_bound(quiet_cfg.block.half, angles - poses[:, 2])
+    bound = sim_push.offset_bound(cfg.block.half, angles - poses[:, 2])
     print(f"\noffset pushes, MJX vs C: xy {1e3 * err.mean():.2f} mm mean ({1e3 * err.max():.2f} max), "
           f"yaw {yaw_err.mean() / DEG:.2f} deg mean; offset / bound {np.round(offsets / bound, 2)}")
     assert err.mean() < 1.5e-3, err

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from npdpw import supervised, training
+from npdpw.models import supervised, training
 from test_pnp import tiny_configs, tiny_dataset
 
 
@@ -49,7 +49,7 @@ def test_shapes(trained):
 
 def test_history_likelihood_ignores_padding(trained):
     model, ds = trained
-    from npdpw.pnp import make_history
+    from npdpw.models.pnp import make_history
 
     history = np.asarray(make_history(ds.angles[0], ds.outcomes[0]))  # [10, 4]
     mask = np.arange(10) < 5
@@ -63,7 +63,7 @@ def test_history_likelihood_ignores_padding(trained):
 
 def test_true_com_scores_higher_than_a_wrong_one(trained):
     model, ds = trained
-    from npdpw.pnp import make_history
+    from npdpw.models.pnp import make_history
 
     history = make_history(ds.angles, ds.outcomes)  # [N, K, 4]
     # Per held-out object: the true COM, and the COM mirrored through the centre (a wrong one).

@@ -13,7 +13,7 @@ import pytest
 
 import evaluate
 import train
-from npdpw import training
+from npdpw.models import training
 from sim.dataset import save_dataset
 from test_pnp import tiny_configs, tiny_dataset
 

@@ -33,19 +33,22 @@ processes each pinned to its share of the cores (``workers=N``), or on a Ray clu
 is retried once, then recorded as failed (``"failed": true`` with its error), never dropped
 (`npdpw.experiment.runners`).
 
-The package's modules are those parts: `config` (`ExperimentConfig`, presets, `TrialSpec`, the
-paper-equivalent budgets), `trial` (keys, COM, `World`, `run_trial`, `execute`), `folder`
-(`ResultsFolder`, config.json, results.jsonl), `summary` (`summarize`, `paired_differences`,
-the claim's verdicts), `sweep` (`run_sweep`), `runners` (in-process, worker pool, Ray) and `rejudge`
-(a folder's trials re-judged with the fall test on the COM, `rejudge_folder`).
+The package's modules are those parts, lowest first (each imports only those before it, so there
+is no import circle): `runners` (in-process, worker pool, Ray), `config` (`ExperimentConfig`,
+presets, `TrialSpec`, the paper-equivalent budgets, `planner_budget`), `trial` (keys, COM,
+`World`, `run_trial`, `execute`), `folder` (`ResultsFolder`, config.json, results.jsonl),
+`checks` (`prepare_sweep`: every check a sweep makes before it starts, giving a `SweepPlan`),
+`summary` (`summarize`, `paired_differences`, the claim's verdicts), `sweep` (`run_sweep`,
+`run_plan`) and `rejudge` (a folder's trials re-judged with the fall test on the COM,
+`rejudge_folder`).
 Everything public is importable from ``npdpw.experiment``.
 """
 
 from npdpw.experiment.config import (BUDGET_UNITS, DEFAULT_CHECKPOINT, ENGINES, FALL_TESTS, PAPER_TABLE_I, PRESET_WORKERS,
-                                     PRESETS, TABLE_NAMES, ExperimentConfig, TrialSpec, check_preset_checkpoint,
-                                     checkpoint_fingerprint,
-                                     default_workers, paper_batch_size, paper_simulations, preset, record_key,
-                                     resolve_engine)
+                                     PRESETS, TABLE_NAMES, ExperimentConfig, TrialSpec, checkpoint_fingerprint,
+                                     default_workers, paper_batch_size, paper_simulations, planner_budget, preset,
+                                     record_key, resolve_engine)
+from npdpw.experiment.checks import SweepPlan, check_lockstep, check_preset_checkpoint, prepare_sweep
 from npdpw.experiment.folder import (CONFIG, RESULTS, VERSION, FolderError, ResultsFolder, config_document,
                                      latest_by_trial, read_config, read_records)
 from npdpw.experiment.summary import (BOOTSTRAP_RESAMPLES, CLAIM_FIELDS, PAIRED_CSV, PAIRED_FIELDS, SUMMARY_CSV,
@@ -55,6 +58,6 @@ from npdpw.experiment.summary import (BOOTSTRAP_RESAMPLES, CLAIM_FIELDS, PAIRED_
                                       summary_markdown, write_summary)
 from npdpw.experiment.rejudge import (CENSORED_VARIANTS, REPLAY_TOL, censored_variant, folder_verdicts, rejudge_folder,
                                       replay_pushes)
-from npdpw.experiment.sweep import SweepOutcome, check_lockstep, prepare_sweep, run_sweep
+from npdpw.experiment.sweep import SweepOutcome, run_plan, run_sweep
 from npdpw.experiment.trial import (TrialContext, World, execute, execute_lockstep, failed_record, run_trial, support_point, trial_com, trial_key,
                                     trial_object)

@@ -172,8 +172,8 @@ class ExperimentConfig:
 # paper's Algorithm 1 (`npdpw.pushing.SEARCH_PRESETS` "alg1"), so the reproduction stays one;
 # lookahead runs the default planners (search "lookahead", issue 17) at 1,000 simulations per push
 # in the MuJoCo C world on strip, ring and the bend, 16 blocks per table (about 3 minutes on 2 cores).
-# quick: the README's main job, about 10 minutes on the 2-core CPU from a cold cache
-# (measured; see the README): paper-equivalent budgets in the C world, so the paired intervals
+# quick: the README's main job, about 3 minutes on the 2-core CPU with a warm compilation cache
+# (measured; docs/experiment.md): paper-equivalent budgets in the C world, so the paired intervals
 # mean something. paper: the paper's tables, planners (and the oracle and greedy as ceiling and
 # floor), budgets and trial count, in paper-equivalent budgets; `--budget-unit seconds` for
 # real time on this machine. family: the object family (`sim.config.box_family`, checkpoints
@@ -229,15 +229,6 @@ PRESETS: dict[str, dict[str, Any]] = {
 PRESET_TRAINING = {"family": f"python train.py --preset box_family --out {FAMILY_CHECKPOINT}",
                    "offset": f"python train.py --preset offset --out {OFFSET_CHECKPOINT}",
                    "shapes": f"python train.py --preset shapes --out {SHAPES_CHECKPOINT}"}
-
-
-def check_preset_checkpoint(name: str, config: ExperimentConfig) -> None:
-    """ValueError (one line) when preset ``name`` runs on its own checkpoint and that folder does not
-    exist yet, saying how to train it."""
-    if name in PRESET_TRAINING and config.checkpoint == PRESETS[name].get("checkpoint") and not os.path.isdir(
-            config.checkpoint):
-        raise ValueError(f"the {name} preset plans with the models of {config.checkpoint}, which does not exist yet: "
-                         f"train them with `{PRESET_TRAINING[name]}`, or pass --run RUN")
 
 
 def parse_setting(s: str) -> tuple[str, Any]:
@@ -297,7 +288,7 @@ def record_key(record: dict[str, Any]) -> tuple[str, str, float, int]:
 
 def checkpoint_fingerprint(run: str) -> str:
     """sha256 over the PNP and supervised checkpoint files of a run (what the planners load)."""
-    from npdpw import checkpoint
+    from npdpw.models import checkpoint
 
     h = hashlib.sha256()
     for kind in ("pnp", "supervised"):
@@ -367,3 +358,18 @@ def paper_batch_size(num_simulations: int, largest: int = 64) -> int:
     while b * 4 <= min(largest, num_simulations / 16):
         b *= 4
     return b
+
+
+def planner_budget(dpw, planner: str, budget: float, config: ExperimentConfig):
+    """``dpw`` (a `DPWConfig`) with the budget of one planner's push under ``config.budget_unit``:
+    a time budget in seconds, a simulation count, or the paper's count (`paper_simulations`) at a
+    batch of `paper_batch_size` unless the sweep's search settings fix ``batch_size``."""
+    if config.budget_unit == "seconds":
+        return dpw.replace(time_budget=float(budget), num_simulations=None)
+    if config.budget_unit == "simulations":
+        return dpw.replace(num_simulations=int(budget), time_budget=None)
+    n = paper_simulations(planner, float(budget))
+    if n == 0:  # greedy / random: no search, the budget is not used
+        return dpw.replace(num_simulations=1, time_budget=None)
+    batch = config.search.get("batch_size") or paper_batch_size(n)
+    return dpw.replace(num_simulations=n, time_budget=None, batch_size=int(batch))

@@ -8,8 +8,7 @@ import time
 from typing import Any, Iterable
 
 from npdpw.experiment.config import (LEGACY_EXPERIMENT, ExperimentConfig, checkpoint_fingerprint, paper_simulations,
-                                     record_key)
-from npdpw.experiment.trial import planner_budget
+                                     planner_budget, record_key)
 
 VERSION = 1
 RESULTS, CONFIG = "results.jsonl", "config.json"

@@ -8,8 +8,9 @@ import sys
 from typing import Any, Callable
 
 from npdpw.experiment import runners
+from npdpw.experiment.checks import SweepPlan, prepare_sweep
 from npdpw.experiment.config import ExperimentConfig, TrialSpec
-from npdpw.experiment.folder import ResultsFolder, config_document, latest_by_trial
+from npdpw.experiment.folder import latest_by_trial
 from npdpw.experiment.summary import claim_verdicts, paired_differences, summarize, write_summary
 from npdpw.experiment.trial import execute, execute_lockstep, failed_record
 
@@ -25,61 +26,49 @@ class SweepOutcome:
     claim: list[dict[str, Any]] = dataclasses.field(default_factory=list)  # `claim_verdicts` of the records
 
 
-def prepare_sweep(config: ExperimentConfig, out: str) -> tuple[ResultsFolder, dict[str, Any], list[dict]]:
-    """Check everything before writing anything: the checkpoint loads, the folder is usable.
-
-    Returns the folder, config.json's document and the records already there. Raises
-    `npdpw.checkpoint.CheckpointError` or `FolderError` (both ValueErrors).
-    """
-    doc = config_document(config)
-    folder = ResultsFolder(out)
-    return folder, doc, folder.check(doc)
-
-
-def check_lockstep(config: ExperimentConfig, lockstep: int) -> None:
-    """ValueError unless ``config`` can run ``lockstep`` trials at a time: N >= 0, and for N > 0 a
-    simulation or paper budget (a time budget would buy a search less the others' share)."""
-    if lockstep < 0:
-        raise ValueError(f"lockstep must be >= 0 trials, got {lockstep}")
-    if lockstep and config.budget_unit == "seconds":
-        raise ValueError("lockstep needs simulation budgets (--budget-unit simulations or paper), not seconds")
-
-
 def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_address: str | None = None,
-              progress: bool = True, retry_failed: bool = False, execute_fn: Callable | None = None,
-              prepared: tuple | None = None, trial_timeout: float | None = None,
-              lockstep: int = 0) -> SweepOutcome:
+              trial_timeout: float | None = None, lockstep: int = 0, progress: bool = True,
+              retry_failed: bool = False, execute_fn: Callable | None = None) -> SweepOutcome:
     """Run the trials of ``config`` not yet in folder ``out``; return the folder's summary.
 
     ``workers`` 0 runs in this process, N > 0 on N pinned worker processes; ``ray_address`` runs on
-    Ray instead. A trial that fails is retried once, then recorded as failed with its error.
-    ``retry_failed`` also re-runs trials the folder has as failed. ``execute_fn(spec, config)``
-    replaces `execute` (tests; for workers it must be importable by name). ``trial_timeout``
-    (seconds, workers only) kills a worker whose trial runs longer and fails that trial.
-    At time budgets (``budget_unit`` "seconds") the trials run block by block, each block's
-    planners back to back on one worker (`runners.block_order`, ``keep_blocks``), so that load
-    falls on all planners alike; other budgets do not depend on load and go by compilation.
-    ``lockstep`` N > 0 (simulation or paper budgets): each process runs N trials at a time in
-    lockstep (`npdpw.experiment.execute_lockstep`; ``execute_fn`` is then such a function of a list
-    of specs); the records are the one-at-a-time ones bit for bit but for their clocks.
+    Ray instead. ``trial_timeout`` (seconds, workers only) kills a worker whose trial runs longer
+    and fails that trial. ``lockstep`` N > 0 (simulation or paper budgets): each process runs N
+    trials at a time in lockstep (`npdpw.experiment.execute_lockstep`); the records are the
+    one-at-a-time ones bit for bit but for their clocks. Everything is checked before anything
+    is written (`prepare_sweep`); then `run_plan`.
     """
-    if trial_timeout is not None and (workers <= 0 or ray_address):
-        raise ValueError("a trial timeout needs worker processes (--workers N with N >= 1, not --ray)")
-    folder, doc, records = prepared or prepare_sweep(config, out)
-    latest = latest_by_trial(records)
+    plan = prepare_sweep(config, out, workers=workers, ray_address=ray_address, trial_timeout=trial_timeout,
+                         lockstep=lockstep)
+    return run_plan(plan, progress=progress, retry_failed=retry_failed, execute_fn=execute_fn)
+
+
+def run_plan(plan: SweepPlan, *, progress: bool = True, retry_failed: bool = False,
+             execute_fn: Callable | None = None) -> SweepOutcome:
+    """Run a checked sweep (`prepare_sweep`): its trials not yet in its folder.
+
+    A trial that fails is retried once, then recorded as failed with its error. ``retry_failed``
+    also re-runs trials the folder has as failed. ``execute_fn(spec, config)`` replaces `execute`
+    (tests; for workers it must be importable by name; with lockstep, a function of a list of
+    specs like `execute_lockstep`). At time budgets (``budget_unit`` "seconds") the trials run
+    block by block, each block's planners back to back on one worker (`runners.block_order`,
+    ``keep_blocks``), so that load falls on all planners alike; other budgets do not depend on
+    load and go by compilation.
+    """
+    config, folder, lockstep = plan.config, plan.folder, plan.lockstep
+    latest = latest_by_trial(plan.records)
     todo = [s for s in config.specs() if s.key not in latest or (retry_failed and latest[s.key].get("failed"))]
     fair = config.budget_unit == "seconds"  # time budgets: each block's planners back to back (`block_order`)
-    check_lockstep(config, lockstep)
     if fair:
         todo = runners.block_order(todo, config.planners)
     skipped = len(config.specs()) - len(todo)
     runner = None
     if todo:  # before anything is written: a Ray that cannot start is bad input
         fn = execute_fn or (functools.partial(execute_lockstep, width=lockstep) if lockstep else execute)
-        if ray_address:
-            runner = runners.RayRunner(config.to_dict(), ray_address, fn, lockstep=lockstep)
-        elif workers > 0:
-            runner = runners.PoolRunner(config.to_dict(), workers, fn, trial_timeout, keep_blocks=fair,
+        if plan.ray_address:
+            runner = runners.RayRunner(config.to_dict(), plan.ray_address, fn, lockstep=lockstep)
+        elif plan.workers > 0:
+            runner = runners.PoolRunner(config.to_dict(), plan.workers, fn, plan.trial_timeout, keep_blocks=fair,
                                         lockstep=lockstep)
         elif lockstep:
             runner = runners.LockstepRunner(config.to_dict(), fn)
@@ -89,7 +78,7 @@ def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_addre
     bar = _progress_bar(len(config.specs()), skipped, progress) if runner is not None else None
     attempts: dict[tuple, int] = {}
     try:
-        folder.create(doc)
+        folder.create(plan.document)
         queue_: list[TrialSpec] = list(todo)
         while queue_ and runner is not None:
             retry: list[TrialSpec] = []
@@ -116,7 +105,7 @@ def run_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_addre
     rows = summarize(latest.values(), config)
     paired = paired_differences(latest.values(), config)
     claim = claim_verdicts(latest.values(), config, paired=paired)
-    write_summary(out, rows, paired, claim)
+    write_summary(plan.out, rows, paired, claim)
     return SweepOutcome(rows, ran, skipped, failed, list(latest.values()), paired, claim)
 
 

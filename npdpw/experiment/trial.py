@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from npdpw.experiment.config import ENGINES, ExperimentConfig, TrialSpec, paper_batch_size, paper_simulations
+from npdpw.experiment.config import ENGINES, ExperimentConfig, TrialSpec, planner_budget
 
 
 def _name_hash(name: str) -> int:
@@ -219,21 +219,6 @@ def failed_record(spec: TrialSpec, config: ExperimentConfig, error: str, attempt
             "failed": True, "error": error, "attempts": attempts}
 
 
-def planner_budget(dpw, planner: str, budget: float, config: ExperimentConfig):
-    """``dpw`` (a `DPWConfig`) with the budget of one planner's push under ``config.budget_unit``:
-    a time budget in seconds, a simulation count, or the paper's count (`paper_simulations`) at a
-    batch of `paper_batch_size` unless the sweep's search settings fix ``batch_size``."""
-    if config.budget_unit == "seconds":
-        return dpw.replace(time_budget=float(budget), num_simulations=None)
-    if config.budget_unit == "simulations":
-        return dpw.replace(num_simulations=int(budget), time_budget=None)
-    n = paper_simulations(planner, float(budget))
-    if n == 0:  # greedy / random: no search, the budget is not used
-        return dpw.replace(num_simulations=1, time_budget=None)
-    batch = config.search.get("batch_size") or paper_batch_size(n)
-    return dpw.replace(num_simulations=n, time_budget=None, batch_size=int(batch))
-
-
 class TrialContext:
     """What one process needs to run trials: models, tables, the world, agents (all cached).
 
@@ -310,13 +295,12 @@ def execute_lockstep(specs: list[dict[str, Any]], config: dict[str, Any], width:
     record equals its one-at-a-time record but for the clocks (``plan_time``, ``wall_time``,
     ``reset_s``, ``trial_s``: a lockstep trial's clocks run while the others' work runs too).
     Yields ``(index in specs, ok, record or error text)`` as trials finish. Simulation budgets
-    only: a time budget would buy a search less the others' share of the machine."""
+    only (a time budget would buy a search less the others' share of the machine): the sweep
+    checked that before it sent any trial (`npdpw.experiment.prepare_sweep`)."""
     from npdpw.experiment.runners import error_text
-    from npdpw.experiment.sweep import check_lockstep
     from npdpw.search import lockstep
 
     ctx = _context(config)
-    check_lockstep(ctx.config, width)
     tasks = [functools.partial(_run_slot, ctx, TrialSpec(**s)) for s in specs]
     for i, ok, out in lockstep.run_in_lockstep(tasks, width):
         yield i, ok, out if ok else error_text(out)

@@ -2,7 +2,7 @@
 `Decision` it returns, the planners' key type and the CPU dispatch setting.
 
 Each agent of the package (`npt`, `pft`, `baselines`, `cem`) implements `Agent`; the experiment
-(`npdpw.experiment.trial`) and `npdpw.throughput` call it through `npdpw.pushing.make_agent`::
+(`npdpw.experiment.trial`) and `npdpw.analysis.throughput` call it through `npdpw.pushing.make_agent`::
 
   agent = make_agent("npt", table, models, budget=1.0)     # or pft10/pft30/pft100/oracle/centred/greedy/random
   state = agent.reset(key, pose, true_com)                 # true_com is read by the oracle only

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from npdpw import pnp as pnp_lib
+from npdpw.models import pnp as pnp_lib
 from npdpw.pushing.base import Decision, planner_key, to_decision
 from npdpw.pushing.model_inputs import conditioned, model_rows, object_properties, relative_actions, shape_outline, split_params
 from npdpw.pushing.npt import NPTBelief, empty_belief, npt_observe

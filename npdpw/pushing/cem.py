@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from npdpw import pnp as pnp_lib
+from npdpw.models import pnp as pnp_lib
 from npdpw.pushing.base import Decision, planner_key
 from npdpw.pushing.model_inputs import model_rows, split_params, sup_predict
 from npdpw.pushing.npt import NPTAgent
@@ -142,6 +142,7 @@ class CEMAgent:
             raise ValueError(f"planner {base.name}cem: CEM plans angle-only pushes, but these models read "
                              "(angle, offset) actions (action_dim 2); use the tree planners")
         self.base, self.cem = base, config
+        base.precompile = False  # the base lends its belief; its tree search never runs
         self.kind = "npt" if isinstance(base, NPTAgent) else "pft"
         self.name = f"{base.name}cem"
         self.problem = base.problem

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from npdpw import supervised as sup_lib
+from npdpw.models import supervised as sup_lib
 from sim import objects as sim_objects
 from sim import shapes as sim_shapes
 from sim.config import SimConfig, angle_wrap

@@ -20,7 +20,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from npdpw import pnp as pnp_lib
+from npdpw.models import pnp as pnp_lib
 from npdpw.pushing.base import Decision, planner_key, to_decision
 from npdpw.pushing.model_inputs import conditioned, model_action_dim, model_rows, object_properties, offset_arg, relative_actions, shape_outline, split_params
 from npdpw.pushing.presets import planner_config
@@ -35,8 +35,8 @@ from sim.push import block_frame_outcome, compose
 class NPTBelief(NamedTuple):
     """One NPT-DPW belief (a batch adds a leading [B] axis to every field).
 
-    ``history`` rows are (relative angle, dx, dy, dyaw) as the PNP reads them (`npdpw.pnp`), or
-    (relative angle, offset, dx, dy, dyaw) for a PNP with ``action_dim`` 2 (`npdpw.pnp.history_dim`).
+    ``history`` rows are (relative angle, dx, dy, dyaw) as the PNP reads them (`npdpw.models.pnp`), or
+    (relative angle, offset, dx, dy, dyaw) for a PNP with ``action_dim`` 2 (`npdpw.models.pnp.history_dim`).
     """
 
     pose: jax.Array  # [3] world pose (x, y, yaw) of the block
@@ -54,7 +54,7 @@ def _append(history: jax.Array, mask: jax.Array, row: jax.Array) -> tuple[jax.Ar
 
 def empty_belief(pnp: pnp_lib.PNPInference, pose, capacity: int) -> NPTBelief:
     """An `NPTBelief` at ``pose`` [3] with no pushes yet and room for ``capacity`` of them (rows of
-    `npdpw.pnp.history_dim` of the PNP's ``action_dim``: 4, or 5 with the offset)."""
+    `npdpw.models.pnp.history_dim` of the PNP's ``action_dim``: 4, or 5 with the offset)."""
     rows = pnp_lib.history_dim(model_action_dim(pnp))
     return npt_belief(pnp, jnp.asarray(pose, jnp.float32), jnp.zeros((capacity, rows), jnp.float32),
                       jnp.zeros((capacity,), bool))
@@ -143,9 +143,14 @@ class NPTRootBeliefModel(NPTBeliefModel):
 
 
 class NPTAgent:
-    """NPT-DPW: MCTS-DPW with the PNP history belief. Keeps the first ``max_history`` real pushes."""
+    """NPT-DPW: MCTS-DPW with the PNP history belief. Keeps the first ``max_history`` real pushes.
+
+    ``precompile`` (True): the first ``reset`` compiles the search, before any plan's clock runs.
+    False leaves it to the first plan (a CEM agent that only borrows the belief, or a test that
+    only looks at beliefs)."""
 
     name = "npt"
+    precompile = True
 
     def __init__(self, problem: PushProblem, pnp: pnp_lib.PNPInference, dpw: DPWConfig | None = None,
                  budget: float | None = None, max_history: int = 10, sim: SimConfig | None = None,
@@ -166,7 +171,7 @@ class NPTAgent:
     def reset(self, key, pose, true_com=None) -> NPTBelief:
         self.params = conditioned(self.pnp, object_properties(self.sim, true_com))
         belief = empty_belief(self.params, pose, self.capacity)
-        if not self._compiled:
+        if self.precompile and not self._compiled:
             self.planner.compile(self.params, belief, planner_key(None))
             self._compiled = True
         return belief

@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from npdpw import pnp as pnp_lib
-from npdpw import supervised as sup_lib
+from npdpw.models import pnp as pnp_lib
+from npdpw.models import supervised as sup_lib
 from npdpw.pushing.base import Decision, planner_key, to_decision
 from npdpw.pushing.model_inputs import conditioned, object_properties, offset_arg, relative_actions, shape_outline, sup_predict
 from npdpw.pushing.presets import planner_config
@@ -205,8 +205,11 @@ class PFTAgent:
 
     Between plans the belief is compacted to the active particles, rounded up to a power of four
     (each size compiles once per table: at most 5 sizes for 100 particles), so switched-off
-    particles stop costing compute.
+    particles stop costing compute. ``precompile`` (True): each new size compiles the search when
+    the belief takes it, before any plan's clock runs; False leaves it to the plan (as `NPTAgent`).
     """
+
+    precompile = True
 
     def __init__(self, problem: PushProblem, sup: sup_lib.SupervisedInference, num_particles: int = 100,
                  dpw: DPWConfig | None = None, budget: float | None = None,
@@ -268,7 +271,7 @@ class PFTAgent:
             if size < belief.particles.shape[0]:
                 belief = pf.compact(belief, size)
         size = belief.particles.shape[0]
-        if size not in self._compiled:
+        if self.precompile and size not in self._compiled:
             self.planner.compile(self.params, belief, planner_key(None))
             self._compiled.add(size)
         return belief

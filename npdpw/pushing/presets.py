@@ -16,7 +16,7 @@ from npdpw.search import DPWConfig
 # and the rollout keywords of `make_agent` (`PushProblem` fields).
 #
 # "alg1": the paper's Algorithm 1 (depth 3, gamma 0.8, a rollout to the depth limit and nothing
-# after it) with the rest tuned in closed loop on seed 1 (issue 10; README "Search settings,
+# after it) with the rest tuned in closed loop on seed 1 (issue 10; docs/planners.md "Search settings,
 # tuned"): few root actions with many outcomes each (k_action 1, k_observation 10,
 # alpha_observation 0.5) and the final action by visit count, against the winner's curse of an
 # argmax over hundreds of 8-sample means; UCB c 10 on raw Eq. 1 values. At the paper's budgets
@@ -39,7 +39,7 @@ ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates
 # sweeps before ran without (``--search decoder_calibration=false``).
 # offset_fraction (issue 20): the share of the face's reach 2-D actions sample offsets in (the
 # offset data's 0.8); angle-only planners do not read it.
-# "lookahead" (issue 17; tuned on seed 1, judged on seeds 0 and 2, README "A planner that looks
+# "lookahead" (issue 17; tuned on seed 1, judged on seeds 0 and 2, docs/planners.md "A planner that looks
 # further"): the same search with a table-aware cost-to-go where a rollout stops (the geodesic
 # leaf value, `PushProblem.leaf`), which the search also returns at its depth limit; a 5-push
 # tree with 2 N^0.25 outcomes per action node, so that belief nodes are revisited and NPT-DPW's

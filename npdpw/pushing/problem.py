@@ -31,7 +31,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from npdpw import pnp as pnp_lib
+from npdpw.models import pnp as pnp_lib
 from sim.push import compose, offset_bound
 from sim.shapes import SHAPE_VERTICES
 from sim.tables import DISTANCE_WEIGHT, GOAL_REWARD, YAW_ARM, Table, yaw_error, yaw_symmetry
@@ -77,7 +77,7 @@ class PushProblem:
         likelihood as trained (every sweep before issue 18).
       decoder_calibration: the PNP planners (NPT-DPW, its ablation, greedy) multiply the decoder's
         outcome sd by the factor fitted on closed-loop pushes and stored with the checkpoint
-        (`npdpw.pnp.load_calibration`; `make_agent` applies it, `Models.pnp_std_scale`). False, or
+        (`npdpw.models.pnp.load_calibration`; `make_agent` applies it, `Models.pnp_std_scale`). False, or
         a checkpoint without one: the decoder as trained (every sweep before issue 18's fix).
       offset_fraction: f in [0, 1]: with 2-D actions a sampled offset is uniform in
         [-f, f] x `offset_bound` at the belief pose's yaw (``com_range`` as the block's half

@@ -10,7 +10,7 @@ the file each lives in:
   greedy, random           no search                               `npdpw.pushing.baselines`
   <npt|oracle|pft<N>>cem   that belief, open-loop CEM              `npdpw.pushing.cem`
 
-Used by the experiment (`npdpw.experiment`), `npdpw.throughput`, `evaluate.py` and the benchmarks,
+Used by the experiment (`npdpw.experiment`), `npdpw.analysis.throughput`, `evaluate.py` and the benchmarks,
 through the package (``from npdpw import pushing; pushing.make_agent(...)``).
 """
 
@@ -21,8 +21,8 @@ import math
 import os
 from typing import Any, NamedTuple
 
-from npdpw import pnp as pnp_lib
-from npdpw import supervised as sup_lib
+from npdpw.models import pnp as pnp_lib
+from npdpw.models import supervised as sup_lib
 from npdpw.pushing.baselines import GreedyAgent, RandomAgent
 from npdpw.pushing.cem import CEMAgent
 from npdpw.pushing.npt import NPTAgent
@@ -63,9 +63,9 @@ class Models(NamedTuple):
 def load_models(run: str | os.PathLike) -> Models:
     """The PNP, supervised model and training `SimConfig` of a training run folder (train.py's output).
 
-    Raises `npdpw.checkpoint.CheckpointError` (missing or mismatched files).
+    Raises `npdpw.models.checkpoint.CheckpointError` (missing or mismatched files).
     """
-    from npdpw.checkpoint import CheckpointError, load_run_split
+    from npdpw.models.checkpoint import CheckpointError, load_run_split
 
     data_cfg, _, _ = load_run_split(str(run))
     try:

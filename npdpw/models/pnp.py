@@ -28,7 +28,7 @@ the `FeatureStats` stored in its config, i.e. in every checkpoint):
   properties   [P]: observable properties x (`PushDataset.properties`: half extents hx, hy, hz [m]);
                     None means the training set's mean properties (the default block). For a
                     polygon model (`PNPConfig.shape_vertices` V > 0) the [2V + 2] outline
-                    (n, x_0, y_0, ..., hz) of `npdpw.shape_encoder`, read through its order-free
+                    (n, x_0, y_0, ..., hz) of `npdpw.models.shape_encoder`, read through its order-free
                     `ShapeEncoder`; such a model needs them (None is an error).
   outcome      [3]: (dx [m], dy [m], dyaw [rad]).
 
@@ -56,7 +56,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx, struct
 
-from npdpw import checkpoint
+from npdpw.models import checkpoint
+from npdpw.models.layers import AttentionBlock, MLP
+from npdpw.models.shape_encoder import ShapeEncoder
 
 HISTORY_DIM = 4  # (angle, dx, dy, dyaw): the paper's action; with a contact offset 5 (`history_dim`)
 ACTION_DIM = 1  # (angle,); with a contact offset 2, (angle, offset) (`PNPConfig.action_dim`)
@@ -79,7 +81,7 @@ KIND = "pnp"
 
 
 # --------------------------------------------------------------------------------------------
-# Shared containers (also used by `npdpw.supervised`).
+# Shared containers (also used by `npdpw.models.supervised`).
 
 
 class Gaussian(NamedTuple):
@@ -251,7 +253,7 @@ class PNPConfig:
     # added after checkpoints were written: absent in them, which means 1.
     action_dim: int = ACTION_DIM
     # 0: x is a flat vector normalised by the stats (`property_features`). V > 0: x is a polygon
-    # of at most V vertices, (n, x_0, y_0, ..., hz) [2V + 2], read through `npdpw.shape_encoder`'s
+    # of at most V vertices, (n, x_0, y_0, ..., hz) [2V + 2], read through `npdpw.models.shape_encoder`'s
     # order-free ShapeEncoder, whose [shape_embed] embedding replaces the normalised x everywhere.
     # Fields added after checkpoints were written: absent in them, which means 0 (and 32, unused).
     shape_vertices: int = 0
@@ -295,8 +297,6 @@ def property_width(config) -> int:
 
 def make_shape_encoder(config, rngs: nnx.Rngs):
     """The `ShapeEncoder` of a config with shape_vertices > 0, hz normalised by the stats' last property."""
-    from npdpw.shape_encoder import ShapeEncoder  # it imports MLP from here
-
     s = config.stats
     return ShapeEncoder(config.shape_vertices, config.shape_embed, hz_mean=s.property_mean[-1],
                         hz_std=s.property_std[-1], rngs=rngs)
@@ -307,33 +307,6 @@ def require_properties(config, properties) -> None:
     if config.shape_vertices and properties is None:
         raise ValueError("a polygon model (shape_vertices > 0) needs the object's properties; "
                          "the training mean of the outlines is no polygon")
-
-
-class MLP(nnx.Module):
-    """Linear layers with GELU between them (none after the last): [..., sizes[0]] -> [..., sizes[-1]]."""
-
-    def __init__(self, sizes: list[int], *, rngs: nnx.Rngs):
-        self.layers = nnx.List([nnx.Linear(i, o, rngs=rngs) for i, o in zip(sizes[:-1], sizes[1:])])
-
-    def __call__(self, x: jax.Array) -> jax.Array:
-        for i, layer in enumerate(self.layers):
-            x = layer(jax.nn.gelu(x) if i else x)
-        return x
-
-
-class AttentionBlock(nnx.Module):
-    """Pre-norm transformer block with masked multi-head self-attention: [B, T, H] -> [B, T, H]."""
-
-    def __init__(self, width: int, heads: int, *, rngs: nnx.Rngs):
-        self.norm_attention = nnx.LayerNorm(width, rngs=rngs)
-        self.attention = nnx.MultiHeadAttention(heads, width, decode=False, keep_rngs=False, rngs=rngs)
-        self.norm_mlp = nnx.LayerNorm(width, rngs=rngs)
-        self.mlp = MLP([width, 2 * width, width], rngs=rngs)
-
-    def __call__(self, h: jax.Array, mask: jax.Array) -> jax.Array:
-        """h [B, T, H], mask [B, T] bool: padded keys get exactly zero attention weight."""
-        h = h + self.attention(self.norm_attention(h), mask=mask[..., None, None, :])
-        return h + self.mlp(self.norm_mlp(h))
 
 
 def _masked_mean(h: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -717,7 +690,7 @@ def sample_outcome(
 
 
 def save_pnp(path: str | os.PathLike, pnp: PNPInference, extra_header: dict | None = None) -> None:
-    """Write the parameters and config to a checkpoint file (see `npdpw.checkpoint`)."""
+    """Write the parameters and config to a checkpoint file (see `npdpw.models.checkpoint`)."""
     header = {"kind": KIND, "config": checkpoint.config_to_dict(pnp.config), **(extra_header or {})}
     checkpoint.save_tree(path, {"params": pnp.params}, header)
 
@@ -751,7 +724,7 @@ def load_pnp(path: str | os.PathLike, config: PNPConfig | None = None) -> PNPInf
     """Load a PNP from a checkpoint file, a model folder (``best.npz``) or a run folder (``pnp/best.npz``).
 
     If `config` is given, the checkpoint's config must equal it (the error names the first
-    difference). Raises `npdpw.checkpoint.CheckpointError`.
+    difference). Raises `npdpw.models.checkpoint.CheckpointError`.
     """
     file = checkpoint.resolve(path, KIND)
     header = checkpoint.read_header(file)
@@ -826,7 +799,7 @@ def calibration_path(run: str | os.PathLike) -> str:
 
 def load_calibration(run: str | os.PathLike) -> tuple[float, float, float] | None:
     """The decoder sd factor stored with a run's PNP (``<run>/pnp/calibration.json``), or None if
-    it has none. Raises `npdpw.checkpoint.CheckpointError` for an unreadable file."""
+    it has none. Raises `npdpw.models.checkpoint.CheckpointError` for an unreadable file."""
     path = calibration_path(run)
     if not os.path.exists(path):
         return None

@@ -11,7 +11,7 @@ A run folder (``--out``) holds::
 
     data_config.json      dataset path, fingerprint, simulator config, train/validation split
     <kind>/config.json    {"kind", "model": model config, "train": TrainConfig, "data": fingerprint}
-    <kind>/best.npz       parameters with the best validation loss (see `npdpw.checkpoint`)
+    <kind>/best.npz       parameters with the best validation loss (see `npdpw.models.checkpoint`)
     <kind>/last.npz       full training state: parameters, optimizer state, step, rng, best-val
     <kind>/metrics.jsonl  one line per validation
 
@@ -39,8 +39,8 @@ import optax
 from flax import nnx
 from tqdm.auto import tqdm
 
-from npdpw import checkpoint, pnp, supervised
-from npdpw.checkpoint import DATA_CONFIG, CheckpointError
+from npdpw.models import checkpoint, pnp, supervised
+from npdpw.models.checkpoint import DATA_CONFIG, CheckpointError
 
 
 
@@ -112,7 +112,7 @@ class Preset:
     supervised_train: TrainConfig
     # 0: the objects' properties are a flat vector (half extents). V > 0: they are polygons of at
     # most V vertices, (n, x_0, y_0, ..., hz) [2V + 2]; both models then read them through the
-    # order-free `npdpw.shape_encoder.ShapeEncoder` (`model_configs` sets their shape_vertices).
+    # order-free `npdpw.models.shape_encoder.ShapeEncoder` (`model_configs` sets their shape_vertices).
     shape_vertices: int = 0
 
 

@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from npdpw import pnp as pnp_lib
-from npdpw import pushing, shooting
+from npdpw.models import pnp as pnp_lib
+from npdpw import pushing
 from npdpw.pushing import cem
 from sim.tables import get_table
 
@@ -51,13 +51,13 @@ def test_refit_is_circular():
                                          ("min_std", 0.0)])
 def test_bad_cem_settings_are_refused_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"CEMConfig.{field}"):
-        shooting.CEMConfig(**{field: value})
+        cem.CEMConfig(**{field: value})
 
 
 def test_cem_agents_plan_towards_the_goal_within_their_budget():
-    """nptcem and oraclecem keep their tree planner's belief; a plan runs the simulation budget in
-    whole iterations, and from the open table's start (goal straight ahead, nothing to fall off
-    nearby) the first push goes towards the goal."""
+    """nptcem and oraclecem keep their tree planner's belief (and compile none of its search); a
+    plan runs the simulation budget in whole iterations, and from the open table's start (goal
+    straight ahead, nothing to fall off nearby) the first push goes towards the goal."""
     models = pushing.load_models(RUN)
     table = get_table("open")
     dpw = pushing.DEFAULT_DPW.replace(num_simulations=512, time_budget=None)
@@ -65,6 +65,11 @@ def test_cem_agents_plan_towards_the_goal_within_their_budget():
     for name, base in (("nptcem", pushing.NPTAgent), ("oraclecem", pushing.PFTAgent)):
         agent = pushing.make_agent(name, table, models, dpw=dpw)
         assert agent.name == name and isinstance(agent.base, base)
+
+        def unused(*args, **kwargs):
+            raise AssertionError(f"{name} compiled its base's tree search, which CEM never runs")
+
+        agent.base.planner.compile = unused
         belief = agent.reset(None, np.array(table.start, np.float32), np.zeros(2))
         d = agent.act(jax.random.key(0), belief)
         assert d.num_simulations == 512 and d.plan is None

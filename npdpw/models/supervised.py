@@ -8,11 +8,11 @@ hidden vectors [..., H]. A particle filter over the COM uses it as its
 likelihood: `log_likelihood` scores one push under P COM hypotheses, `history_log_likelihood` a
 whole masked history; `sample` draws outcomes for a particle set.
 
-Feature layout (raw units, as in `npdpw.pnp`): a COM is (cx, cy) [m] in the block frame, an action
+Feature layout (raw units, as in `npdpw.models.pnp`): a COM is (cx, cy) [m] in the block frame, an action
 row is (angle [rad],), an outcome (dx [m], dy [m], dyaw [rad]), a history row (angle, dx, dy, dyaw),
 properties [P] are the block's observable x (None: the training mean). With
 `SupervisedConfig.shape_vertices` V > 0 x is a polygon, (n, x_0, y_0, ..., hz) [2V + 2], read
-through `npdpw.shape_encoder.ShapeEncoder` (order-free in the vertices); such a model needs x.
+through `npdpw.models.shape_encoder.ShapeEncoder` (order-free in the vertices); such a model needs x.
 """
 
 from __future__ import annotations
@@ -26,11 +26,11 @@ import jax
 import jax.numpy as jnp
 from flax import nnx, struct
 
-from npdpw import checkpoint
-from npdpw.pnp import (
+from npdpw.models import checkpoint
+from npdpw.models.layers import MLP
+from npdpw.models.pnp import (
     ACTION_DIM,
     ACTION_DIMS,
-    MLP,
     OUTCOME_DIM,
     FeatureStats,
     Gaussian,
@@ -260,7 +260,7 @@ def sample(
 
 
 def save_supervised(path: str | os.PathLike, sup: SupervisedInference, extra_header: dict | None = None) -> None:
-    """Write the parameters and config to a checkpoint file (see `npdpw.checkpoint`)."""
+    """Write the parameters and config to a checkpoint file (see `npdpw.models.checkpoint`)."""
     header = {"kind": KIND, "config": checkpoint.config_to_dict(sup.config), **(extra_header or {})}
     checkpoint.save_tree(path, {"params": sup.params}, header)
 

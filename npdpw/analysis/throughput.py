@@ -98,9 +98,9 @@ def start_agent(name: str, models, search: str = "lookahead", table: str = "open
 def model_cost(agent, belief, batch: int, rates: dict | None = None) -> dict[str, float]:
     """What one simulation asks of the machine: FLOPs of an expansion row (the step and its
     rollout) at search batch ``batch`` and of one node's ``prepare`` (NPT-DPW's encoder), counted
-    from their jaxprs (`npdpw.flops`), and the least seconds their matmuls take at this machine's
+    from their jaxprs (`npdpw.analysis.flops`), and the least seconds their matmuls take at this machine's
     measured matmul rate for the same shapes (``rates``: a cache shared between calls)."""
-    from npdpw import flops
+    from npdpw.analysis import flops
     from npdpw.pushing import planner_key
     from npdpw.search.dpw import belief_leaves
 
@@ -283,7 +283,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m npdpw.throughput", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog="python -m npdpw.analysis.throughput", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(p)
     args = p.parse_args(argv)

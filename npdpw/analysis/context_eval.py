@@ -33,8 +33,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from npdpw import pnp as pnp_lib
-from npdpw import supervised as sup_lib
+from npdpw.models import pnp as pnp_lib
+from npdpw.models import supervised as sup_lib
 from sim.objects import HIDDEN_FIELDS
 
 CURVES = ("pnp_sample", "pnp_mean", "true_com", "pf")  # then pf<N> for ContextEvalConfig.more_particles

@@ -263,7 +263,7 @@ def resolve(path: str | os.PathLike, kind: str, name: str = "best.npz") -> str:
 
 
 # --------------------------------------------------------------------------------------------
-# Training run folders: what `npdpw.training` writes and the planners and evaluations read.
+# Training run folders: what `npdpw.models.training` writes and the planners and evaluations read.
 #
 #   <run>/data_config.json   the dataset's fingerprint, the simulator config it was made with,
 #                            the train / validation object split

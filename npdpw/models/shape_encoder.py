@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from npdpw.pnp import MLP
+from npdpw.models.layers import MLP
 
 LENGTH_SCALE = 0.05  # [m]: vertex coordinates, lengths and areas enter the network in these units
 EDGE_FEATURES = 11  # per-token features of `edge_tokens`
