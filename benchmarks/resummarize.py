@@ -33,7 +33,7 @@ def folders(paths: list[str]) -> list[str]:
 
 def resummarize(path: str, figures: bool) -> str:
     from npdpw import experiment as ex
-    from npdpw import report
+    from npdpw.analysis import report
 
     if os.path.exists(os.path.join(path, "report.md")):
         report.write_report(path, figures=False)  # the summaries and report.md
@@ -47,7 +47,7 @@ def resummarize(path: str, figures: bool) -> str:
     if not os.path.exists(os.path.join(path, "report.md")):
         ex.write_summary(path, rows, paired, ex.claim_verdicts(records, cfg, paired=paired))
     if figures:
-        report.plot_results(rows, os.path.join(path, "results.png"))
+        report.plot_results(rows, os.path.join(path, "results.png"), records)
         report.plot_paired(paired, os.path.join(path, "paired.png"))
         report.plot_sims(records, os.path.join(path, "sims.png"))
     return path

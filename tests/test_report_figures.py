@@ -50,3 +50,42 @@ def test_trajectory_panels_in_rows(tmp_path, offsets):
     np.testing.assert_allclose(com.get_xdata(), poses[:, 0] + 0.04 * c + 0.03 * s)
     np.testing.assert_allclose(com.get_ydata(), poses[:, 1] + 0.04 * s - 0.03 * c)
     plt.close(fig)
+
+
+def _trial(table, planner, budget, trial, progress, goal=False, fell=False):
+    return {"table": table, "planner": planner, "budget": budget, "budget_unit": "paper", "trial": trial,
+            "failed": False, "steps": 3, "progress": progress, "goal": goal, "fell": fell, "tipped": False,
+            "plan_time": [0.1] * 3, "wall_time": [0.1] * 3, "simulations": [100] * 3, "tree": []}
+
+
+def test_results_figure_shows_every_block_and_every_planner_beside_its_rates():
+    """Issue 35: each block a dot (filled goal, x fell, open neither) in its planner's own slot, the
+    planner's mean as a bar, and goal / fall rates below; two planners with the same blocks stay apart."""
+    from npdpw import experiment as ex
+
+    recs = []
+    for t in ("strip", "ring"):
+        for p in ("npt", "greedy", "pft30"):  # npt and greedy get the same outcomes: one would hide the other
+            for b in (1.0, 5.0):
+                for i in range(4):
+                    recs.append(_trial(t, p, b, i, 0.9 if i < 2 else (-0.2 if i == 2 else 0.4),
+                                       goal=i < 2, fell=i == 2))
+    rows = ex.summarize(recs, None)
+    fig = report.results_figure(rows, recs)
+    top, rates = fig.axes[0], fig.axes[2]  # strip's progress and rates panels (column 0)
+    dots = [ln for ln in top.get_lines() if ln.get_linestyle() == "None"]
+    assert len(dots) == 3 * 2 * 4  # every block of the table, one dot each
+    xs = {}
+    for ln in dots:
+        xs.setdefault(ln.get_color(), []).append(float(ln.get_xdata()[0]))
+    assert len(xs) == 3
+    first = [[x for x in v if x < 0.5] for v in xs.values()]  # the budget-1 slot, per planner
+    spans = sorted((min(v), max(v)) for v in first)
+    assert all(a[1] < b[0] for a, b in zip(spans, spans[1:])), "planners' dots overlap"
+    assert {ln.get_marker() for ln in dots} == {"o", "x"}
+    assert sum(ln.get_markerfacecolor() == "none" for ln in dots) == 3 * 2  # the "neither" blocks
+    heights = sorted(round(p.get_height()) for p in rates.patches)
+    assert heights == [-25] * 6 + [50] * 6  # fall 1 in 4 down, goal 2 in 4 up, per planner and budget
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert {"NPT-DPW", "greedy (PNP)", "PFT-DPW (30)", "reached the goal", "fell", "neither"} <= set(labels)
+    report._plt().close(fig)

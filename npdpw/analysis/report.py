@@ -1,7 +1,8 @@
 """Figures and the markdown report of a results folder (`npdpw.experiment`).
 
-  results.png       the paper's "results" figure: mean progress vs budget per push, one panel
-                    per table, one line per planner, 95% intervals (bootstrap-t and Student t, the wider)
+  results.png       the paper's "results" figure for a sweep's few blocks: progress per block
+                    (a dot each, beside the planner's mean) vs budget per push, every planner side
+                    by side, one column per table; below, goal and fall rates per planner
   paired.png        NPT-DPW minus each PFT-DPW per table vs budget: the paired difference of
                     progress over the same blocks, with its 95% interval
   example_plan.png  the paper's "example plan": one NPT-DPW trial on the ring table, the block's
@@ -47,22 +48,10 @@ def _plt():
     return plt
 
 
-def _x(r: dict[str, Any]) -> float:
-    """Where a summary row sits on the budget axis: its time budget per push (seconds, or the
-    paper's seconds), or for simulation budgets the measured mean planning time per push."""
-    if r.get("budget_unit", "seconds") in ("seconds", "paper"):
-        return float(r["budget"])
-    return float(r["plan_time_per_step"] or r["budget"])
-
-
-def _xlabel(unit: str | None, measured: bool = True) -> str:
-    """The budget axis' label; simulation budgets sit at their measured planning time when
-    ``measured`` (`_x`), else at the count."""
-    if unit == "paper":
-        return "paper-equivalent budget per push [s] (Table I simulations)"
-    if unit == "simulations" and not measured:
-        return "budget per push [simulations]"
-    return "planning time per push [s]"
+def _xlabel(unit: str | None) -> str:
+    """The budget axis' label: the budgets as asked for, in their unit."""
+    return {"paper": "paper-equivalent budget per push [s] (Table I simulations)",
+            "simulations": "budget per push [simulations]"}.get(unit, "planning budget per push [s]")
 
 
 def _budget_axis(ax, xs_all) -> None:
@@ -83,35 +72,101 @@ def _yerr(mean, lo, hi):
             [h - m if h is not None else 0.0 for m, h in zip(mean, hi)]]
 
 
-def plot_results(rows: list[dict[str, Any]], path: str) -> None:
-    """Mean progress [%] vs budget per push, per table (panels) and planner (lines), with the 95%
-    interval of each mean (`mean_interval`; the paper's Fig. results)."""
+def plot_results(rows: list[dict[str, Any]], path: str, records: list[dict[str, Any]] | None = None) -> None:
+    """`results_figure` written to ``path`` (PNG)."""
+    plt = _plt()
+    fig = results_figure(rows, records)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def results_figure(rows: list[dict[str, Any]], records: list[dict[str, Any]] | None = None):
+    """The paper's Fig. results, drawn for the few blocks a sweep has: one column per table.
+
+    Top: progress [%] per block against the budget, every planner side by side at each budget
+    (none hidden under another), one dot per block (filled: reached the goal; x: fell; open:
+    neither) beside the planner's mean (a bar), means joined across budgets. Bottom: goal and fall
+    rates [%] per planner and budget (goal up, fall down). ``records``: the trials behind ``rows``
+    (without them, each mean with its 95% interval, `mean_interval`, in place of the dots).
+    """
     plt = _plt()
     tables = list(dict.fromkeys(r["table"] for r in rows))
     planners = list(dict.fromkeys(r["planner"] for r in rows))
-    fig, axes = plt.subplots(1, len(tables), figsize=(4.2 * len(tables), 3.6), squeeze=False, sharey=True)
-    for ax, t in zip(axes[0], tables):
-        xs_all = []
-        for p in planners:
-            rs = sorted((r for r in rows if r["table"] == t and r["planner"] == p and r["progress_mean"] is not None),
-                        key=_x)
-            if not rs:
-                continue
-            x = [_x(r) for r in rs]
-            xs_all += x
-            m = [r["progress_mean"] for r in rs]
-            ax.errorbar(x, m, yerr=_yerr(m, [r.get("progress_lo") for r in rs], [r.get("progress_hi") for r in rs]),
-                        marker="o", ms=4, capsize=3, label=planner_label(p))
+    budgets = sorted({float(r["budget"]) for r in rows})
+    unit = rows[0].get("budget_unit")
+    colours = {p: f"C{i % 10}" for i, p in enumerate(planners)}
+    width = 0.8 / max(len(planners), 1)  # each budget's slot [-0.4, 0.4] shared by the planners
+    by_cell: dict[tuple, list[dict[str, Any]]] = {}
+    for r in records or ():
+        if not r.get("failed"):
+            by_cell.setdefault((r["table"], r["planner"], float(r["budget"])), []).append(r)
+    rng = np.random.default_rng(0)  # the dots' spread within a slot: the same picture every time
+    slots = len(planners) * len(budgets)
+    ncols = len(tables) if slots <= 12 else 1  # many budgets x planners: one table per row of panels
+    nrows = -(-len(tables) // ncols)
+    fig, axes = plt.subplots(2 * nrows, ncols, squeeze=False, sharey="row",
+                             figsize=(min(max(4.6, 1.2 + 0.45 * slots), 14.0) * ncols, 3.2 + 3.2 * nrows),
+                             gridspec_kw={"height_ratios": [2.2, 1] * nrows})
+    for k in range(len(tables), nrows * ncols):  # panels no table fills
+        axes[2 * (k // ncols)][k % ncols].set_visible(False)
+        axes[2 * (k // ncols) + 1][k % ncols].set_visible(False)
+    for k, t in enumerate(tables):
+        ax, rates = axes[2 * (k // ncols)][k % ncols], axes[2 * (k // ncols) + 1][k % ncols]
+        for i, p in enumerate(planners):
+            c = colours[p]
+            xs, means = [], []
+            for j, b in enumerate(budgets):
+                row = next((r for r in rows if r["table"] == t and r["planner"] == p and float(r["budget"]) == b), None)
+                if row is None or row["progress_mean"] is None:
+                    continue
+                x = j + (i - (len(planners) - 1) / 2) * width
+                xs.append(x)
+                means.append(row["progress_mean"])
+                trials = by_cell.get((t, p, b), [])
+                if trials:
+                    jitter = rng.uniform(-0.3, 0.3, len(trials)) * width
+                    for r, dx in zip(trials, jitter):
+                        kw = (dict(marker="o", color=c) if r["goal"] else dict(marker="x", color=c) if r["fell"]
+                              else dict(marker="o", mfc="none", color=c))
+                        ax.plot(x + dx, 100.0 * r["progress"], ls="none", ms=4, alpha=0.7, mew=1.0, **kw)
+                elif row.get("progress_lo") is not None:
+                    ax.plot([x, x], [row["progress_lo"], row["progress_hi"]], color=c, lw=1.2)
+                ax.plot([x - 0.4 * width, x + 0.4 * width], [row["progress_mean"]] * 2, color="k", lw=2.2,
+                        solid_capstyle="butt")
+                goal, fall = row.get("goal_rate"), row.get("fall_rate")
+                if goal is not None:
+                    rates.bar(x, 100.0 * goal, width * 0.9, color=c)
+                if fall:
+                    rates.bar(x, -100.0 * fall, width * 0.9, color=c, alpha=0.45, hatch="///", edgecolor=c)
+            if xs:
+                ax.plot(xs, means, color=c, lw=1.0, alpha=0.8, label=planner_label(p))
         ax.set_title(t)
-        ax.set_xlabel(_xlabel(rows[0].get("budget_unit")), fontsize=8)
         ax.axhline(100, color="0.7", lw=0.8, ls="--")
-        ax.grid(alpha=0.3)
-        _budget_axis(ax, xs_all)
-    axes[0][0].set_ylabel("progress to goal [%] (mean, 95% CI)")
-    axes[0][-1].legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+        ax.grid(axis="y", alpha=0.3)
+        rates.axhline(0, color="0.3", lw=0.8)
+        rates.grid(axis="y", alpha=0.3)
+        for a in (ax, rates):
+            a.set_xticks(range(len(budgets)))
+            a.set_xticklabels([f"{b:g}" for b in budgets])
+            a.set_xlim(-0.5, len(budgets) - 0.5)
+        rates.set_xlabel(_xlabel(unit), fontsize=8)
+    n = max((len(v) for v in by_cell.values()), default=0)
+    for row in range(nrows):
+        axes[2 * row][0].set_ylabel(f"progress to goal [%]\n(dots: {n} blocks each; bar: mean)" if records
+                                    else "progress to goal [%] (mean, 95% CI)")
+        axes[2 * row + 1][0].set_ylabel("goal % (up) / fell % (down)", fontsize=8)
+        axes[2 * row + 1][0].set_ylim(-100, 100)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    if records:
+        from matplotlib.lines import Line2D
+
+        handles += [Line2D([], [], ls="none", marker="o", color="0.3", ms=4),
+                    Line2D([], [], ls="none", marker="x", color="0.3", ms=4),
+                    Line2D([], [], ls="none", marker="o", mfc="none", color="0.3", ms=4)]
+        labels += ["reached the goal", "fell", "neither"]
+    fig.legend(handles, labels, fontsize=8, loc="upper center", ncol=min(len(labels), 5), frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 1 - (0.08 if len(labels) <= 5 else 0.12) / nrows))
+    return fig
 
 
 def plot_paired(paired: list[dict[str, Any]], path: str, treatment: str = "npt") -> bool:
@@ -143,7 +198,7 @@ def plot_paired(paired: list[dict[str, Any]], path: str, treatment: str = "npt")
                         label=f"minus {planner_label(base)}")
         ax.axhline(0, color="k", lw=0.8)
         ax.set_title(t)
-        ax.set_xlabel(_xlabel(rows[0][6], measured=False), fontsize=8)
+        ax.set_xlabel(_xlabel(rows[0][6]), fontsize=8)
         ax.grid(alpha=0.3)
         _budget_axis(ax, xs_all)
     axes[0][0].set_ylabel(f"{planner_label(treatment)} minus baseline\nprogress [points] (paired, 95% CI)")
@@ -366,7 +421,7 @@ def write_figures(path: str, rows: list[dict[str, Any]], records: list[dict[str,
     `folder_tables`); ``paired`` is the records' `paired_differences` (computed when None)."""
     written = []
     if any(r["progress_mean"] is not None for r in rows):
-        plot_results(rows, os.path.join(path, "results.png"))
+        plot_results(rows, os.path.join(path, "results.png"), records)
         written.append("results.png")
     if plot_paired(ex.paired_differences(records) if paired is None else paired, os.path.join(path, "paired.png")):
         written.append("paired.png")
