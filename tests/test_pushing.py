@@ -511,3 +511,30 @@ def test_search_presets_name_the_papers_algorithm_and_the_default():
         assert experiment.preset(name).search == {"preset": "alg1"}
         assert experiment.preset(name, search={"k_action": 2.0}).search == {"preset": "alg1", "k_action": 2.0}
     assert experiment.preset("lookahead").search == {}
+
+
+@pytest.mark.parametrize("latent", ["sample", "mean", "rollout_mean"])
+def test_npt_latent_says_which_z_the_tree_step_and_its_rollout_read(models, latent):
+    """`npt_latent`: "sample" (Algorithm 1) draws z ~ q for the step and keeps it for the rollout;
+    "mean" uses q's mean in both; "rollout_mean" a drawn z in the step and the mean in the rollout."""
+    problem = pushing.PushProblem(get_table("open"), rollout_depth=2, leaf_value="geodesic", npt_latent=latent)
+    model = pushing.NPTBeliefModel(problem)
+    pnp = models.pnp
+    b0 = pushing.empty_belief(pnp, np.array([-0.5, 0.1, 0.3], np.float32), 12)
+    belief = jax.tree.map(lambda x: jnp.stack([x, x]), b0)
+    belief = belief._replace(z_std=belief.z_std + 0.5)  # a wide q: a drawn z is far from the mean
+    key, action = jax.random.key(7), jnp.asarray([[0.4], [2.0]], jnp.float32)
+    tr = model.step(pnp, key, belief, action)
+    k_z, k_o, k_r = jax.random.split(key, 3)
+    drawn = belief.z_mean + belief.z_std * jax.random.normal(k_z, belief.z_mean.shape)
+    z = belief.z_mean if latent == "mean" else drawn
+    rel = action[:, 0] - belief.pose[:, 2]
+    outcome = pnp_lib.decode(pnp, z, rel[:, None]).sample(k_o)
+    np.testing.assert_allclose(tr.observation, compose(np.asarray(belief.pose), np.asarray(outcome)), atol=1e-5)
+    z_roll = belief.z_mean if latent in ("mean", "rollout_mean") else drawn
+    steps = jnp.full((2,), problem.rollout_depth, jnp.int32)
+    value = jax.vmap(model._rollout, in_axes=(None, 0, 0, 0, 0))(pnp, jax.random.split(k_r, 2), z_roll, tr.observation,
+                                                                 steps)
+    np.testing.assert_allclose(tr.value, value, rtol=1e-5, atol=1e-3)
+    with pytest.raises(ValueError, match="npt_latent"):
+        pushing.PushProblem(get_table("open"), npt_latent="median")

@@ -63,13 +63,13 @@ from npdpw.pushing.presets import (
     SEARCH_PRESETS,
     planner_config,
 )
-from npdpw.pushing.problem import ACTION_DIMS, LEAF_VALUES, ROLLOUT_POLICIES, TWO_PI, PushProblem
+from npdpw.pushing.problem import ACTION_DIMS, LEAF_VALUES, NPT_LATENTS, ROLLOUT_POLICIES, TWO_PI, PushProblem
 from npdpw.pushing.registry import PLANNERS, Models, base_name, is_planner, load_models, make_agent, parse_pft, search_settings
 
 __all__ = [
     "ACTION_DIMS", "ALG1_DPW", "ALG1_ROLLOUT", "Agent", "CEMAgent", "CEMConfig", "Conditioned", "DEFAULT_DPW",
     "DEFAULT_ROLLOUT", "DEFAULT_SEARCH", "Decision", "GreedyAgent", "LEAF_VALUES", "LOOKAHEAD_DPW",
-    "LOOKAHEAD_ROLLOUT", "Models", "NPTAgent", "NPTBelief", "NPTBeliefModel", "NPTRootBeliefModel", "PFTAgent",
+    "LOOKAHEAD_ROLLOUT", "Models", "NPTAgent", "NPTBelief", "NPTBeliefModel", "NPTRootBeliefModel", "NPT_LATENTS", "PFTAgent",
     "PLANNERS", "PLANNER_KEY_IMPL", "PushProblem", "RESAMPLING_FILTER", "ROLLOUT_POLICIES", "RandomAgent",
     "SEARCH_PRESETS", "TWO_PI", "base_name", "cem_iteration", "conditioned", "empty_belief", "is_planner",
     "load_models", "make_agent", "model_action_dim", "model_rows", "npt_belief", "npt_observe",

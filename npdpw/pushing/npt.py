@@ -99,7 +99,11 @@ class NPTBeliefModel:
             raise ValueError("NPT-DPW needs a PNP without a deterministic path")
         b = action.shape[0]
         k_z, k_o, k_r = jax.random.split(key, 3)
-        z = belief.z_mean + belief.z_std * jax.random.normal(k_z, belief.z_mean.shape)  # one z ~ q(z | h)
+        latent = self.problem.npt_latent
+        if latent == "mean":  # a certainty-equivalent search over the latent (`PushProblem.npt_latent`)
+            z = belief.z_mean
+        else:
+            z = belief.z_mean + belief.z_std * jax.random.normal(k_z, belief.z_mean.shape)  # one z ~ q(z | h)
         rel = angle_wrap(action[:, 0] - belief.pose[:, 2])
         act = rel[:, None] if self.problem.action_dim == 1 else jnp.concatenate([rel[:, None], action[:, 1:]], axis=1)
         outcome = pnp_lib.decode(net, z, act, model_rows(x, b)).sample(k_o)  # o ~ p(o | a, z)
@@ -108,7 +112,8 @@ class NPTBeliefModel:
         history, mask = jax.vmap(_append)(belief.history, belief.mask, row)
         new = belief._replace(pose=pose, history=history, mask=mask)
         steps = pf.rollout_steps(self.problem.rollout_depth, self.problem.rollout_extra, depth, b)
-        value = jax.vmap(self._rollout, in_axes=(None, 0, 0, 0, 0))(pnp, jax.random.split(k_r, b), z, pose, steps)
+        z_roll = belief.z_mean if latent == "rollout_mean" else z
+        value = jax.vmap(self._rollout, in_axes=(None, 0, 0, 0, 0))(pnp, jax.random.split(k_r, b), z_roll, pose, steps)
         return Transition(pose, self.problem.reward(pose), new, self.problem.terminal(pose), value)
 
     def sample_actions(self, pnp, key, belief: NPTBelief, num: int):

@@ -41,6 +41,8 @@ TWO_PI = 2.0 * math.pi
 ACTION_DIMS = pnp_lib.ACTION_DIMS  # (world angle,) as the paper; (world angle, contact offset [m]), issue 20
 ROLLOUT_POLICIES = ("greedy", "random")
 LEAF_VALUES = ("none", "euclidean", "geodesic")
+# How NPT-DPW's tree reads the PNP's latent z (`PushProblem.npt_latent`).
+NPT_LATENTS = ("sample", "mean", "rollout_mean")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -97,6 +99,11 @@ class PushProblem:
         two particles and PFT-DPW(30) fell in 19-25% of trials on the narrow tables where the
         oracle fell in 0-6%), off in alg1 (the paper preset's PFT-DPW, whose verdicts stand).
         Not for an object family (its jitter is set for COM particles).
+      npt_latent: how NPT-DPW's tree reads the PNP's latent z: "sample" (Algorithm 1: each tree
+        step draws one z ~ q(z | h) from its node's q, and the rollout after it keeps that z),
+        "mean" (the mean of q in both: a certainty-equivalent search over the latent, the outcomes
+        still drawn from the decoder), or "rollout_mean" (a drawn z in the step, q's mean in the
+        rollout). The other planners do not read it.
       leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic
         assumes for the yaw error (> 0). Not a search preset's field: tables without a goal yaw
         never read it.
@@ -119,13 +126,14 @@ class PushProblem:
     fall_at_com: bool = False
     resample_particles: bool = False
     yaw_period: float | None = None
+    npt_latent: str = "sample"
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
             raise TypeError(f"PushProblem.table must be a sim.tables.Table, got {type(self.table).__name__}")
         self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra,
                            self.leaf_value, self.leaf_speed, self.observed_start, self.decoder_calibration,
-                           self.offset_fraction, self.fall_at_com, self.resample_particles)
+                           self.offset_fraction, self.fall_at_com, self.resample_particles, self.npt_latent)
         if self.action_dim not in ACTION_DIMS:
             raise ValueError(f"PushProblem.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
         object.__setattr__(self, "leaf_speed", float(self.leaf_speed))
@@ -147,7 +155,7 @@ class PushProblem:
     @staticmethod
     def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
                       leaf_speed=0.1, observed_start=False, decoder_calibration=False, offset_fraction=0.8,
-                      fall_at_com=False, resample_particles=False) -> None:
+                      fall_at_com=False, resample_particles=False, npt_latent="sample") -> None:
         """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
         if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
             raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
@@ -170,6 +178,8 @@ class PushProblem:
             raise ValueError(f"PushProblem.fall_at_com must be true or false, got {fall_at_com!r}")
         if not isinstance(resample_particles, bool):
             raise ValueError(f"PushProblem.resample_particles must be true or false, got {resample_particles!r}")
+        if npt_latent not in NPT_LATENTS:
+            raise ValueError(f"PushProblem.npt_latent must be one of {NPT_LATENTS}, got {npt_latent!r}")
         if not (isinstance(offset_fraction, (int, float)) and not isinstance(offset_fraction, bool)
                 and 0.0 <= offset_fraction <= 1.0):
             raise ValueError(f"PushProblem.offset_fraction must be a number in [0, 1] (of the contacted face's reach), "
