@@ -190,19 +190,26 @@ class ShapeFamilyConfig:
     (the outline's diameter) uniform in `size`, a random rotation of the outline in its object
     frame, a full height uniform in `height` times min(1, least width / 8 cm) (narrow objects are
     flatter, or a COM near an edge tips them at rest) (all observable: the shape row's first 18 values);
-    the COM uniform over the footprint's area, friction and mass uniform in their ranges
-    (hidden). With `heldout`, objects are never-trained ones: half of them of the
-    `heldout_classes` at sizes in range, half of the training classes at sizes in `heldout_size`.
+    the COM uniform over the footprint's material at least `com_margin` inside its outline (an
+    outline with no such room is drawn again), friction and mass uniform in their ranges (hidden).
+    With `heldout`, objects are never-trained ones: half of them of the `heldout_classes` at sizes
+    in range, half of the training classes at sizes in `heldout_size`.
+
+    The defaults are the family a robot can finish (issue 36): 8-15 cm across, the COM 8 mm or more
+    inside the outline. `shape_family_stress` is the first family (issue 28: 5-15 cm, a COM anywhere
+    in the material), whose small objects run out of pushes and whose rim COMs tip; a config
+    written before `com_margin` existed reads as 0, that family's.
     """
 
     classes: tuple[str, ...] = ("convex", "L")
     heldout_classes: tuple[str, ...] = ("T",)
-    size: tuple[float, float] = (0.05, 0.15)  # across [m]
+    size: tuple[float, float] = (0.08, 0.15)  # across [m]
     heldout_size: tuple[float, float] = (0.15, 0.18)
     height: tuple[float, float] = (0.03, 0.06)  # full height [m]
     friction: tuple[float, float] = (0.3, 0.7)
     mass: tuple[float, float] = (0.1, 0.5)  # [kg]
     heldout: bool = False
+    com_margin: float = 0.008  # [m]: the least distance of the COM from the outline
 
     def __post_init__(self):
         for name in ("classes", "heldout_classes"):
@@ -214,6 +221,10 @@ class ShapeFamilyConfig:
             object.__setattr__(self, name, _range(f"shapes.{name}", getattr(self, name)))
         if not isinstance(self.heldout, bool):
             raise ConfigError(f"shapes.heldout must be true or false, got {self.heldout!r}")
+        m = self.com_margin
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or not math.isfinite(m) or not 0 <= m < 0.05:
+            raise ConfigError(f"shapes.com_margin must be a distance in [0, 0.05) m, got {m!r}")
+        object.__setattr__(self, "com_margin", float(m))
 
     def validate(self):
         known = ("convex", "L", "T")
@@ -326,6 +337,8 @@ class SimConfig:
             bad = set(sub) - set(fields)
             if bad:
                 raise ConfigError(f"unknown field(s) in sim config section '{name}': {sorted(bad)}")
+            if name == "shapes" and "com_margin" not in sub:
+                sub["com_margin"] = 0.0  # written before the field: the COM anywhere in the material
             if "size" in sub:
                 sub["size"] = tuple(float(s) for s in sub["size"])
             kwargs[name] = klass(**sub)
@@ -357,11 +370,17 @@ def box_family_heldout(**sections) -> SimConfig:
     return box_family(heldout=True, **sections)
 
 
-def shape_family(heldout: bool = False, **sections) -> SimConfig:
+# The first shape family (issue 28), kept as the stress family: small objects and rim COMs.
+STRESS_SHAPES = dict(size=(0.05, 0.15), com_margin=0.0)
+
+
+def shape_family(heldout: bool = False, stress: bool = False, **sections) -> SimConfig:
     """The shape family (`ShapeFamilyConfig` defaults): convex polygons (3-8 vertices) and L
-    brackets 5-15 cm across, 3-6 cm high, friction 0.3-0.7, mass 0.1-0.5 kg, COM uniform over the
-    footprint's material. `block` is a box of its middle size."""
-    fam = ShapeFamilyConfig(heldout=heldout)
+    brackets 8-15 cm across, 3-6 cm high, friction 0.3-0.7, mass 0.1-0.5 kg, the COM uniform over
+    the footprint's material at least 8 mm inside the outline. ``stress``: the first family,
+    5-15 cm and a COM anywhere in the material (`shape_family_stress`). `block` is a box of its
+    middle size."""
+    fam = ShapeFamilyConfig(heldout=heldout, **(STRESS_SHAPES if stress else {}))
     side = 0.5 * sum(fam.size) / math.sqrt(2)
     block = BlockConfig(size=(side, side, 0.5 * sum(fam.height)), mass=0.5 * sum(fam.mass),
                         friction=0.5 * sum(fam.friction))
@@ -371,13 +390,25 @@ def shape_family(heldout: bool = False, **sections) -> SimConfig:
 
 def shape_family_heldout(**sections) -> SimConfig:
     """`shape_family`'s never-trained objects: T brackets in range and convex / L shapes 15-18 cm
-    across."""
+    across, their COM 8 mm or more inside the outline too."""
     return shape_family(heldout=True, **sections)
+
+
+def shape_family_stress(**sections) -> SimConfig:
+    """The first shape family (issue 28), a stress test: 5-15 cm across, the COM anywhere in the
+    material (small objects move little per push and run out of pushes; a COM on the rim tips)."""
+    return shape_family(stress=True, **sections)
+
+
+def shape_family_stress_heldout(**sections) -> SimConfig:
+    """`shape_family_stress`'s never-trained objects (T brackets in range, 15-18 cm outlines)."""
+    return shape_family(heldout=True, stress=True, **sections)
 
 
 PRESETS = {"default": SimConfig, "paper_block": paper_block, "box_family": box_family,
            "box_family_heldout": box_family_heldout, "shape_family": shape_family,
-           "shape_family_heldout": shape_family_heldout}
+           "shape_family_heldout": shape_family_heldout, "shape_family_stress": shape_family_stress,
+           "shape_family_stress_heldout": shape_family_stress_heldout}
 
 
 def preset(name: str) -> SimConfig:

@@ -216,8 +216,10 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="default",
                    help="simulator preset: default, paper_block, box_family (6-14 cm boxes with hidden COM, "
                         "friction and mass), box_family_heldout (extents outside that range), shape_family "
-                        "(extruded convex polygons of 3-8 vertices and L brackets, 5-15 cm across, hidden COM, "
-                        "friction and mass) or shape_family_heldout (T brackets, and 15-18 cm)")
+                        "(extruded convex polygons of 3-8 vertices and L brackets, 8-15 cm across, hidden COM "
+                        "8 mm or more inside the outline, friction and mass), shape_family_heldout (T brackets, "
+                        "and 15-18 cm), shape_family_stress (the first family: 5-15 cm, a COM anywhere in the "
+                        "material) or shape_family_stress_heldout")
     p.add_argument("--noise-free", action="store_true", help="turn all simulator noise off")
     p.add_argument("--offset-fraction", type=float, default=0.0, metavar="F",
                    help="commanded push offsets uniform in [-F, F] of the contacted face's reach "

@@ -237,6 +237,22 @@ def sample_in_polygon(v, rng: np.random.Generator, n: int) -> np.ndarray:
     return (1 - s)[:, None] * a[k] + (s * (1 - r2))[:, None] * b[k] + (s * r2)[:, None] * c[k]
 
 
+def sample_com(v, rng: np.random.Generator, n: int, margin: float = 0.0, tries: int = 32) -> np.ndarray | None:
+    """n points [n, 2] uniform over the material of the CCW polygon v [m, 2] at least ``margin`` [m]
+    from its outline (rejection, batches of 64 candidates; `sample_in_polygon` itself, draw for
+    draw, when ``margin`` is 0). None when ``tries`` batches find fewer than n: the outline has no
+    such room, or only a sliver of it."""
+    if margin <= 0:
+        return sample_in_polygon(v, rng, n)
+    found = np.empty((0, 2))
+    for _ in range(tries):
+        c = sample_in_polygon(v, rng, 64)
+        found = np.concatenate([found, c[boundary_distance(v, c) >= margin]])
+        if len(found) >= n:
+            return found[:n]
+    return None
+
+
 def min_width(v) -> float:
     """The least width [m] of the polygon v [n, 2] over all directions (its convex hull's, taken
     over 180 directions)."""
@@ -543,6 +559,22 @@ def load_shape(path: str | os.PathLike, max_size: float | None = None) -> ShapeO
     return parse_shape(d, source=path, max_size=max_size)
 
 
+def object_row(obj: ShapeObject, cfg, seed) -> np.ndarray:
+    """A user's object as a shape row [SHAPE_ROW_DIM], its hidden values the file's where it gives
+    them, else the family's draw (`cfg.shapes`): the COM uniform over the material at least
+    ``com_margin`` inside the outline (anywhere in it for an outline without such room), friction
+    and mass uniform in the family's ranges. Seeded by `seed` (an int >= 0 or a sequence of them);
+    all three are drawn whatever the file gives, so giving one leaves the others' draws as they were."""
+    fam = cfg.shapes
+    if fam is None:
+        raise ConfigError("a user's object needs a config with a shape family (the shape models' own)")
+    rng = np.random.default_rng([*np.atleast_1d(np.asarray(seed, np.int64)).tolist(), 0x5A10])
+    com = sample_com(obj.shape.array, rng, 1, fam.com_margin)
+    com = sample_in_polygon(obj.shape.array, rng, 1)[0] if com is None else com[0]
+    friction, mass = rng.uniform(*fam.friction), rng.uniform(*fam.mass)
+    return obj.shape.row(com if obj.com is None else obj.com, obj.friction or friction, obj.mass or mass)
+
+
 def table_size(table) -> float:
     """The smaller side of a table's bounding box [m]: an object wider than it cannot be placed."""
     x0, y0, x1, y1 = table.bounds
@@ -607,26 +639,28 @@ def sample_shapes(cfg, n: int, seed, per_shape: int = 1) -> np.ndarray:
 
         shapes = sample_shapes(cfg, -(-n // per_shape), seed)
         rows = np.repeat(shapes, per_shape, axis=0)[:n]
-        for i in range(n):
-            rows[i, SHAPE_COM] = sample_in_polygon(row_vertices(rows[i]), rng, 1)[0]
+        for i in range(n):  # each outline has room for the family's COMs (it was drawn with one)
+            rows[i, SHAPE_COM] = sample_com(row_vertices(rows[i]), rng, 1, fam.com_margin)[0]
             rows[i, SHAPE_DYNAMICS] = (rng.uniform(*fam.friction), rng.uniform(*fam.mass))
         return rows
     rng = np.random.default_rng([*seeds, 0x5A0E])
     rows = np.empty((n, SHAPE_ROW_DIM))
     for i in range(n):
-        cls, size = rng.choice(fam.classes), rng.uniform(*fam.size)
-        if fam.heldout:
-            if fam.heldout_classes and (i % 2 == 0 or fam.heldout_size == fam.size):
-                cls = rng.choice(fam.heldout_classes)
-            else:
-                size = rng.uniform(*fam.heldout_size)
-        outline = sample_outline(str(cls), size, rng)
-        # narrow objects are made flatter, so that a COM near an edge does not tip them at rest:
-        # the height scales with the outline's least width below TIP_WIDTH
-        height = rng.uniform(*fam.height) * min(1.0, min_width(outline) / TIP_WIDTH)
-        shape, _ = canonical(outline, height)
-        com = sample_in_polygon(shape.array, rng, 1)[0]
-        rows[i] = shape.row(com, rng.uniform(*fam.friction), rng.uniform(*fam.mass))
+        com = None
+        while com is None:  # an outline with no room for a COM `com_margin` inside is drawn again
+            cls, size = rng.choice(fam.classes), rng.uniform(*fam.size)
+            if fam.heldout:
+                if fam.heldout_classes and (i % 2 == 0 or fam.heldout_size == fam.size):
+                    cls = rng.choice(fam.heldout_classes)
+                else:
+                    size = rng.uniform(*fam.heldout_size)
+            outline = sample_outline(str(cls), size, rng)
+            # narrow objects are made flatter, so that a COM near an edge does not tip them at rest:
+            # the height scales with the outline's least width below TIP_WIDTH
+            height = rng.uniform(*fam.height) * min(1.0, min_width(outline) / TIP_WIDTH)
+            shape, _ = canonical(outline, height)
+            com = sample_com(shape.array, rng, 1, fam.com_margin)
+        rows[i] = shape.row(com[0], rng.uniform(*fam.friction), rng.uniform(*fam.mass))
     return rows
 
 
@@ -636,11 +670,14 @@ def sample_shapes(cfg, n: int, seed, per_shape: int = 1) -> np.ndarray:
 def hidden_prior(cfg, properties, rng: np.random.Generator, n: int) -> np.ndarray:
     """n hidden vectors [n, 4] (COM, friction, mass) from the uniform prior of a shape with these
     observable properties [SHAPE_PROPERTY_DIM] (or its whole row): the COM uniform over the
-    footprint's material, friction and mass uniform in `cfg.shapes`' ranges (PFT-DPW's particles,
-    and the context study's)."""
+    footprint's material at least `cfg.shapes.com_margin` inside the outline (the whole material
+    for an outline without such room, a user's thin object), friction and mass uniform in
+    `cfg.shapes`' ranges (PFT-DPW's particles, and the context study's)."""
     fam = cfg.shapes
     v = row_vertices(properties)
-    com = sample_in_polygon(v, rng, n)
+    com = sample_com(v, rng, n, fam.com_margin)
+    if com is None:
+        com = sample_in_polygon(v, rng, n)
     dyn = np.stack([rng.uniform(*fam.friction, n), rng.uniform(*fam.mass, n)], axis=1)
     return np.concatenate([com, dyn], axis=1)
 

@@ -3,6 +3,7 @@ and pushes of extruded polygons in MuJoCo C and MJX."""
 
 import json
 import math
+import pathlib
 
 import numpy as np
 import pytest
@@ -11,6 +12,8 @@ from sim import model as sim_model
 from sim import push as sim_push
 from sim import shapes as sh
 from sim.config import ConfigError, SimConfig, preset
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 DEG = math.pi / 180
 QUIET = dict(contact_offset_std=0.0, friction_rel_std=0.0, obs_xy_std=0.0, obs_yaw_std=0.0)
@@ -93,21 +96,60 @@ def test_a_square_pushers_path_is_the_boxs():
 
 
 def test_the_family_samples_valid_rows_of_each_class_and_sizes_in_range():
+    """The default family (issue 36): 8-15 cm across, every COM at least 8 mm inside its outline;
+    the held-out objects are T brackets or 15-18 cm, under the same rule."""
     cfg = preset("shape_family")
+    assert cfg.shapes.size == (0.08, 0.15) and cfg.shapes.com_margin == 0.008
     rows = sh.sample_shapes(cfg, 60, 0)
     sh.check_shape_rows(rows)
     np.testing.assert_array_equal(rows, sh.sample_shapes(cfg, 60, 0))
     d = [sh.shape_from_row(r).diameter for r in rows]
-    assert 0.05 <= min(d) and max(d) <= 0.15 + 1e-12
+    assert 0.08 <= min(d) and max(d) <= 0.15 + 1e-12
     n = rows[:, 0]
     assert set(n) >= {3, 4, 5, 6, 7, 8}  # convex 3-8 and the L's 6
     assert any(len(sh.signature(r)) == 2 for r in rows)  # L brackets
+    inside = [sh.boundary_distance(sh.row_vertices(r), r[sh.SHAPE_COM]) for r in rows]
+    assert min(inside) >= 0.008 and all(sh.contains(sh.row_vertices(r), r[sh.SHAPE_COM]) for r in rows)
+    many = sh.sample_shapes(cfg, 40, 1, per_shape=4)  # training data: 4 COMs an outline, each 8 mm in
+    assert min(sh.boundary_distance(sh.row_vertices(r), r[sh.SHAPE_COM]) for r in many) >= 0.008
     held = sh.sample_shapes(preset("shape_family_heldout"), 40, 0)
     big = [sh.shape_from_row(r).diameter > 0.15 for r in held]
     t_class = [r[0] == 8 and len(sh.signature(r)) == 2 for r in held]
     assert all(b or t for b, t in zip(big, t_class)), "a held-out object is neither a T nor large"
+    assert min(sh.boundary_distance(sh.row_vertices(r), r[sh.SHAPE_COM]) for r in held) >= 0.008
     assert SimConfig.from_dict(cfg.to_dict()) == cfg
     assert "shapes" not in SimConfig().to_dict()  # box configs serialise as before
+
+
+def test_the_stress_family_is_the_first_family_draw_for_draw():
+    """`shape_family_stress` (5-15 cm, a COM anywhere in the material) draws the objects the first
+    family drew, so the committed folders of issue 28 replay; a config written before `com_margin`
+    reads as that family's 0."""
+    stress = preset("shape_family_stress")
+    assert stress.shapes.size == (0.05, 0.15) and stress.shapes.com_margin == 0.0
+    # the first family's objects, as the trials of docs/shapes_seed0 drew them (its config.json's sim)
+    from npdpw import experiment as ex
+
+    folder = ROOT / "docs" / "shapes_seed0"
+    recs = [json.loads(line) for line in open(folder / "results.jsonl")]
+    old = {r["table"]: r for r in recs if r["planner"] == "oracle" and r["trial"] == 3 and not r.get("failed")}
+    cfg_old = SimConfig.from_dict(json.loads((folder / "config.json").read_text())["sim"])
+    assert cfg_old.shapes.com_margin == 0.0 and cfg_old.shapes == stress.shapes and len(old) == 4
+    for name, r in old.items():
+        np.testing.assert_allclose(ex.trial_object(0, name, 3, cfg_old), r["object"], atol=1e-6)
+    small = min(sh.boundary_distance(sh.row_vertices(r), r[sh.SHAPE_COM]) for r in sh.sample_shapes(stress, 60, 0))
+    assert small < 0.008  # the stress family has rim COMs
+
+
+def test_sample_com_keeps_its_margin_and_says_when_there_is_no_room():
+    rng = np.random.default_rng(0)
+    square = np.array([[-0.05, -0.05], [0.05, -0.05], [0.05, 0.05], [-0.05, 0.05]])
+    c = sh.sample_com(square, rng, 500, 0.02)
+    assert c.shape == (500, 2) and np.abs(c).max() <= 0.03 + 1e-12 and np.abs(c).max() > 0.025
+    sliver = np.array([[-0.05, -0.005], [0.05, -0.005], [0.05, 0.005], [-0.05, 0.005]])  # 1 cm thick
+    assert sh.sample_com(sliver, rng, 1, 0.008) is None
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    np.testing.assert_array_equal(sh.sample_com(square, a, 5, 0.0), sh.sample_in_polygon(square, b, 5))
 
 
 def _write(tmp_path, d):

@@ -167,7 +167,8 @@ PRESETS: dict[str, Preset] = {
         pnp_train=TrainConfig(steps=12000, batch_size=32, learning_rate=1e-3, warmup_steps=300),
         supervised_train=TrainConfig(steps=6000, batch_size=32, learning_rate=1e-3, warmup_steps=200),
     ),
-    # Objects of any flat shape (issue 28, `sim.config.shape_family`): polygon outlines and height
+    # Objects of any flat shape (issues 28 and 36, `sim.config.shape_family`: 8-15 cm, the COM 8 mm or
+    # more inside the outline): polygon outlines and height
     # observable, read by both models through the order-free shape encoder; COM, friction and mass
     # hidden (the supervised model gets all four). The box family's architecture and schedule,
     # the PNP 20,000 steps, on 1,800 training objects x 20 angle-only pushes: 500 outlines, each
@@ -191,6 +192,32 @@ PRESETS: dict[str, Preset] = {
         name="shapes_offset",
         data=DataConfig(path="data/shapes_offset.npz", n_objects=2000, n_pushes=20, sim_preset="shape_family",
                         offset_fraction=0.8, per_shape=4),
+        pnp=pnp.PNPConfig(action_dim=2),
+        supervised=supervised.SupervisedConfig(n_hidden=4, action_dim=2,
+                                               stats=HIDDEN4_STATS),
+        pnp_train=TrainConfig(steps=20000, batch_size=32, learning_rate=1e-3, warmup_steps=300, rotate_frames=True),
+        supervised_train=TrainConfig(steps=30000, batch_size=32, learning_rate=1e-3, warmup_steps=200,
+                                     rotate_frames=True),
+        shape_vertices=8,
+    ),
+    # The first shape family (issue 28, `sim.config.shape_family_stress`: 5-15 cm, a COM anywhere in
+    # the material), kept as a stress test: the same models and schedule as "shapes" / "shapes_offset"
+    # (the checkpoints shipped as checkpoints/shapes_stress and checkpoints/shapes_stress_offset).
+    "shapes_stress": Preset(
+        name="shapes_stress",
+        data=DataConfig(path="data/shapes_stress.npz", n_objects=2000, n_pushes=20, sim_preset="shape_family_stress",
+                        per_shape=4),
+        pnp=pnp.PNPConfig(),
+        supervised=supervised.SupervisedConfig(n_hidden=4, stats=HIDDEN4_STATS),
+        pnp_train=TrainConfig(steps=20000, batch_size=32, learning_rate=1e-3, warmup_steps=300, rotate_frames=True),
+        supervised_train=TrainConfig(steps=30000, batch_size=32, learning_rate=1e-3, warmup_steps=200,
+                                     rotate_frames=True),
+        shape_vertices=8,
+    ),
+    "shapes_stress_offset": Preset(
+        name="shapes_stress_offset",
+        data=DataConfig(path="data/shapes_stress_offset.npz", n_objects=2000, n_pushes=20,
+                        sim_preset="shape_family_stress", offset_fraction=0.8, per_shape=4),
         pnp=pnp.PNPConfig(action_dim=2),
         supervised=supervised.SupervisedConfig(n_hidden=4, action_dim=2,
                                                stats=HIDDEN4_STATS),
