@@ -172,8 +172,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     from npdpw.experiment import BUDGET_UNITS, ENGINES, FALL_TESTS, PRESETS, TABLE_NAMES
     from npdpw.experiment.config import parse_setting
 
-    p.add_argument("--preset", default="quick",
-                   help=f"experiment preset: {', '.join(PRESETS)} (default: quick, strip and ring, paper budgets 1 and 5 s, "
+    p.add_argument("--preset", default=None,
+                   help=f"experiment preset: {', '.join(PRESETS)} (default: quick, or shapes with --object; quick: strip "
+                        "and ring, paper budgets 1 and 5 s, "
                         "10 trials, about 8 min on a 2-core CPU; paper: open, strip, ring, paper budgets "
                         "0.5 1 2 3 5 10 s, 15 trials, about 45 min; family: the object family's checkpoints "
                         "(checkpoints/box_family), strip and ring, npt pft10 pft30 pft100 oracle greedy, paper budgets "
@@ -223,7 +224,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "fix; true, the presets': times the checkpoint's pnp/calibration.json) / offset_fraction (with "
                         "offset models: the share of the face's reach offsets are sampled in, default 0.8) / fall_at_com (the oracle's and "
                         "PFT-DPW's simulated falls at the particle's COM, as the world's; default false) / resample_particles (PFT-DPW's "
-                        "filter resamples, as pft<N>rs; lookahead true, alg1 false); values are "
+                        "filter resamples, as pft<N>rs; lookahead true, alg1 false) / npt_latent (how NPT-DPW's tree reads the "
+                        "PNP's latent: sample, Algorithm 1's z ~ q per step, kept by its rollout; mean: q's mean in both; "
+                        "rollout_mean: a drawn z in the step, q's mean in the rollout, the shapes presets'); values are "
                         "JSON: numbers, true/false, null, or text; repeated --search options add up)")
     p.add_argument("--fall-test", choices=FALL_TESTS,
                    help="when the block fell off: com (default: its centre of mass left the table, so it tips over "
@@ -232,7 +235,13 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fall-penalty", type=float, metavar="P",
                    help="what a fall costs, in the world's rewards and the planners' (default: each table's own, "
                         "Eq. 1's 100); the tables keep their names, so sweeps at several penalties push the same blocks")
-    p.add_argument("--run", dest="checkpoint", help=f"training run folder with the models (default: {SHIPPED_RUN})")
+    p.add_argument("--run", dest="checkpoint",
+                   help=f"training run folder with the models (default: the preset's; {SHIPPED_RUN} for quick)")
+    p.add_argument("--object", metavar="FILE",
+                   help="push your own flat object in every trial: a JSON file of its outline (vertices [m]), height "
+                        "and optionally its hidden com, friction and mass (the format of sim/objects_json/l_bracket.json; "
+                        "hidden values left out are drawn from the shape family per trial); planned with the shape "
+                        "models (the shapes preset's checkpoints/shapes, or --run checkpoints/shapes_offset)")
     p.add_argument("--out", help="results folder (default: out/<preset>); an existing one of the same experiment resumes")
     p.add_argument("--workers", type=_int_at_least(0),
                    help="worker processes, each pinned to its share of the cores; 0: in this process "
@@ -270,11 +279,23 @@ def _budget_line(cfg) -> str:
     return f"budgets {budgets} paper-s per push: simulations {counts}"
 
 
+def _object_file(path: str) -> dict:
+    """The JSON object of a user's object file, checked (`sim.shapes.load_shape`: one line naming the
+    file and the field that is wrong)."""
+    from sim import shapes as sim_shapes
+
+    sim_shapes.load_shape(path)  # ConfigError naming the file and the field
+    with open(path) as f:
+        return json.load(f)
+
+
 def run_run(args: argparse.Namespace) -> int:
     from npdpw import experiment
     from npdpw.analysis import report
     from sim.cache import enable_compilation_cache
 
+    args.preset = args.preset or ("shapes" if args.object else "quick")
+    user_object = _object_file(args.object) if args.object else None
     preset_unit = experiment.PRESETS.get(args.preset, {}).get("budget_unit", "seconds")
     if args.budgets and args.budget_unit is None and preset_unit != "seconds":
         # a bare number reads as seconds to a new user; the preset's unit is something else
@@ -286,7 +307,7 @@ def run_run(args: argparse.Namespace) -> int:
                             budget_unit=args.budget_unit, trials=args.trials, seed=args.seed,
                             max_steps=args.max_steps, engine=args.engine, checkpoint=args.checkpoint,
                             search=dict(args.search) if args.search else None, fall_test=args.fall_test,
-                            fall_penalty=args.fall_penalty)
+                            fall_penalty=args.fall_penalty, user_object=user_object)
     out = args.out or os.path.join("out", args.preset)
     workers = experiment.default_workers(args.preset) if args.workers is None and not args.ray else (args.workers or 0)
     # every check (the preset's own models trained, workers, lockstep, the checkpoint, the folder) before anything is written

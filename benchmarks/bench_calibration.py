@@ -59,6 +59,7 @@ import argparse
 import hashlib
 import inspect
 import json
+import math
 import os
 import sys
 import time
@@ -75,6 +76,7 @@ from npdpw import pushing  # noqa: E402
 from npdpw.models import supervised as sup_lib  # noqa: E402
 from npdpw.models.checkpoint import load_run_split  # noqa: E402
 from npdpw.experiment.folder import read_config, read_records  # noqa: E402
+from sim import shapes as sim_shapes  # noqa: E402
 from sim.config import angle_wrap  # noqa: E402
 from sim.dataset import load_dataset  # noqa: E402
 from sim.push import block_frame_outcome  # noqa: E402
@@ -153,6 +155,9 @@ def read_trials(folders, checkpoint_path: str, sim_cfg) -> tuple[list[dict], dic
         if (cfg.get("sim") or {}).get("family") is not None:
             info["skipped_folders"].append(f"{folder} (an object family)")
             continue
+        if cfg.get("action_dim", 1) != 1:
+            info["skipped_folders"].append(f"{folder} (the contact-offset action)")
+            continue
         noise = (cfg.get("sim") or {}).get("noise")
         if noise is not None and noise != {k: getattr(sim_cfg.noise, k) for k in noise}:
             raise SystemExit(f"{folder}: its world noise {noise} is not the checkpoint's data noise")
@@ -171,7 +176,10 @@ def read_trials(folders, checkpoint_path: str, sim_cfg) -> tuple[list[dict], dic
                 info["duplicates"] += 1
                 continue
             seen.add(ident)
-            trials.append({"folder": folder, "planner": r["planner"], "table": r["table"], "com": r["com"],
+            hidden = r["com"] if sim_cfg.shapes is None else r["object"][sim_shapes.SHAPE_HIDDEN]
+            props = None if sim_cfg.shapes is None else np.asarray(r["object"][sim_shapes.SHAPE_PROPERTIES], np.float32)
+            trials.append({"folder": folder, "planner": r["planner"], "table": r["table"], "com": hidden,
+                           "properties": props,
                            "poses": np.asarray(r["poses"], np.float64),
                            "observed": np.asarray(r["observed"], np.float64),
                            "actions": np.asarray(r["actions"][: len(r["observed"])], np.float64)})
@@ -201,23 +209,27 @@ def _pad(a: np.ndarray, n: int = PAD) -> np.ndarray:
 
 
 @jax.jit
-def _sup_trials(sup, coms, rels):
-    """Supervised Gaussians at the true COM for T trials: coms [T, 2], rels [T, K] -> mean, std,
-    d mean / d angle [T, K, 3], through `pushing.sup_predict` (PFT-DPW's likelihood)."""
+def _sup_trials(sup, coms, rels, properties=None):
+    """Supervised Gaussians at the true hidden values for T trials: coms [T, H] (the COM, or for a
+    shape COM, friction and mass), rels [T, K], a shape's properties [T, P] (None: a block) -> mean,
+    std, d mean / d angle [T, K, 3], through `pushing.sup_predict` (PFT-DPW's likelihood)."""
 
-    def one(com, rel):
-        f = lambda r: pushing.sup_predict(sup, com, r)
+    def one(com, rel, x):
+        params = sup if x is None else pushing.Conditioned(sup, x)
+        f = lambda r: pushing.sup_predict(params, com, r)
         g, dg = jax.jvp(f, (rel,), (jnp.ones_like(rel),))
         return g.mean, g.std, dg.mean
 
-    return jax.vmap(one)(coms, rels)
+    if properties is None:
+        return jax.vmap(lambda c, r: one(c, r, None))(coms, rels)
+    return jax.vmap(one)(coms, rels, properties)
 
 
 @jax.jit
-def _pnp_predict(pnp, z, rel):
-    """Decoder Gaussians for z [N, S, Z] and relative angles [N, 1] -> mean, std, d mean / d angle
-    [N, S, 3]."""
-    f = lambda r: pnp_lib.decode_targets(pnp, z, jnp.broadcast_to(r[:, None, None], (z.shape[0], 1, 1)))
+def _pnp_predict(pnp, z, rel, properties=None):
+    """Decoder Gaussians for z [N, S, Z], relative angles [N, 1] and a shape's properties [N, P]
+    (None: a block) -> mean, std, d mean / d angle [N, S, 3]."""
+    f = lambda r: pnp_lib.decode_targets(pnp, z, jnp.broadcast_to(r[:, None, None], (z.shape[0], 1, 1)), properties)
     g, dg = jax.jvp(f, (rel[:, 0],), (jnp.ones_like(rel[:, 0]),))
     return g.mean[:, :, 0], g.std[:, :, 0], dg.mean[:, :, 0]
 
@@ -243,7 +255,9 @@ def check_pft_likelihood(sup, trial: dict, rel: np.ndarray, out: np.ndarray) -> 
 
 def planner_belief(pnp, trial: dict, max_history: int, capacity: int):
     """NPTAgent's belief after the trial's first ``max_history`` real pushes: `empty_belief` at the
-    start pose, then `npt_observe` with each world angle and observed pose."""
+    start pose, then `npt_observe` with each world angle and observed pose (a shape's PNP conditioned
+    on its outline, as NPTAgent conditions it)."""
+    pnp = pushing.conditioned(pnp, None if trial["properties"] is None else jnp.asarray(trial["properties"]))
     belief = pushing.empty_belief(pnp, trial["poses"][0], capacity)
     for k in range(max_history):
         belief = pushing.npt_observe(pnp, belief, float(trial["actions"][k]), trial["observed"][k], max_history)
@@ -275,6 +289,8 @@ def run(args) -> dict:
 
     # --- supervised model at the true COM -------------------------------------------------------
     coms = jnp.asarray(np.stack([t["com"] for t in trials]), jnp.float32)
+    shaped = sim_cfg.shapes is not None  # the models read each trial's outline (its properties)
+    props = jnp.asarray(np.stack([t["properties"] for t in trials])) if shaped else None
     lengths = np.asarray([len(t["observed"]) for t in trials])
     valid = np.arange(PAD)[None] < lengths[:, None]
     late = valid & (np.arange(PAD)[None] >= args.max_history)  # the PNP rows' transitions
@@ -282,7 +298,7 @@ def run(args) -> dict:
     for kind in ("observed", "true+1obs", "true"):
         rel = jnp.asarray(np.stack([_pad(k[kind][0]) for k in kinds]), jnp.float32)
         out = np.stack([_pad(k[kind][1]) for k in kinds])
-        sup_pred[kind] = tuple(np.asarray(a, np.float64) for a in _sup_trials(sup, coms, rel)) + (out,)
+        sup_pred[kind] = tuple(np.asarray(a, np.float64) for a in _sup_trials(sup, coms, rel, props)) + (out,)
     for kind, (mean, std, dmean, out) in sup_pred.items():
         if kind == "true+1obs":  # average over --noise-draws fresh end noises (draw 0 is the PNP's)
             R = args.noise_draws
@@ -302,14 +318,16 @@ def run(args) -> dict:
         rows[f"supervised, true COM | observed {label}"] = shares(keep((out - mean)[valid]), keep(wide[valid]))
     rows[f"supervised, true COM | observed, PNP rows' subset (k >= {args.max_history})"] = shares(
         (out - mean)[late], std[late])
-    info["pft_likelihood_check"] = check_pft_likelihood(sup, trials[0], *kinds[0]["observed"])
+    # (the check builds a box's particle; for shapes it is not made)
+    info["pft_likelihood_check"] = float("nan") if shaped else check_pft_likelihood(sup, trials[0], *kinds[0]["observed"])
 
     _, _, val_objects = load_run_split(args.checkpoint)
     ds = load_dataset(os.path.join(args.checkpoint, "pushes.npz"))
     v = ds.subset(val_objects)
     m = v.valid
     per_push = lambda a: jnp.asarray(np.repeat(a[:, None], v.n_pushes, 1)[m])
-    g = sup_lib.predict(sup, per_push(v.coms), jnp.asarray(v.angles[m][:, None]), per_push(v.properties))
+    hidden = v.coms if sup.config.n_hidden == 2 else np.concatenate([v.coms, v.dynamics], axis=1)
+    g = sup_lib.predict(sup, per_push(hidden), jnp.asarray(v.angles[m][:, None]), per_push(v.properties))
     rows["supervised, true COM | held-out dataset"] = shares(v.outcomes[m] - np.asarray(g.mean), np.asarray(g.std))
 
     # --- PNP at max_history pushes ----------------------------------------------------------------
@@ -322,7 +340,7 @@ def run(args) -> dict:
     key = jax.random.key(args.seed)
     from tqdm.auto import tqdm
 
-    per_kind = {kind: {"z_mean": [], "z_std": [], "rel": [], "out": []} for kind in kinds[0]}
+    per_kind = {kind: {"z_mean": [], "z_std": [], "rel": [], "out": [], "x": []} for kind in kinds[0]}
     for i in tqdm(long, desc="PNP beliefs", unit="trial", disable=args.quiet, dynamic_ncols=True):
         t, kd = trials[i], kinds[i]
         for kind, (rel, out) in kd.items():
@@ -331,7 +349,8 @@ def run(args) -> dict:
             else:  # this kind's own first h rows
                 hist = np.zeros((capacity, 4), np.float32)
                 hist[:h] = np.concatenate([rel[:h, None], out[:h]], axis=1)
-                b = pushing.npt_belief(pnp, jnp.asarray(t["poses"][h], jnp.float32), jnp.asarray(hist),
+                net = pnp if t["properties"] is None else pushing.Conditioned(pnp, jnp.asarray(t["properties"]))
+                b = pushing.npt_belief(net, jnp.asarray(t["poses"][h], jnp.float32), jnp.asarray(hist),
                                        jnp.arange(capacity) < h)
             n = len(rel) - h
             d = per_kind[kind]
@@ -339,13 +358,16 @@ def run(args) -> dict:
             d["z_std"].append(np.repeat(np.asarray(b.z_std)[None], n, 0))
             d["rel"].append(rel[h:])
             d["out"].append(out[h:])
+            if shaped:
+                d["x"].append(np.repeat(t["properties"][None], n, 0))
     if long:
         # The planner re-encodes the same (first h) rows after every later push: check that its belief
         # at the last push equals the one used for every transition past h.
         t = trials[long[0]]
         last = planner_belief(pnp, t, h, capacity)
+        net = pushing.conditioned(pnp, None if t["properties"] is None else jnp.asarray(t["properties"]))
         for k in range(h, len(t["observed"])):
-            last = pushing.npt_observe(pnp, last, float(t["actions"][k]), t["observed"][k], h)
+            last = pushing.npt_observe(net, last, float(t["actions"][k]), t["observed"][k], h)
         first = planner_belief(pnp, t, h, capacity)
         info["pnp_belief_check"] = float(np.max(np.abs(np.asarray(last.z_mean) - np.asarray(first.z_mean))))
         small = planner_belief(pnp, t, h, h)  # GreedyAgent's capacity: padding must not matter
@@ -354,11 +376,12 @@ def run(args) -> dict:
         for j, (kind, d) in enumerate(per_kind.items()):
             zm, zs = np.concatenate(d["z_mean"]), np.concatenate(d["z_std"])
             rel, out = np.concatenate(d["rel"]), np.concatenate(d["out"])
+            xs = jnp.asarray(np.concatenate(d["x"])) if shaped else None
             eps = np.asarray(jax.random.normal(jax.random.fold_in(key, j),
                                                (zm.shape[0], S, zm.shape[1])))
             z = np.concatenate([zm[:, None], zm[:, None] + zs[:, None] * eps], axis=1)  # [N, 1 + S, Z]
             mean, std, dmean = (np.asarray(a, np.float64) for a in _pnp_predict(
-                pnp, jnp.asarray(z, jnp.float32), jnp.asarray(rel[:, None], jnp.float32)))
+                pnp, jnp.asarray(z, jnp.float32), jnp.asarray(rel[:, None], jnp.float32), xs))
             r = out[:, None] - mean
             rows[f"PNP {h} pushes, mean z | {kind}"] = shares(r[:, 0], std[:, 0])
             rows[f"PNP {h} pushes, sampled z | {kind}"] = shares(r[:, 1:], std[:, 1:], weight_axis=1)
@@ -468,7 +491,9 @@ def main(argv=None) -> int:
           + f"; PNP: {i.get('pnp_transitions', 0):,} transitions with >= {i['max_history']} earlier pushes in "
           f"{i.get('pnp_trials', 0)} trials; held-out: {i['heldout_objects']} objects. obs noise "
           f"{1000 * i['obs_xy_std']:g} mm, {i['obs_yaw_std']:g} rad. {i['seconds']} s.")
-    print(f"checks: PFT-DPW's own log-likelihood vs this script's, max |diff| {i['pft_likelihood_check']:.2e} nats; "
+    pft = i["pft_likelihood_check"]
+    pft = "not checked (a shape's filter reads its outline)" if math.isnan(pft) else f"{pft:.2e} nats"
+    print(f"checks: PFT-DPW's own log-likelihood vs this script's, max |diff| {pft}; "
           f"PNP belief after all pushes vs after {i['max_history']}: max |dz| "
           f"{i.get('pnp_belief_check', float('nan')):.2e}, capacity {i['max_history']} vs {i['max_history']} + depth: "
           f"{i.get('pnp_capacity_check', float('nan')):.2e}")

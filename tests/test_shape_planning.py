@@ -6,6 +6,7 @@ trial draws a whole shape."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -47,10 +48,17 @@ def obj(models):
 
 
 def test_shipped_shape_models(models, offset_models):
-    for m, a in ((models, 1), (offset_models, 2)):
-        assert m.sim.shapes is not None and not m.sim.shapes.heldout
+    """checkpoints/shapes and shapes_offset are trained on the family a robot can finish (issue 36);
+    the first family's models are checkpoints/shapes_stress and shapes_stress_offset (its preset)."""
+    from sim.config import shape_family, shape_family_stress
+
+    stress = [pushing.load_models(os.path.join(ROOT, "checkpoints", name)) for name in ("shapes_stress", "shapes_stress_offset")]
+    for m, a, family in ((models, 1, shape_family()), (offset_models, 2, shape_family()),
+                         (stress[0], 1, shape_family_stress()), (stress[1], 2, shape_family_stress())):
+        assert m.sim.shapes == family.shapes
         assert m.pnp.config.shape_vertices == sh.SHAPE_VERTICES and m.sup.config.shape_vertices == sh.SHAPE_VERTICES
         assert m.sup.config.n_hidden == 4 and m.action_dim == a
+    assert ex.preset("shapes_stress").checkpoint == "checkpoints/shapes_stress"
 
 
 def test_trial_shapes_are_seeded_and_in_the_family(models, obj):
@@ -58,7 +66,8 @@ def test_trial_shapes_are_seeded_and_in_the_family(models, obj):
     np.testing.assert_array_equal(obj, ex.trial_object(0, "strip", 3, models.sim))
     assert not np.array_equal(obj, ex.trial_object(0, "strip", 4, models.sim))
     sh.check_shape_rows(obj[None])
-    assert 0.05 <= sh.shape_from_row(obj).diameter <= 0.15
+    assert 0.08 <= sh.shape_from_row(obj).diameter <= 0.15
+    assert sh.boundary_distance(sh.row_vertices(obj), obj[sh.SHAPE_COM]) >= 0.008
 
 
 def test_particles_lie_in_the_footprint_and_baselines_read_the_row(models, table, obj):
@@ -153,3 +162,70 @@ def test_the_readme_shape_snippet_runs():
     finally:
         os.chdir(cwd)
     assert 0.0 <= float(scope["decision"].action) < 2 * math.pi
+
+
+# ---------------------------------------------------------------------------------------------- a user's object
+
+L_BRACKET = os.path.join(ROOT, "sim", "objects_json", "l_bracket.json")
+
+
+def _run(argv):
+    import evaluate
+
+    return evaluate.main(["run", *argv, "--maps", "strip", "--budgets", "8", "--budget-unit", "simulations",
+                          "--max-steps", "2", "--workers", "0", "--no-progress", "--no-figures",
+                          "--search", "batch_size=1"])
+
+
+def test_a_users_object_is_pushed_in_every_trial_from_the_command_line(tmp_path, capsys):
+    """`evaluate.py run --object FILE` (the shapes preset and its models unless told otherwise):
+    every trial pushes the file's object with its hidden COM; config.json records the object."""
+    out = str(tmp_path / "mine")
+    assert _run(["--object", L_BRACKET, "--planners", "oracle", "--trials", "2", "--out", out]) == 0
+    obj = sh.load_shape(L_BRACKET)
+    want = obj.shape.row(obj.com, 0.0, 0.0)
+    records = ex.read_records(out)
+    assert len(records) == 2 and all(not r["failed"] for r in records)
+    for r in records:
+        np.testing.assert_allclose(np.asarray(r["object"])[:sh.SHAPE_DYNAMICS.start], want[:sh.SHAPE_DYNAMICS.start],
+                                   atol=1e-6)
+    doc = ex.read_config(out)
+    assert doc["experiment"]["user_object"] == json.load(open(L_BRACKET))
+    assert doc["experiment"]["checkpoint"] == RUN and doc["experiment"]["budget_unit"] == "simulations"
+
+
+def test_hidden_values_a_file_leaves_out_are_the_familys_draw_per_trial(models):
+    """No COM, friction or mass in the file: each trial draws them from the family (the COM 8 mm or
+    more inside the outline), seeded by the trial, the outline always the file's."""
+    d = {k: v for k, v in json.load(open(L_BRACKET)).items() if k not in ("com",)}
+    rows = [ex.trial_object(0, "strip", i, models.sim, d) for i in range(4)]
+    assert len({tuple(r[sh.SHAPE_COM]) for r in rows}) == 4
+    assert len({tuple(r[sh.SHAPE_DYNAMICS]) for r in rows}) == 4
+    for r in rows:
+        np.testing.assert_array_equal(r[:sh.SHAPE_COM.start], rows[0][:sh.SHAPE_COM.start])
+        assert sh.boundary_distance(sh.row_vertices(r), r[sh.SHAPE_COM]) >= models.sim.shapes.com_margin
+    np.testing.assert_array_equal(rows[2], ex.trial_object(0, "strip", 2, models.sim, d))
+    given = ex.trial_object(0, "strip", 2, models.sim, {**d, "friction": 0.45})
+    assert given[sh.SHAPE_DYNAMICS][0] == 0.45 and given[sh.SHAPE_DYNAMICS][1] == rows[2][sh.SHAPE_DYNAMICS][1]
+
+
+@pytest.mark.parametrize("change,run,message", [
+    ({"colour": "red"}, None, "unknown field"),
+    ({"com": [0.09, 0.07]}, None, "'com' .* lies outside the footprint"),
+    ({"scale": 1.5}, None, "larger than the objects the models of checkpoints/shapes were trained on"),
+    ({}, "checkpoints/default", "needs shape models"),
+])
+def test_a_bad_object_is_refused_in_one_line_before_anything_is_written(tmp_path, capsys, change, run, message):
+    d = json.load(open(L_BRACKET))
+    scale = change.pop("scale", 1.0)
+    d = {**d, "vertices": [[scale * x, scale * y] for x, y in d["vertices"]], **change}
+    if scale != 1.0:
+        d["com"] = [scale * c for c in d["com"]]
+    path = tmp_path / "obj.json"
+    path.write_text(json.dumps(d))
+    out = tmp_path / "out"
+    assert _run(["--object", str(path), "--planners", "oracle", "--trials", "1", "--out", str(out)]
+                + (["--run", run] if run else [])) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.search(message, err[0]), err
+    assert not out.exists()

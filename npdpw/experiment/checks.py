@@ -2,7 +2,8 @@
 
 A sweep's config passes each room once: `ExperimentConfig` checks its own fields when it is made
 (tables, planners, budgets and their unit, search settings); `prepare_sweep` then checks how it is
-to run (a preset's own checkpoint trained, workers or Ray, the trial timeout, lockstep width) and
+to run (a preset's own checkpoint trained, workers or Ray, the trial timeout, lockstep width, a
+user's object within what the models were trained on) and
 whether the output folder may take it (`ResultsFolder.check`: empty, or the same experiment, which
 resumes), and returns a `SweepPlan` that `npdpw.experiment.run_sweep` runs. Every refusal is a
 ValueError of one line (`FolderError`, `npdpw.models.checkpoint.CheckpointError`, or plain).
@@ -51,6 +52,23 @@ def check_lockstep(config: ExperimentConfig, lockstep: int) -> None:
         raise ValueError("lockstep needs simulation budgets (--budget-unit simulations or paper), not seconds")
 
 
+def check_user_object(config: ExperimentConfig, document: dict[str, Any]) -> None:
+    """ValueError (one line) unless the models of ``config.checkpoint`` (config.json's ``sim``, as
+    `config_document` read it) can plan ``config.user_object``: shape models, and an object no
+    wider than the family they were trained on."""
+    from sim import shapes as sim_shapes
+    from sim.config import SimConfig
+
+    family = SimConfig.from_dict(document["sim"]).shapes
+    if family is None:
+        raise ValueError(f"an object file needs shape models, and {config.checkpoint} holds models of "
+                         "boxes: pass --run checkpoints/shapes (or checkpoints/shapes_offset)")
+    obj = sim_shapes.parse_shape(config.user_object, source="object")
+    if obj.shape.diameter > family.size[1] + 1e-9:
+        raise ValueError(f"the object spans {obj.shape.diameter:.3f} m, larger than the objects the models of "
+                         f"{config.checkpoint} were trained on (at most {family.size[1]:.3f} m across)")
+
+
 def prepare_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_address: str | None = None,
                   trial_timeout: float | None = None, lockstep: int = 0, preset: str | None = None) -> SweepPlan:
     """Check everything before writing anything; the `SweepPlan` `run_sweep` runs.
@@ -70,6 +88,8 @@ def prepare_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_a
     if preset is not None:
         check_preset_checkpoint(preset, config)
     document = config_document(config)
+    if config.user_object is not None:
+        check_user_object(config, document)
     folder = ResultsFolder(out)
     return SweepPlan(config, out, folder, document, folder.check(document), workers, ray_address, trial_timeout,
                      lockstep)

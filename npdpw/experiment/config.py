@@ -13,7 +13,7 @@ ENGINES = ("mjx", "mujoco")  # the worlds; "auto" in a config picks one (`resolv
 BUDGET_UNITS = ("seconds", "simulations", "paper")
 FALL_TESTS = ("com", "centre")  # what leaving the table means (`ExperimentConfig.fall_test`)
 # Experiment fields added after folders were written, at the values that reproduce those folders.
-LEGACY_EXPERIMENT = {"search": {}, "fall_test": "centre", "fall_penalty": None}
+LEGACY_EXPERIMENT = {"search": {}, "fall_test": "centre", "fall_penalty": None, "user_object": None}
 TABLE_NAMES = ("open", "strip", "ring")
 DEFAULT_CHECKPOINT = "checkpoints/default"
 
@@ -54,6 +54,11 @@ class ExperimentConfig:
         unless a table file says otherwise), in the world's rewards and the planners' alike; the
         tables keep their names, so sweeps at several penalties push the same blocks (issue 27).
         None: each table's own. config.json records it only when set.
+      user_object: a user's flat object (issue 36): what an object file holds (`sim.shapes.load_shape`:
+        vertices, height, and optionally the hidden com, friction and mass), pushed in every trial
+        in place of the family's draw; hidden values the file leaves out are drawn from the shape
+        family per trial (`sim.shapes.object_row`). Needs shape models (``checkpoint``; checked with
+        the checkpoint by `npdpw.experiment.prepare_sweep`). config.json records it only when set.
     """
 
     tables: tuple[str, ...]
@@ -68,6 +73,7 @@ class ExperimentConfig:
     search: dict = dataclasses.field(default_factory=dict)
     fall_test: str = "com"
     fall_penalty: float | None = None
+    user_object: dict | None = None
 
     def __post_init__(self):
         for name in ("tables", "planners", "budgets"):
@@ -97,6 +103,13 @@ class ExperimentConfig:
                 raise ValueError(f"tables {first!r} and {t!r} are {what}; a sweep names its trials by table name")
             loaded[table.name] = (t, table)
         object.__setattr__(self, "_tables", {name: table for name, (_, table) in loaded.items()})
+        if self.user_object is not None:
+            from sim import shapes as sim_shapes
+
+            sim_shapes.parse_shape(self.user_object, source="object")  # ConfigError (a ValueError) naming the field
+            for name, table in self._tables.items():  # it must fit on every table
+                sim_shapes.parse_shape(self.user_object, source=f"object on table {name!r}",
+                                       max_size=sim_shapes.table_size(table))
         from npdpw.pushing import PLANNERS, is_planner
 
         for p in self.planners:
@@ -155,6 +168,8 @@ class ExperimentConfig:
         d = dataclasses.asdict(self)
         if d["fall_penalty"] is None:  # each table's own: config.json as before the field existed
             del d["fall_penalty"]
+        if d["user_object"] is None:  # the family's draws: likewise
+            del d["user_object"]
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
     @classmethod
@@ -189,14 +204,22 @@ class ExperimentConfig:
 # 90-degree symmetry allows) within 15 degrees and 0.1 m (`sim.tables.with_goal_pose`); centred
 # beside the oracle says what the COM is worth for turning. Angle-only models by default;
 # `--run checkpoints/offset` for the contact-offset action.
-# shapes (issue 28): objects of any flat shape, the shape family's models (train.py --preset
+# shapes (issues 28, 36): objects of any flat shape, the shape family's models (train.py --preset
 # shapes): the lookahead planners at 1,000 simulations on the four tables, a new object per trial
-# (convex polygons and L brackets, 5-15 cm across, COM anywhere in the material); position goals,
-# or pose goals with --maps open_pose strip_pose ring_pose sim/tables_json/bend_pose.json.
+# (convex polygons and L brackets, 8-15 cm across, the COM 8 mm or more inside the outline);
+# position goals, or pose goals with --maps open_pose strip_pose ring_pose
+# sim/tables_json/bend_pose.json. NPT-DPW's rollouts read the mean of q(z | h) there (npt_latent
+# rollout_mean, issue 36: over the drawn z, +2.9 [-0.8, +6.8] progress and +14.6 [+2.6, +28.6] goal
+# points on seed 1, where it was chosen; +1.5 [-2.7, +6.5] and +4.2 [-7.8, +16.9], 6.2 fall points
+# fewer, on seed 0; docs/shapes.md). shapes_stress: the first shape family (5-15 cm, a COM anywhere in
+# the material) with its models (checkpoints/shapes_stress) and the drawn z: where the committed
+# folders of issue 28 resume.
 # Worker processes a preset runs on by default (capped at the usable cores; 0: in this process).
-PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2, "lookahead": 2, "offset": 2, "pose": 2, "shapes": 2}
+PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2, "lookahead": 2, "offset": 2, "pose": 2, "shapes": 2,
+                  "shapes_stress": 2}
 FAMILY_CHECKPOINT = "checkpoints/box_family"
 SHAPES_CHECKPOINT = "checkpoints/shapes"
+SHAPES_STRESS_CHECKPOINT = "checkpoints/shapes_stress"
 OFFSET_CHECKPOINT = "checkpoints/offset"
 BEND_TABLE = "sim/tables_json/bend.json"
 BEND_POSE_TABLE = "sim/tables_json/bend_pose.json"
@@ -221,14 +244,19 @@ PRESETS: dict[str, dict[str, Any]] = {
                  search={"preset": "lookahead"}),
     "shapes": dict(tables=("open", "strip", "ring", BEND_TABLE), planners=("oracle", "npt", "pft30", "centred", "greedy"),
                    budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
-                   checkpoint=SHAPES_CHECKPOINT, search={"preset": "lookahead"}),
+                   checkpoint=SHAPES_CHECKPOINT, search={"preset": "lookahead", "npt_latent": "rollout_mean"}),
+    "shapes_stress": dict(tables=("open", "strip", "ring", BEND_TABLE),
+                          planners=("oracle", "npt", "pft30", "centred", "greedy"), budgets=(1000,),
+                          budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
+                          checkpoint=SHAPES_STRESS_CHECKPOINT, search={"preset": "lookahead"}),
 }
 
 
 # How a preset's own checkpoint is made, for the error when it is not there yet.
 PRESET_TRAINING = {"family": f"python train.py --preset box_family --out {FAMILY_CHECKPOINT}",
                    "offset": f"python train.py --preset offset --out {OFFSET_CHECKPOINT}",
-                   "shapes": f"python train.py --preset shapes --out {SHAPES_CHECKPOINT}"}
+                   "shapes": f"python train.py --preset shapes --out {SHAPES_CHECKPOINT}",
+                   "shapes_stress": f"python train.py --preset shapes_stress --out {SHAPES_STRESS_CHECKPOINT}"}
 
 
 def parse_setting(s: str) -> tuple[str, Any]:

@@ -33,10 +33,16 @@ def trial_com(seed: int, table: str, trial: int, com_range: tuple[float, float])
     return np.asarray(u, np.float64) * np.asarray(com_range, np.float64)
 
 
-def trial_object(seed: int, table: str, trial: int, sim_cfg) -> np.ndarray:
+def trial_object(seed: int, table: str, trial: int, sim_cfg, user_object: dict | None = None) -> np.ndarray:
     """[7] the trial's object row (`sim.objects`) for an object family: extents, COM, friction and
     mass drawn from the family, seeded by (seed, table, trial); for the shape family its shape row
-    [22] (`sim.shapes`)."""
+    [22] (`sim.shapes`). ``user_object`` (`ExperimentConfig.user_object`): that object in every
+    trial, the hidden values it leaves out drawn from the shape family, seeded the same way."""
+    if user_object is not None:
+        from sim import shapes as sim_shapes
+
+        obj = sim_shapes.parse_shape(user_object, source="object")
+        return sim_shapes.object_row(obj, sim_cfg, (seed, _name_hash(table), trial))
     from sim.objects import sample_objects
 
     return sample_objects(sim_cfg, 1, (seed, _name_hash(table), trial))[0]
@@ -148,7 +154,8 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
     obj = layout = None
     if isinstance(com_range, SimConfig):
         if com_range.family is not None or com_range.shapes is not None:
-            obj, layout = trial_object(config.seed, spec.table, spec.trial, com_range), row_layout(com_range)
+            obj = trial_object(config.seed, spec.table, spec.trial, com_range, config.user_object)
+            layout = row_layout(com_range)
         com_range = com_range.com_range
     shaped = obj is not None and sim_shapes.is_shape_rows(obj)
     com = trial_com(config.seed, spec.table, spec.trial, com_range) if obj is None else obj[layout.com]
