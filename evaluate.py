@@ -294,7 +294,6 @@ def run_run(args: argparse.Namespace) -> int:
     from npdpw.analysis import report
     from sim.cache import enable_compilation_cache
 
-    args.preset = args.preset or ("shapes" if args.object else "quick")
     user_object = _object_file(args.object) if args.object else None
     preset_unit = experiment.PRESETS.get(args.preset, {}).get("budget_unit", "seconds")
     if args.budgets and args.budget_unit is None and preset_unit != "seconds":
@@ -418,6 +417,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    if args.command == "run" and args.preset is None:  # a user's object plans with the shape models
+        args.preset = "shapes" if args.object else "quick"
     from npdpw.models.checkpoint import CheckpointError
     from sim.dataset import DatasetError
 
