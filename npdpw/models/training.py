@@ -200,32 +200,6 @@ PRESETS: dict[str, Preset] = {
                                      rotate_frames=True),
         shape_vertices=8,
     ),
-    # The first shape family (issue 28, `sim.config.shape_family_stress`: 5-15 cm, a COM anywhere in
-    # the material), kept as a stress test: the same models and schedule as "shapes" / "shapes_offset"
-    # (the checkpoints shipped as checkpoints/shapes_stress and checkpoints/shapes_stress_offset).
-    "shapes_stress": Preset(
-        name="shapes_stress",
-        data=DataConfig(path="data/shapes_stress.npz", n_objects=2000, n_pushes=20, sim_preset="shape_family_stress",
-                        per_shape=4),
-        pnp=pnp.PNPConfig(),
-        supervised=supervised.SupervisedConfig(n_hidden=4, stats=HIDDEN4_STATS),
-        pnp_train=TrainConfig(steps=20000, batch_size=32, learning_rate=1e-3, warmup_steps=300, rotate_frames=True),
-        supervised_train=TrainConfig(steps=30000, batch_size=32, learning_rate=1e-3, warmup_steps=200,
-                                     rotate_frames=True),
-        shape_vertices=8,
-    ),
-    "shapes_stress_offset": Preset(
-        name="shapes_stress_offset",
-        data=DataConfig(path="data/shapes_stress_offset.npz", n_objects=2000, n_pushes=20,
-                        sim_preset="shape_family_stress", offset_fraction=0.8, per_shape=4),
-        pnp=pnp.PNPConfig(action_dim=2),
-        supervised=supervised.SupervisedConfig(n_hidden=4, action_dim=2,
-                                               stats=HIDDEN4_STATS),
-        pnp_train=TrainConfig(steps=20000, batch_size=32, learning_rate=1e-3, warmup_steps=300, rotate_frames=True),
-        supervised_train=TrainConfig(steps=30000, batch_size=32, learning_rate=1e-3, warmup_steps=200,
-                                     rotate_frames=True),
-        shape_vertices=8,
-    ),
     # For tests and smoke runs of the shape family: "tiny" on polygons.
     "tiny_shapes": Preset(
         name="tiny_shapes",
@@ -250,6 +224,18 @@ PRESETS: dict[str, Preset] = {
         supervised_train=TrainConfig(steps=30, batch_size=8, learning_rate=3e-3, warmup_steps=5),
     ),
 }
+
+
+def _stress_family(preset: Preset) -> Preset:
+    """``preset`` on the first shape family (issue 28, `sim.config.shape_family_stress`: 5-15 cm, a
+    COM anywhere in the material), kept as a stress test: the same models and schedule (the
+    checkpoints shipped as checkpoints/shapes_stress and checkpoints/shapes_stress_offset)."""
+    name = preset.name.replace("shapes", "shapes_stress", 1)
+    return dataclasses.replace(preset, name=name, data=dataclasses.replace(
+        preset.data, path=f"data/{name}.npz", sim_preset="shape_family_stress"))
+
+
+PRESETS.update({p.name: p for p in map(_stress_family, (PRESETS["shapes"], PRESETS["shapes_offset"]))})
 
 
 @dataclasses.dataclass(frozen=True)
