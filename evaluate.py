@@ -226,7 +226,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "PFT-DPW's simulated falls at the particle's COM, as the world's; default false) / resample_particles (PFT-DPW's "
                         "filter resamples, as pft<N>rs; lookahead true, alg1 false) / npt_latent (how NPT-DPW's tree reads the "
                         "PNP's latent: sample, Algorithm 1's z ~ q per step, kept by its rollout; mean: q's mean in both; "
-                        "rollout_mean: a drawn z in the step, q's mean in the rollout, the shapes presets'); values are "
+                        "rollout_mean: a drawn z in the step, q's mean in the rollout, the shapes presets') / fall_margin (m: "
+                        "a simulated fall once a point that far from the centre leaves the table, for planners "
+                        "without a COM; default 0, the centre's test); values are "
                         "JSON: numbers, true/false, null, or text; repeated --search options add up)")
     p.add_argument("--fall-test", choices=FALL_TESTS,
                    help="when the block fell off: com (default: its centre of mass left the table, so it tips over "

@@ -538,3 +538,18 @@ def test_npt_latent_says_which_z_the_tree_step_and_its_rollout_read(models, late
     np.testing.assert_allclose(tr.value, value, rtol=1e-5, atol=1e-3)
     with pytest.raises(ValueError, match="npt_latent"):
         pushing.PushProblem(get_table("open"), npt_latent="median")
+
+
+def test_fall_margin_counts_a_centre_near_the_edge_as_fallen():
+    """`fall_margin`: a simulated fall once a point that far from the centre leaves the table (a
+    shape's COM may sit there); 0 is the centre's test, the same rewards and terminals."""
+    table = get_table("strip")  # the strip is 0.3 m wide at x = 0
+    xy = jnp.asarray([[0.0, 0.0, 0.0], [0.0, 0.131, 0.0], [0.0, 0.14, 1.0], [0.0, 0.16, 0.0]], jnp.float32)
+    centre, margin = pushing.PushProblem(table), pushing.PushProblem(table, fall_margin=0.02)
+    np.testing.assert_array_equal(centre.terminal(xy), [False, False, False, True])
+    np.testing.assert_array_equal(margin.terminal(xy), [False, True, True, True])
+    np.testing.assert_array_equal(pushing.PushProblem(table, fall_margin=0.0).reward(xy), centre.reward(xy))
+    np.testing.assert_allclose(margin.reward(xy) - centre.reward(xy), [0.0, -100.0, -100.0, 0.0], atol=1e-4)
+    for bad in (-0.01, 0.2, True, "1"):
+        with pytest.raises(ValueError, match="fall_margin"):
+            pushing.PushProblem(table, fall_margin=bad)

@@ -21,7 +21,8 @@ class FolderError(ValueError):
 
 # Rollout keywords added after folders were written, at the values that reproduce those folders.
 LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": False, "decoder_calibration": False,
-                  "offset_fraction": 0.8, "fall_at_com": False, "resample_particles": False, "npt_latent": "sample"}
+                  "offset_fraction": 0.8, "fall_at_com": False, "resample_particles": False, "npt_latent": "sample",
+                  "fall_margin": 0.0}
 
 
 def action_dim(config_doc: dict[str, Any]) -> int:

@@ -104,6 +104,10 @@ class PushProblem:
         "mean" (the mean of q in both: a certainty-equivalent search over the latent, the outcomes
         still drawn from the decoder), or "rollout_mean" (a drawn z in the step, q's mean in the
         rollout). The other planners do not read it.
+      fall_margin: [m] a simulated fall where no COM is at hand (NPT-DPW, and the particle planners
+        without ``fall_at_com``): the block counts as fallen once a point ``fall_margin`` from its
+        centre, in any of 8 directions, leaves the table: a shape's COM may sit that far from its
+        centroid. 0 (every preset): the centre's test, Eq. 1's.
       leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic
         assumes for the yaw error (> 0). Not a search preset's field: tables without a goal yaw
         never read it.
@@ -127,13 +131,15 @@ class PushProblem:
     resample_particles: bool = False
     yaw_period: float | None = None
     npt_latent: str = "sample"
+    fall_margin: float = 0.0
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
             raise TypeError(f"PushProblem.table must be a sim.tables.Table, got {type(self.table).__name__}")
         self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra,
                            self.leaf_value, self.leaf_speed, self.observed_start, self.decoder_calibration,
-                           self.offset_fraction, self.fall_at_com, self.resample_particles, self.npt_latent)
+                           self.offset_fraction, self.fall_at_com, self.resample_particles, self.npt_latent,
+                           self.fall_margin)
         if self.action_dim not in ACTION_DIMS:
             raise ValueError(f"PushProblem.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
         object.__setattr__(self, "leaf_speed", float(self.leaf_speed))
@@ -155,7 +161,8 @@ class PushProblem:
     @staticmethod
     def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
                       leaf_speed=0.1, observed_start=False, decoder_calibration=False, offset_fraction=0.8,
-                      fall_at_com=False, resample_particles=False, npt_latent="sample") -> None:
+                      fall_at_com=False, resample_particles=False, npt_latent="sample",
+                      fall_margin=0.0) -> None:
         """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
         if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
             raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
@@ -180,6 +187,9 @@ class PushProblem:
             raise ValueError(f"PushProblem.resample_particles must be true or false, got {resample_particles!r}")
         if npt_latent not in NPT_LATENTS:
             raise ValueError(f"PushProblem.npt_latent must be one of {NPT_LATENTS}, got {npt_latent!r}")
+        if (isinstance(fall_margin, bool) or not isinstance(fall_margin, (int, float))
+                or not 0.0 <= fall_margin < 0.1):
+            raise ValueError(f"PushProblem.fall_margin must be a distance in [0, 0.1) m, got {fall_margin!r}")
         if not (isinstance(offset_fraction, (int, float)) and not isinstance(offset_fraction, bool)
                 and 0.0 <= offset_fraction <= 1.0):
             raise ValueError(f"PushProblem.offset_fraction must be a number in [0, 1] (of the contacted face's reach), "
@@ -190,16 +200,27 @@ class PushProblem:
         ``support`` [..., 2]: the world points whose leaving the table is the fall (a particle's
         COM, ``fall_at_com``); None: the block's centre, as Eq. 1."""
         kw = self._goal_yaw(pose)
-        if support is None:
+        if support is None and self.fall_margin == 0:
             return self.table.reward(pose[..., :2], **kw)
-        return self.table.reward(pose[..., :2], fallen=~self.table.on_table(support), **kw)
+        return self.table.reward(pose[..., :2], fallen=self._off_table(pose[..., :2], support), **kw)
 
     def terminal(self, pose: jax.Array, support: jax.Array | None = None) -> jax.Array:
         """[...] bool: off the table (the centre, or ``support`` [..., 2] as in `reward`) or in the
         goal (a pose goal: position and yaw), at poses [..., 3]."""
         xy = pose[..., :2]
-        off = ~self.table.on_table(xy if support is None else support)
-        return off | self.table.in_goal(xy, **self._goal_yaw(pose))
+        return self._off_table(xy, support) | self.table.in_goal(xy, **self._goal_yaw(pose))
+
+    def _off_table(self, xy: jax.Array, support: jax.Array | None) -> jax.Array:
+        """[...] bool: the simulated fall at centres xy [..., 2]: ``support`` [..., 2] off the table,
+        else the centre, or with ``fall_margin`` any of 8 points that far around it."""
+        if support is not None:
+            return ~self.table.on_table(support)
+        off = ~self.table.on_table(xy)
+        if self.fall_margin == 0:
+            return off
+        a = jnp.arange(8, dtype=jnp.float32) * (TWO_PI / 8)
+        ring = xy[..., None, :] + self.fall_margin * jnp.stack([jnp.cos(a), jnp.sin(a)], axis=-1)
+        return off | jnp.any(~self.table.on_table(ring), axis=-1)
 
     def _goal_yaw(self, pose: jax.Array) -> dict:
         """What `Table.reward` and `Table.in_goal` read of poses [..., 3] besides the position:

@@ -130,7 +130,8 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                rollout_candidates: int = _UNSET, rollout_extra: int | None = _UNSET, leaf_value: str = _UNSET,
                leaf_speed: float = _UNSET, observed_start: bool = _UNSET, decoder_calibration: bool = _UNSET,
                fall_at_com: bool = _UNSET, resample_particles: bool = _UNSET,
-               offset_fraction: float = _UNSET, npt_latent: str = _UNSET, max_history: int = 10,
+               offset_fraction: float = _UNSET, npt_latent: str = _UNSET, fall_margin: float = _UNSET,
+               max_history: int = 10,
                filter_config: ParticleFilterConfig = ParticleFilterConfig()):
     """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
     ``oracle``, ``centred`` (the oracle's search with its one particle at COM (0, 0): a planner
@@ -153,7 +154,8 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                                    leaf_value=leaf_value, leaf_speed=leaf_speed,
                                    observed_start=observed_start, decoder_calibration=decoder_calibration,
                                    fall_at_com=fall_at_com, resample_particles=resample_particles,
-                                   offset_fraction=offset_fraction, npt_latent=npt_latent).items()
+                                   offset_fraction=offset_fraction, npt_latent=npt_latent,
+                                   fall_margin=fall_margin).items()
              if v is not _UNSET}
     base = base_name(name)
     if base is not None:  # <tree planner>cem: the same belief, CEM over push sequences instead of the tree
