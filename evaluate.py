@@ -286,9 +286,9 @@ def _object_file(path: str) -> dict:
     file and the field that is wrong)."""
     from sim import shapes as sim_shapes
 
-    sim_shapes.load_shape(path)  # ConfigError naming the file and the field
-    with open(path) as f:
-        return json.load(f)
+    document = sim_shapes.read_object_file(path)
+    sim_shapes.parse_shape(document, source=path)  # ConfigError naming the file and the field
+    return document
 
 
 def run_run(args: argparse.Namespace) -> int:

@@ -549,14 +549,20 @@ def load_shape(path: str | os.PathLike, max_size: float | None = None) -> ShapeO
     """A user's object file (module docstring); ConfigError in one line naming the bad field.
     `max_size`: refuse shapes wider than this [m] (e.g. `table_size(table)`)."""
     path = os.fspath(path)
+    return parse_shape(read_object_file(path), source=path, max_size=max_size)
+
+
+def read_object_file(path: str | os.PathLike) -> object:
+    """The JSON content of a user's object file, unchecked (`parse_shape` checks it); ConfigError in
+    one line when it cannot be read or is not JSON."""
+    path = os.fspath(path)
     try:
         with open(path) as f:
-            d = json.load(f)
+            return json.load(f)
     except OSError as e:
         raise ConfigError(f"{path}: cannot read the object file ({e.strerror})") from None
     except json.JSONDecodeError as e:
         raise ConfigError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
-    return parse_shape(d, source=path, max_size=max_size)
 
 
 def object_row(obj: ShapeObject, cfg, seed) -> np.ndarray:
