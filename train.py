@@ -4,12 +4,20 @@
     python train.py --preset tiny            # a smoke run in well under a minute
     python train.py --preset box_family      # the object family: data/box_family.npz -> runs/box_family
     python train.py --preset offset          # (angle, contact offset) actions: data/pushes_offset.npz -> runs/offset
+    python train.py --preset value           # the leaf value network of checkpoints/default (issue 37)
     python train.py --model pnp --resume     # continue an interrupted run exactly
     python train.py --data my.npz --out runs/mine --overwrite
 
 The dataset is generated with the simulator (`sim.datagen.generate`) when the preset's default
 file is missing. The run folder layout is described in `npdpw/models/training.py`. The last line printed
-is a JSON summary. Exit codes: 0 done, 1 diverged (NaN loss), 2 bad input, 130 interrupted
+is a JSON summary.
+
+``--preset value`` trains no push model: it rolls the lookahead search's rollout out through the
+supervised model of the run in ``--out`` (default checkpoints/default) at poses on many tables,
+and through its PNP decoder, fits a leaf value network to each model's returns
+(`npdpw.models.value_training`) and writes ``value/supervised.npz``, ``value/pnp.npz`` and
+``value/metrics.json`` (their calibration on held-out tables) into that run.
+Planners read it with ``--search leaf_value=learned`` (``rollout_depth=0``: no rollout at all). Exit codes: 0 done, 1 diverged (NaN loss), 2 bad input, 130 interrupted
 (``--resume`` continues).
 """
 
@@ -53,7 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     from npdpw.models.training import PRESETS  # cheap: no jit at import
 
     p = _Parser(prog="train.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=sorted(PRESETS), default="default", help="model, data and schedule sizes (default: default)")
+    p.add_argument("--preset", choices=sorted([*PRESETS, "value"]), default="default",
+                   help="model, data and schedule sizes (default: default); value: the leaf value network of the run in --out")
     p.add_argument("--model", choices=["pnp", "supervised", "both"], default="both", help="which model(s) to train (default: both)")
     p.add_argument("--data", help="dataset .npz (default: the preset's, generated if missing)")
     p.add_argument("--out", help="run folder (default: runs/<preset>)")
@@ -92,6 +101,32 @@ def load_or_generate(path: str, default_path: str, n_objects: int, n_pushes: int
     return ds
 
 
+def _train_value(args) -> int:
+    """``--preset value``: the leaf value network into the run folder --out (checkpoints/default)."""
+    from npdpw.models import value_training
+    from npdpw.models.checkpoint import CheckpointError
+    from npdpw.models.training import OutputExistsError
+
+    if args.resume or args.model != "both" or args.data:
+        print("train.py: error: --preset value takes --out, --seed, --steps, --batch-size, --lr, --overwrite only",
+              file=sys.stderr)
+        return 2
+    run = args.out or "checkpoints/default"
+    cfg = value_training.ValueTrainConfig(seed=args.seed)
+    overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("learning_rate", args.lr))
+                 if v is not None}
+    cfg = dataclasses.replace(cfg, **overrides)
+    try:
+        result = value_training.train_value(run, cfg, overwrite=args.overwrite, progress=not args.no_progress,
+                                            log=lambda s: print(s, file=sys.stderr))
+    except (CheckpointError, OutputExistsError, ValueError) as e:
+        print(f"train.py: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({"out": result["out"], "preset": "value", "fingerprint": result["fingerprint"],
+                      "heldout": result["heldout"]}))
+    return 0
+
+
 def _terminate(signum, frame):  # SIGTERM saves the last state like Ctrl-C
     raise KeyboardInterrupt
 
@@ -108,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     from sim.dataset import DatasetError
 
     enable_compilation_cache()  # JAX's persistent cache, shared with the simulator's CLIs
+    if args.preset == "value":
+        return _train_value(args)
     preset = training.PRESETS[args.preset]
     data_path = args.data or preset.data.path
     out = args.out or os.path.join("runs", preset.name)

@@ -14,6 +14,12 @@ circle:
   supervised.py     the PFT-DPW observation model p(outcome | COM, action) and its likelihoods
   training.py       training both with optax on simulator data (`fit`, `train_run`, the run
                     presets of `train.py`)
+  value.py          the leaf value network the search can read instead of a rollout (issue 37):
+                    its features, `LeafValueNet`, its checkpoint
+  value_training.py its data (the lookahead rollout from many poses and tables), fit and
+                    calibration (`train_value`, ``train.py --preset value``). The one module here
+                    that reads `npdpw.pushing` (lazily, inside its functions): its targets are
+                    the search's own rollouts, `PushProblem.rollout`
 
 The jitted inference functions are also importable from ``npdpw`` itself (``npdpw.encode``).
 """
