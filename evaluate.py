@@ -228,7 +228,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "PNP's latent: sample, Algorithm 1's z ~ q per step, kept by its rollout; mean: q's mean in both; "
                         "rollout_mean: a drawn z in the step, q's mean in the rollout, the shapes presets') / fall_margin (m: "
                         "a simulated fall once a point that far from the centre leaves the table, for planners "
-                        "without a COM; default 0, the centre's test); values are "
+                        "without a COM; default 0, the centre's test); leaf_value=learned reads the checkpoint's leaf value "
+                        "networks (value/*.npz, train.py --preset value; box models, position goals, tree planners), "
+                        "with rollout_depth=0 in place of the rollout; values are "
                         "JSON: numbers, true/false, null, or text; repeated --search options add up)")
     p.add_argument("--fall-test", choices=FALL_TESTS,
                    help="when the block fell off: com (default: its centre of mass left the table, so it tips over "

@@ -124,6 +124,9 @@ class ResultsFolder:
                             f"{theirs_scale!r} in the folder")
         else:
             diff = _first_difference(theirs_exp, mine_exp)
+        if diff is None and theirs.get("value_fingerprint") != config_doc.get("value_fingerprint"):
+            diff = (f"value_fingerprint (the leaf value network, leaf_value 'learned'): {config_doc.get('value_fingerprint')!r} "
+                    f"here, {theirs.get('value_fingerprint')!r} in the folder")
         if diff is None and theirs.get("checkpoint_fingerprint") != config_doc["checkpoint_fingerprint"]:
             diff = "the checkpoint files differ from the ones its results were planned with"
         if diff is not None:
@@ -214,6 +217,9 @@ def config_document(config: ExperimentConfig) -> dict[str, Any]:
     dpw, rollout = pushing.search_settings(config.search)
     scale = models.pnp_std_scale if rollout.get("decoder_calibration") else None
     extra = {}
+    if rollout.get("leaf_value") == "learned":  # the leaf value network the planners read (compared on resume)
+        extra["value_fingerprint"] = {m: None if net is None else net.fingerprint
+                                      for m, net in (("supervised", models.value_sup), ("pnp", models.value_pnp))}
     if config.budget_unit == "paper":  # what each planner ran: simulations and batch per budget
         extra["paper_budgets"] = {p: {f"{b:g}": {"num_simulations": paper_simulations(p, b),
                                                  "batch_size": planner_budget(dpw, p, b, config).batch_size}

@@ -135,7 +135,7 @@ class NPTBeliefModel:
             g = pnp_lib.decode_targets(net, z[None, None], rel, model_rows(x, 1))
             return pnp_lib.Gaussian(g.mean[0, 0], g.std[0, 0])
 
-        return self.problem.rollout(key, pose, predict, steps, shape_outline(pnp))
+        return self.problem.rollout(key, pose, predict, steps, shape_outline(pnp), hidden=z)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -104,10 +104,10 @@ def _pft_model(problem: PushProblem) -> ParticleModel:
 
     def ahead_score(s, mean):  # the greedy score of K predicted outcomes [K, 3] from state s
         ahead = compose(s[None, :3], mean)
-        return problem.greedy_score(ahead, com_xy(ahead, s) if problem.fall_at_com else None)
+        return problem.greedy_score(ahead, com_xy(ahead, s) if problem.fall_at_com else None, s[3:])
 
     def leaf_value(sup, s):
-        return problem.leaf(s[:3])
+        return problem.leaf(s[:3], s[3:])
 
     return ParticleModel(generate, log_likelihood, reward, sample_action, is_terminal, propagate, rollout_action,
                          leaf_value if problem.leaf_value != "none" else None)

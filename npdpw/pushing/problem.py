@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +41,7 @@ from sim.tables import DISTANCE_WEIGHT, GOAL_REWARD, YAW_ARM, Table, yaw_error, 
 TWO_PI = 2.0 * math.pi
 ACTION_DIMS = pnp_lib.ACTION_DIMS  # (world angle,) as the paper; (world angle, contact offset [m]), issue 20
 ROLLOUT_POLICIES = ("greedy", "random")
-LEAF_VALUES = ("none", "euclidean", "geodesic")
+LEAF_VALUES = ("none", "euclidean", "geodesic", "learned")
 # How NPT-DPW's tree reads the PNP's latent z (`PushProblem.npt_latent`).
 NPT_LATENTS = ("sample", "mean", "rollout_mean")
 
@@ -68,8 +69,10 @@ class PushProblem:
       leaf_value: the cost-to-go heuristic added where a rollout stops short of a terminal pose
         (`leaf`): "none" (Algorithm 1: the return of the rollout's pushes only), "euclidean" or
         "geodesic" (the Eq. 1 return of reaching the goal at ``leaf_speed``, over the straight or
-        the within-table distance, `Table.geodesic_distance`). With a leaf value the greedy
-        rollout policy also scores a candidate by reward + gamma * leaf value.
+        the within-table distance, `Table.geodesic_distance`), or "learned" (``value_net``, a
+        network trained to predict the geodesic rollout's return, `npdpw.models.value`; issue
+        37). With a leaf value the greedy rollout policy also scores a candidate by reward +
+        gamma * leaf value.
       leaf_speed: progress per push [m] the leaf heuristic assumes (> 0; the default block moves
         about 0.11 m per push).
       observed_start: PFT-DPW's filter update on a real push (`PFTAgent.observe`) widens the
@@ -108,6 +111,9 @@ class PushProblem:
         without ``fall_at_com``): the block counts as fallen once a point ``fall_margin`` from its
         centre, in any of 8 directions, leaves the table: a shape's COM may sit that far from its
         centroid. 0 (every preset): the centre's test, Eq. 1's.
+      value_net: the `npdpw.models.value.LeafValueNet` that ``leaf_value`` "learned" reads
+        (`make_agent` loads it from the run's ``value/best.npz``); None otherwise. Position goals
+        only.
       leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic
         assumes for the yaw error (> 0). Not a search preset's field: tables without a goal yaw
         never read it.
@@ -132,6 +138,7 @@ class PushProblem:
     yaw_period: float | None = None
     npt_latent: str = "sample"
     fall_margin: float = 0.0
+    value_net: Any = None
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
@@ -150,6 +157,12 @@ class PushProblem:
         if not (isinstance(self.leaf_turn, (int, float)) and math.isfinite(self.leaf_turn) and self.leaf_turn > 0):
             raise ValueError(f"PushProblem.leaf_turn must be a turn [rad] per push > 0, got {self.leaf_turn!r}")
         object.__setattr__(self, "leaf_turn", float(self.leaf_turn))
+        if self.leaf_value == "learned":
+            if self.value_net is None:
+                raise ValueError("PushProblem.leaf_value 'learned' needs a value_net (train one: python train.py --preset value)")
+            if self.table.pose_goal:
+                raise ValueError(f"PushProblem.leaf_value 'learned' reads position goals only; table "
+                                 f"'{self.table.name}' has a goal yaw")
 
     @property
     def symmetry(self) -> float:
@@ -258,8 +271,11 @@ class PushProblem:
             offsets = self.offset_fraction * u * self.offset_bound(angles - yaw)  # the bound has period pi: no wrap
         return jnp.stack([angles, offsets], axis=-1)
 
-    def leaf(self, pose: jax.Array) -> jax.Array:
+    def leaf(self, pose: jax.Array, hidden: jax.Array | None = None) -> jax.Array:
         """Cost-to-go heuristic V(pose) at poses [..., 3] -> [...] (0 with ``leaf_value`` "none").
+
+        "learned" reads ``hidden`` [..., H] too: the COM of the particle (PFT-DPW) or the latent z
+        (NPT-DPW) the rollout runs with (`npdpw.models.value`); the heuristics ignore it.
 
         The Eq. 1 return of a block that from here gains ``leaf_speed`` v per push towards the goal
         along the ``leaf_value`` distance g: n = max(g - goal radius, 0) / v pushes (continuous),
@@ -273,8 +289,18 @@ class PushProblem:
         """
         if self.leaf_value == "none":
             return jnp.zeros(pose.shape[:-1], jnp.float32)
+        if self.leaf_value == "learned":
+            if hidden is None:
+                raise ValueError("PushProblem.leaf_value 'learned' reads the rollout's hidden value (a COM or z); "
+                                 "this planner has none to give (the tree planners npt, pft<N>, oracle, centred do)")
+            return self.value_net(self.table, pose, self.heuristic(pose, "geodesic"), hidden).astype(jnp.float32)
+        return self.heuristic(pose, self.leaf_value)
+
+    def heuristic(self, pose: jax.Array, kind: str) -> jax.Array:
+        """The hand-made cost-to-go [...] at poses [..., 3] over the ``kind`` distance ("geodesic"
+        or "euclidean"), the formula `leaf` gives."""
         xy = pose[..., :2]
-        g = self.table.geodesic_distance(xy) if self.leaf_value == "geodesic" else self.table.goal_distance(xy)
+        g = self.table.geodesic_distance(xy) if kind == "geodesic" else self.table.goal_distance(xy)
         v, gamma = self.leaf_speed, self.discount
         n = jnp.maximum(g - self.table.goal_radius, 0.0) / v
         s0, s1 = _discounted_sums(n, gamma)
@@ -290,16 +316,18 @@ class PushProblem:
         goal = GOAL_REWARD * gamma ** jnp.maximum(jnp.maximum(n, m) - 1.0, 0.0)
         return (goal - DISTANCE_WEIGHT * (g * s0 - v * s1) - DISTANCE_WEIGHT * YAW_ARM * (e * t0 - w * t1)).astype(jnp.float32)
 
-    def greedy_score(self, ahead: jax.Array, support: jax.Array | None = None) -> jax.Array:
+    def greedy_score(self, ahead: jax.Array, support: jax.Array | None = None,
+                     hidden: jax.Array | None = None) -> jax.Array:
         """What the greedy rollout policy maximises over candidate poses [..., 3] -> [...]: the
         Eq. 1 reward there, plus gamma `leaf` where the pose is not terminal (with a leaf value);
-        ``support`` as in `reward`."""
+        ``support`` as in `reward`, ``hidden`` as in `leaf`."""
         score = self.reward(ahead, support)
         if self.leaf_value != "none":
-            score = score + self.discount * jnp.where(self.terminal(ahead, support), 0.0, self.leaf(ahead))
+            score = score + self.discount * jnp.where(self.terminal(ahead, support), 0.0, self.leaf(ahead, hidden))
         return score
 
-    def rollout(self, key: jax.Array, pose: jax.Array, predict, steps=None, outline=None) -> jax.Array:
+    def rollout(self, key: jax.Array, pose: jax.Array, predict, steps=None, outline=None,
+                hidden: jax.Array | None = None) -> jax.Array:
         """Discounted return of ``steps`` (scalar int <= ``rollout_depth``; None: all) pushes from
         ``pose`` [3] (one belief, no batch); it stops at a terminal pose, and where it stops short
         of one it adds gamma^pushes `leaf` (pose).
@@ -309,10 +337,11 @@ class PushProblem:
         world actions [K, 2] (angle, offset; `random_actions` at the pose's yaw). The greedy policy
         picks the action whose mean outcome has the best Eq. 1 reward (plus gamma `leaf` with a
         leaf value), then samples that outcome. ``outline``: a shape's properties (`random_actions`).
+        ``hidden``: the hidden value ``predict`` runs with, which a learned `leaf` reads.
         """
         live0 = ~self.terminal(pose)
         if self.rollout_depth == 0:
-            return jnp.where(live0, self.leaf(pose), 0.0)
+            return jnp.where(live0, self.leaf(pose, hidden), 0.0)
         k = self.rollout_candidates if self.rollout_policy == "greedy" else 1
         use_leaf = self.leaf_value != "none"
 
@@ -326,7 +355,7 @@ class PushProblem:
             else:
                 g = predict(pose, self.random_actions(k_a, pose[2], (k,), outline))
             if k > 1:  # one-hot select (cheaper than a gather under vmap on CPU)
-                score = self.greedy_score(compose(pose[None], g.mean))
+                score = self.greedy_score(compose(pose[None], g.mean), hidden=hidden)
                 pick = jax.nn.one_hot(jnp.argmax(score), k, dtype=g.mean.dtype)
                 mean, std = pick @ g.mean, pick @ g.std
             else:
@@ -342,7 +371,7 @@ class PushProblem:
         xs = (jax.random.split(key, self.rollout_depth), jnp.arange(self.rollout_depth))
         (end, ret, disc, live), _ = jax.lax.scan(body, init, xs, unroll=True)
         if use_leaf:  # where the rollout stopped short of a terminal pose: + gamma^pushes V(end)
-            ret = ret + jnp.where(live, disc * self.leaf(end), 0.0)
+            ret = ret + jnp.where(live, disc * self.leaf(end, hidden), 0.0)
         return ret
 
 

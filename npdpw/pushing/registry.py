@@ -41,6 +41,10 @@ class Models(NamedTuple):
     sup: sup_lib.SupervisedInference | None
     sim: SimConfig
     pnp_std_scale: tuple[float, float, float] | None = None  # the run's decoder calibration, if any
+    # The run's leaf value networks (`npdpw.models.value.LeafValueNet`), if it has them: the
+    # supervised model's (read by the particle planners) and the PNP's (NPT-DPW).
+    value_sup: Any = None
+    value_pnp: Any = None
 
     @property
     def action_dim(self) -> int:
@@ -61,7 +65,9 @@ class Models(NamedTuple):
 
 
 def load_models(run: str | os.PathLike) -> Models:
-    """The PNP, supervised model and training `SimConfig` of a training run folder (train.py's output).
+    """The PNP, supervised model and training `SimConfig` of a training run folder (train.py's output),
+    with its leaf value networks where it has them (``value/supervised.npz``, ``value/pnp.npz``:
+    `python train.py --preset value`).
 
     Raises `npdpw.models.checkpoint.CheckpointError` (missing or mismatched files).
     """
@@ -72,7 +78,11 @@ def load_models(run: str | os.PathLike) -> Models:
         sim_cfg = SimConfig.from_dict(data_cfg["sim_config"]["sim"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{run}: data_config.json has no readable sim config ({e})") from None
-    return Models(pnp_lib.load_pnp(run), sup_lib.load_supervised(run), sim_cfg, pnp_lib.load_calibration(run))
+    from npdpw.models import value as value_lib
+
+    values = [value_lib.load_value(f) if os.path.isfile(f) else None
+              for f in (value_lib.value_path(run, m) for m in ("supervised", "pnp"))]
+    return Models(pnp_lib.load_pnp(run), sup_lib.load_supervised(run), sim_cfg, pnp_lib.load_calibration(run), *values)
 
 
 PLANNERS = ("npt", "pft10", "pft30", "pft100", "oracle", "centred", "greedy", "random", "nptroot")
@@ -158,6 +168,9 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                                    fall_margin=fall_margin).items()
              if v is not _UNSET}
     base = base_name(name)
+    if base is not None and given.get("leaf_value") == "learned":
+        raise ValueError(f"planner {name!r}: leaf_value 'learned' is for the tree planners (CEM's push sequences "
+                         "carry no particle or z to read)")
     if base is not None:  # <tree planner>cem: the same belief, CEM over push sequences instead of the tree
         return CEMAgent(make_agent(base, table, models, budget, dpw, search=search, **given,
                                             max_history=max_history, filter_config=filter_config))
@@ -168,8 +181,19 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
         raise ValueError(f"planner {name!r}: contact-offset actions (action_dim 2) are not supported for the box object "
                          "family (each object's face reach differs); use a single-block run or the shape family")
     shapes = {} if models.sim.shapes is None else {"yaw_period": 2 * math.pi}  # sampled outlines: no symmetry
+    rollout = {**base_rollout, **given}
+    if rollout["leaf_value"] == "learned":
+        kind = "pnp" if name in ("npt", "nptroot") else "supervised"
+        net = models.value_pnp if kind == "pnp" else models.value_sup
+        if name in ("greedy", "random"):
+            rollout["leaf_value"] = "geodesic"  # they read no leaf value (greedy scores Eq. 1 one push ahead)
+        elif net is None:
+            raise ValueError(f"planner {name!r}: leaf_value 'learned' needs the run's leaf value network of the "
+                             f"{kind} model (value/{kind}.npz; train it with python train.py --preset value)")
+        else:
+            rollout["value_net"] = net
     problem = PushProblem(table, models.sim.com_range, discount=dpw.discount, action_dim=action_dim,
-                          **{**base_rollout, **given}, **shapes)
+                          **rollout, **shapes)
 
     def need(model, what):
         if model is None:
