@@ -16,9 +16,10 @@ is a JSON summary.
 supervised model of the run in ``--out`` (default checkpoints/default) at poses on many tables,
 and through its PNP decoder, fits a leaf value network to each model's returns
 (`npdpw.models.value_training`) and writes ``value/supervised.npz``, ``value/pnp.npz`` and
-``value/metrics.json`` (their calibration on held-out tables) into that run.
-Planners read it with ``--search leaf_value=learned`` (``rollout_depth=0``: no rollout at all). Exit codes: 0 done, 1 diverged (NaN loss), 2 bad input, 130 interrupted
-(``--resume`` continues).
+``value/metrics.json`` (their calibration on held-out tables) into that run. Planners read
+them with ``--search leaf_value=learned`` (``rollout_depth=0``: no rollout at all).
+
+Exit codes: 0 done, 1 diverged (NaN loss), 2 bad input, 130 interrupted (``--resume`` continues).
 """
 
 from __future__ import annotations

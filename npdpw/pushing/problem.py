@@ -112,8 +112,8 @@ class PushProblem:
         centre, in any of 8 directions, leaves the table: a shape's COM may sit that far from its
         centroid. 0 (every preset): the centre's test, Eq. 1's.
       value_net: the `npdpw.models.value.LeafValueNet` that ``leaf_value`` "learned" reads
-        (`make_agent` loads it from the run's ``value/best.npz``); None otherwise. Position goals
-        only.
+        (`make_agent` gives NPT-DPW the run's ``value/pnp.npz``, the particle planners its
+        ``value/supervised.npz``); None otherwise. Position goals only.
       leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic
         assumes for the yaw error (> 0). Not a search preset's field: tables without a goal yaw
         never read it.

@@ -182,16 +182,14 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                          "family (each object's face reach differs); use a single-block run or the shape family")
     shapes = {} if models.sim.shapes is None else {"yaw_period": 2 * math.pi}  # sampled outlines: no symmetry
     rollout = {**base_rollout, **given}
-    if rollout["leaf_value"] == "learned":
+    if rollout["leaf_value"] == "learned" and name in ("greedy", "random"):
+        rollout["leaf_value"] = "geodesic"  # they read no leaf value (greedy scores Eq. 1 one push ahead)
+    elif rollout["leaf_value"] == "learned":
         kind = "pnp" if name in ("npt", "nptroot") else "supervised"
-        net = models.value_pnp if kind == "pnp" else models.value_sup
-        if name in ("greedy", "random"):
-            rollout["leaf_value"] = "geodesic"  # they read no leaf value (greedy scores Eq. 1 one push ahead)
-        elif net is None:
+        rollout["value_net"] = models.value_pnp if kind == "pnp" else models.value_sup
+        if rollout["value_net"] is None:
             raise ValueError(f"planner {name!r}: leaf_value 'learned' needs the run's leaf value network of the "
                              f"{kind} model (value/{kind}.npz; train it with python train.py --preset value)")
-        else:
-            rollout["value_net"] = net
     problem = PushProblem(table, models.sim.com_range, discount=dpw.discount, action_dim=action_dim,
                           **rollout, **shapes)
 
