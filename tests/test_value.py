@@ -139,3 +139,16 @@ def test_train_value_writes_refuses_and_plans(tmp_path):
         state = agent.reset(key, np.array([-0.75, 0.0, 0.0], np.float32))
         decision = agent.act(key, state)
         assert 0.0 <= float(decision.action) < 2 * math.pi and decision.num_simulations == 16
+
+
+def test_a_sweep_that_cannot_build_its_planners_is_refused_before_anything_is_written(tmp_path):
+    """`prepare_sweep` builds every planner on every table: a learned leaf on a pose goal, or for
+    CEM, is one line before the folder exists, not a folder of failed trials."""
+    from npdpw import experiment as ex
+
+    for preset, planners in (("pose", ("npt",)), ("lookahead", ("oracle", "nptcem"))):
+        out = tmp_path / preset
+        cfg = ex.preset(preset, planners=planners, trials=1, search={"leaf_value": "learned"})
+        with pytest.raises(ValueError, match="position goals only|tree planners"):
+            ex.prepare_sweep(cfg, str(out))
+        assert not out.exists()

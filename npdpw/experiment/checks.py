@@ -2,8 +2,9 @@
 
 A sweep's config passes each room once: `ExperimentConfig` checks its own fields when it is made
 (tables, planners, budgets and their unit, search settings); `prepare_sweep` then checks how it is
-to run (a preset's own checkpoint trained, workers or Ray, the trial timeout, lockstep width, a
-user's object within what the models were trained on) and
+to run (a preset's own checkpoint trained, workers or Ray, the trial timeout, lockstep width,
+every planner buildable on every table with the checkpoint and settings, a user's object within
+what the models were trained on) and
 whether the output folder may take it (`ResultsFolder.check`: empty, or the same experiment, which
 resumes), and returns a `SweepPlan` that `npdpw.experiment.run_sweep` runs. Every refusal is a
 ValueError of one line (`FolderError`, `npdpw.models.checkpoint.CheckpointError`, or plain).
@@ -69,6 +70,21 @@ def check_user_object(config: ExperimentConfig, document: dict[str, Any]) -> Non
                          f"{config.checkpoint} were trained on (at most {family.size[1]:.3f} m across)")
 
 
+def check_agents(config: ExperimentConfig, models) -> None:
+    """Build every planner on every table with the sweep's search settings, as the trials will
+    (`TrialContext.agent`; no compilation), so that what `npdpw.pushing.make_agent` refuses (a
+    setting this planner, table or checkpoint cannot plan with, e.g. ``leaf_value=learned`` on a
+    pose goal) is refused here in its one line, not as failed trials."""
+    from npdpw import pushing
+    from npdpw.experiment.config import planner_budget
+
+    dpw, rollout = pushing.search_settings(config.search)
+    for name, table in config.tables_by_name.items():
+        for planner in config.planners:
+            pushing.make_agent(planner, table, models, dpw=planner_budget(dpw, planner, config.budgets[0], config),
+                               **rollout)
+
+
 def prepare_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_address: str | None = None,
                   trial_timeout: float | None = None, lockstep: int = 0, preset: str | None = None) -> SweepPlan:
     """Check everything before writing anything; the `SweepPlan` `run_sweep` runs.
@@ -87,7 +103,11 @@ def prepare_sweep(config: ExperimentConfig, out: str, *, workers: int = 0, ray_a
     check_lockstep(config, lockstep)
     if preset is not None:
         check_preset_checkpoint(preset, config)
-    document = config_document(config)
+    from npdpw import pushing
+
+    models = pushing.load_models(config.checkpoint)
+    check_agents(config, models)
+    document = config_document(config, models)
     if config.user_object is not None:
         check_user_object(config, document)
     folder = ResultsFolder(out)

@@ -206,13 +206,14 @@ def latest_by_trial(records: Iterable[dict[str, Any]]) -> dict[tuple, dict[str, 
     return out
 
 
-def config_document(config: ExperimentConfig) -> dict[str, Any]:
+def config_document(config: ExperimentConfig, models=None) -> dict[str, Any]:
     """What config.json holds: the experiment (compared on resume), checkpoint fingerprint, the push
     action (``action_dim``, compared on resume), and for the record the simulator config of the
-    models and the search settings."""
+    models and the search settings. ``models``: the checkpoint's `npdpw.pushing.Models` where the
+    caller has loaded them (None: loaded here)."""
     from npdpw import pushing
 
-    models = pushing.load_models(config.checkpoint)
+    models = models if models is not None else pushing.load_models(config.checkpoint)
     models_sim = models.sim
     dpw, rollout = pushing.search_settings(config.search)
     scale = models.pnp_std_scale if rollout.get("decoder_calibration") else None
