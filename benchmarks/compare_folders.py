@@ -6,9 +6,12 @@ progress, fall and goal points, averaged over the budgets both share that are at
 95% interval (`npdpw.experiment.summary.mean_interval`: bootstrap-t and Student's t, the wider)
 over the blocks; also the mean progress in each folder, the median simulations per push and how
 many trials pushed exactly the same angles. ``--within`` compares two planners inside folder A
-instead (A's planner minus B's planner, e.g. npt:oracle). ``--gap P:Q`` compares a gap between
+instead (A's planner minus B's planner, e.g. npt:oracle); with folder B given too, folder A's P
+minus folder B's Q (a planner run in another folder on the same blocks). ``--gap P:Q`` compares a gap between
 folders: per block, A's P minus Q, minus B's P minus Q (e.g. whether knowing the COM, oracle
-minus centred, pays more under one action than another).
+minus centred, pays more under one action than another). ``--by-com`` splits the blocks by
+how far the hidden COM lies from the object's reference point (a shape's area centroid, a box's
+centre; the records' ``com``), one row per range, e.g. ``--by-com 0.015 0.025`` [m].
 
 The folders must hold the same seed's blocks (trial i of a table is the same block in each):
 they are refused otherwise.
@@ -17,6 +20,7 @@ they are refused otherwise.
   python benchmarks/compare_folders.py docs/paper_1s_cal_seed0 docs/paper_1s_fair_seed0
   python benchmarks/compare_folders.py docs/paper_equiv_cal_seed0 --within npt:oracle npt:greedy
   python benchmarks/compare_folders.py docs/offset_seed0 docs/angle_centred_seed0 --gap oracle:centred
+  python benchmarks/compare_folders.py docs/shapes36_seed0 --within npt:oracle centred:oracle --by-com 0.015 0.025
 """
 
 from __future__ import annotations
@@ -53,9 +57,25 @@ def per_block(ra: dict, rb: dict, pa: str, pb: str, budgets: list[float]) -> dic
     return out
 
 
-def paired(ra: dict, rb: dict, pa: str, pb: str, budgets: list[float]) -> np.ndarray:
-    """[blocks, 3] per-block A - B in points, averaged over ``budgets`` (blocks in both only)."""
-    return np.asarray(list(per_block(ra, rb, pa, pb, budgets).values()), np.float64).reshape(-1, len(METRICS))
+def paired(ra: dict, rb: dict, pa: str, pb: str, budgets: list[float], keep=None) -> np.ndarray:
+    """[blocks, 3] per-block A - B in points, averaged over ``budgets`` (blocks in both only; of
+    those, the (table, trial) blocks ``keep`` says True to, when given)."""
+    d = [v for k, v in per_block(ra, rb, pa, pb, budgets).items() if keep is None or keep(k)]
+    return np.asarray(d, np.float64).reshape(-1, len(METRICS))
+
+
+def com_offsets(records: dict) -> dict[tuple, float]:
+    """{(table, trial): |COM| [m]} from the records' hidden COM (in the object frame, whose origin
+    is the reference point a centre push runs through)."""
+    return {(t, i): float(np.hypot(*r["com"])) for (t, p, b, i), r in records.items() if r.get("com") is not None}
+
+
+def com_ranges(edges: list[float]) -> list[tuple[str, float, float]]:
+    """[(label, lo, hi)] of the COM-offset rows: below the first edge, between edges, above the last."""
+    bounds = [0.0, *sorted(edges), float("inf")]
+    mm = lambda x: f"{1000 * x:g}"
+    return [(f"COM {mm(lo)}-{mm(hi)} mm" if np.isfinite(hi) else f"COM >= {mm(lo)} mm", lo, hi)
+            for lo, hi in zip(bounds[:-1], bounds[1:])]
 
 
 def gap_difference(ra: dict, rb: dict, p: str, q: str, budgets: list[float]) -> np.ndarray:
@@ -74,16 +94,21 @@ def main(argv=None) -> int:
     p.add_argument("a", help="results folder A")
     p.add_argument("b", nargs="?", help="results folder B (omit with --within)")
     p.add_argument("--planners", nargs="+", help="planners to compare (default: those in both folders)")
-    p.add_argument("--within", nargs="+", metavar="P:Q", help="compare planner P minus planner Q inside folder A")
+    p.add_argument("--within", nargs="+", metavar="P:Q",
+                   help="compare planner P minus planner Q inside folder A (with folder B: A's P minus B's Q)")
     p.add_argument("--gap", nargs="+", metavar="P:Q", help="with folder B: A's P minus Q, minus B's P minus Q, per block")
     p.add_argument("--min-budget", type=float, default=1.0, help="average over budgets >= this (default 1)")
     p.add_argument("--budgets", type=float, nargs="+", help="average over exactly these budgets instead")
+    p.add_argument("--by-com", type=float, nargs="+", metavar="EDGE",
+                   help="also a row per range of the hidden COM's distance from the reference point, split at these [m]")
     p.add_argument("--json", action="store_true", help="also print the rows as JSON")
     args = p.parse_args(argv)
-    if (args.b is None) == (args.within is None):
-        p.error("give folder B, or --within P:Q pairs (not both)")
+    if args.b is None and args.within is None:
+        p.error("give folder B, or --within P:Q pairs")
     if args.gap and args.b is None:
         p.error("--gap compares two folders: give folder B")
+    if args.by_com and (args.gap or any(e <= 0 for e in args.by_com)):
+        p.error("--by-com takes positive edges [m], and does not go with --gap")
     for x in (args.within or []) + (args.gap or []):
         if x.count(":") != 1 or not all(x.split(":")):
             p.error(f"expected P:Q (two planners), got {x!r}")
@@ -118,11 +143,16 @@ def main(argv=None) -> int:
     print(f"A = {args.a}" + (f", B = {b_folder}" if args.b else "") + f"; budgets {', '.join(f'{b:g}' for b in budgets)}")
     print("| A - B | blocks | progress points | fell points | goal points | progress A / B % | median sims / push A / B | same angles |")
     print("|---|---|---|---|---|---|---|---|")
+    offsets = com_offsets(ra) if args.by_com else {}
     for pa, pb in pairs:
         d = paired(ra, rb, pa, pb, budgets)
         if len(d) < 2:
             print(f"| {pa} - {pb} | {len(d)} | (fewer than 2 paired blocks) | | | | | |")
             continue
+        for label, lo, hi in (com_ranges(args.by_com) if args.by_com else []):
+            dc = paired(ra, rb, pa, pb, budgets, keep=lambda k: k in offsets and lo <= offsets[k] < hi)
+            cells = f"{fmt(dc, 0)} | {fmt(dc, 1)} | {fmt(dc, 2)}" if len(dc) >= 2 else "(fewer than 2) | |"
+            print(f"| {pa} - {pb}, {label} | {len(dc)} | {cells} | | | |")
         ka = [k for k in ra if k[1] == pa and k[2] in budgets]
         kb = [k for k in rb if k[1] == pb and k[2] in budgets]
         prog = lambda r, ks: 100.0 * np.mean([r[k]["progress"] for k in ks])

@@ -33,3 +33,23 @@ def test_gap_needs_two_folders_and_pairs_of_planners(capsys):
     with pytest.raises(SystemExit):
         cf.main(["docs/offset_seed0", "docs/angle_centred_seed0", "--gap", "oracle"])
     assert "expected P:Q" in capsys.readouterr().err
+
+
+def test_blocks_split_by_the_hidden_coms_offset_and_planners_across_folders():
+    a = _index({("npt", 0): 0.5, ("npt", 1): 0.9, ("npt", 2): 0.7, ("oracle", 0): 0.9, ("oracle", 1): 0.9,
+                ("oracle", 2): 0.9})
+    for (t, p, b, i), r in a.items():
+        r["com"] = [[0.01, 0.0], [0.0, 0.02], [0.03, 0.04]][i]  # 10, 20, 50 mm from the reference point
+    offsets = cf.com_offsets(a)
+    assert offsets == {("strip", 0): pytest.approx(0.01), ("strip", 1): pytest.approx(0.02), ("strip", 2): pytest.approx(0.05)}
+    assert [r[0] for r in cf.com_ranges([0.025, 0.015])] == ["COM 0-15 mm", "COM 15-25 mm", "COM >= 25 mm"]
+    near = cf.paired(a, a, "npt", "oracle", [1000.0], keep=lambda k: offsets[k] < 0.025)
+    np.testing.assert_allclose(near[:, 0], [-40.0, 0.0])
+    b = _index({("oracle", 0): 0.8, ("oracle", 1): 0.7})  # another folder's oracle, blocks 0 and 1
+    np.testing.assert_allclose(cf.paired(a, b, "npt", "oracle", [1000.0])[:, 0], [-30.0, 20.0])
+
+
+def test_by_com_takes_positive_edges(capsys):
+    with pytest.raises(SystemExit):
+        cf.main(["docs/shapes36_4k_seed0", "--within", "npt:oracle", "--by-com", "0"])
+    assert "--by-com takes positive edges" in capsys.readouterr().err
