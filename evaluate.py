@@ -189,7 +189,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "pft30 centred greedy, search preset lookahead, 1000 simulations per push in the MuJoCo C "
                         "world, 16 trials; shapes: objects of any flat shape, a new one per trial (convex polygons "
                         "and L brackets 8-15 cm across, COM at least 8 mm inside the outline), the models of "
-                        "checkpoints/shapes (train.py --preset shapes), open strip ring bend, oracle npt pft30 "
+                        "checkpoints/shapes4k (train.py --preset shapes4k; the earlier checkpoints/shapes with --run), open strip ring bend, oracle npt pft30 "
                         "centred greedy, search preset lookahead with npt_latent rollout_mean, 1000 simulations per "
                         "push in the MuJoCo C world, 16 trials; shapes_stress: the first shape family (5-15 cm, COM "
                         "anywhere in the material; checkpoints/shapes_stress); pose goals with --maps open_pose strip_pose ring_pose "
@@ -246,7 +246,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="push your own flat object in every trial: a JSON file of its outline (vertices [m]), height "
                         "and optionally its hidden com, friction and mass (the format of sim/objects_json/l_bracket.json; "
                         "hidden values left out are drawn from the shape family per trial); planned with the shape "
-                        "models (the shapes preset's checkpoints/shapes, or --run checkpoints/shapes_offset)")
+                        "models (the shapes preset's checkpoints/shapes4k, or --run checkpoints/shapes_offset)")
     p.add_argument("--out", help="results folder (default: out/<preset>); an existing one of the same experiment resumes")
     p.add_argument("--workers", type=_int_at_least(0),
                    help="worker processes, each pinned to its share of the cores; 0: in this process "

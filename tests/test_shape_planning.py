@@ -48,17 +48,31 @@ def obj(models):
 
 
 def test_shipped_shape_models(models, offset_models):
-    """checkpoints/shapes and shapes_offset are trained on the family a robot can finish (issue 36);
-    the first family's models are checkpoints/shapes_stress and shapes_stress_offset (its preset)."""
+    """checkpoints/shapes, shapes4k (the shapes preset's, on twice the objects) and shapes_offset
+    are trained on the family a robot can finish (issue 36); the first family's models are
+    checkpoints/shapes_stress and shapes_stress_offset (its preset)."""
+    from npdpw.models.checkpoint import load_run_split
+    from npdpw.models.training import PRESETS
     from sim.config import shape_family, shape_family_stress
 
     stress = [pushing.load_models(os.path.join(ROOT, "checkpoints", name)) for name in ("shapes_stress", "shapes_stress_offset")]
-    for m, a, family in ((models, 1, shape_family()), (offset_models, 2, shape_family()),
+    run4k = os.path.join(ROOT, ex.preset("shapes").checkpoint)
+    assert ex.preset("shapes").checkpoint == "checkpoints/shapes4k"
+    for m, a, family in ((models, 1, shape_family()), (offset_models, 2, shape_family()), (pushing.load_models(run4k), 1, shape_family()),
                          (stress[0], 1, shape_family_stress()), (stress[1], 2, shape_family_stress())):
         assert m.sim.shapes == family.shapes
         assert m.pnp.config.shape_vertices == sh.SHAPE_VERTICES and m.sup.config.shape_vertices == sh.SHAPE_VERTICES
         assert m.sup.config.n_hidden == 4 and m.action_dim == a
     assert ex.preset("shapes_stress").checkpoint == "checkpoints/shapes_stress"
+    # checkpoints/shapes4k is what `train.py --preset shapes4k` makes: its data, split and schedules
+    data, train_idx, _ = load_run_split(run4k)
+    p = PRESETS["shapes4k"]
+    gen = data["sim_config"]["generation"]
+    assert (gen["n_objects"], gen["n_pushes"], gen["seed"], gen["per_shape"]) == (p.data.n_objects, p.data.n_pushes, p.data.seed, p.data.per_shape)
+    assert len(train_idx) == 3600
+    for kind in ("pnp", "supervised"):
+        trained = json.load(open(os.path.join(run4k, kind, "config.json")))["train"]
+        assert trained["steps"] == getattr(p, f"{kind}_train").steps
 
 
 def test_trial_shapes_are_seeded_and_in_the_family(models, obj):
@@ -191,7 +205,7 @@ def test_a_users_object_is_pushed_in_every_trial_from_the_command_line(tmp_path,
                                    atol=1e-6)
     doc = ex.read_config(out)
     assert doc["experiment"]["user_object"] == json.load(open(L_BRACKET))
-    assert doc["experiment"]["checkpoint"] == RUN and doc["experiment"]["budget_unit"] == "simulations"
+    assert doc["experiment"]["checkpoint"] == ex.preset("shapes").checkpoint and doc["experiment"]["budget_unit"] == "simulations"
 
 
 def test_hidden_values_a_file_leaves_out_are_the_familys_draw_per_trial(models):
@@ -212,7 +226,7 @@ def test_hidden_values_a_file_leaves_out_are_the_familys_draw_per_trial(models):
 @pytest.mark.parametrize("change,run,message", [
     ({"colour": "red"}, None, "unknown field"),
     ({"com": [0.09, 0.07]}, None, "'com' .* lies outside the footprint"),
-    ({"scale": 1.5}, None, "larger than the objects the models of checkpoints/shapes were trained on"),
+    ({"scale": 1.5}, None, "larger than the objects the models of checkpoints/shapes4k were trained on"),
     ({}, "checkpoints/default", "needs shape models"),
 ])
 def test_a_bad_object_is_refused_in_one_line_before_anything_is_written(tmp_path, capsys, change, run, message):

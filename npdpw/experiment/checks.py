@@ -63,7 +63,7 @@ def check_user_object(config: ExperimentConfig, document: dict[str, Any]) -> Non
     family = SimConfig.from_dict(document["sim"]).shapes
     if family is None:
         raise ValueError(f"an object file needs shape models, and {config.checkpoint} holds models of "
-                         "boxes: pass --run checkpoints/shapes (or checkpoints/shapes_offset)")
+                         "boxes: pass --run checkpoints/shapes4k (or checkpoints/shapes_offset)")
     obj = sim_shapes.parse_shape(config.user_object, source="object")
     if obj.shape.diameter > family.size[1] + 1e-9:
         raise ValueError(f"the object spans {obj.shape.diameter:.3f} m, larger than the objects the models of "

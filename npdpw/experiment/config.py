@@ -205,7 +205,7 @@ class ExperimentConfig:
 # beside the oracle says what the COM is worth for turning. Angle-only models by default;
 # `--run checkpoints/offset` for the contact-offset action.
 # shapes (issues 28, 36): objects of any flat shape, the shape family's models (train.py --preset
-# shapes): the lookahead planners at 1,000 simulations on the four tables, a new object per trial
+# shapes4k, checkpoints/shapes4k): the lookahead planners at 1,000 simulations on the four tables, a new object per trial
 # (convex polygons and L brackets, 8-15 cm across, the COM 8 mm or more inside the outline);
 # position goals, or pose goals with --maps open_pose strip_pose ring_pose
 # sim/tables_json/bend_pose.json. NPT-DPW's rollouts read the mean of q(z | h) there (npt_latent
@@ -218,7 +218,9 @@ class ExperimentConfig:
 PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2, "lookahead": 2, "offset": 2, "pose": 2, "shapes": 2,
                   "shapes_stress": 2}
 FAMILY_CHECKPOINT = "checkpoints/box_family"
-SHAPES_CHECKPOINT = "checkpoints/shapes"
+# checkpoints/shapes4k (issue 36): the same family and models on twice the objects; the folders of
+# checkpoints/shapes (docs/shapes36_* before it) resume with ``--run checkpoints/shapes``.
+SHAPES_CHECKPOINT = "checkpoints/shapes4k"
 SHAPES_STRESS_CHECKPOINT = "checkpoints/shapes_stress"
 OFFSET_CHECKPOINT = "checkpoints/offset"
 BEND_TABLE = "sim/tables_json/bend.json"
@@ -255,7 +257,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 # How a preset's own checkpoint is made, for the error when it is not there yet.
 PRESET_TRAINING = {"family": f"python train.py --preset box_family --out {FAMILY_CHECKPOINT}",
                    "offset": f"python train.py --preset offset --out {OFFSET_CHECKPOINT}",
-                   "shapes": f"python train.py --preset shapes --out {SHAPES_CHECKPOINT}",
+                   "shapes": f"python train.py --preset shapes4k --out {SHAPES_CHECKPOINT}",
                    "shapes_stress": f"python train.py --preset shapes_stress --out {SHAPES_STRESS_CHECKPOINT}"}
 
 
