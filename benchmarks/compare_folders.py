@@ -11,7 +11,9 @@ minus folder B's Q (a planner run in another folder on the same blocks). ``--gap
 folders: per block, A's P minus Q, minus B's P minus Q (e.g. whether knowing the COM, oracle
 minus centred, pays more under one action than another). ``--by-com`` splits the blocks by
 how far the hidden COM lies from the object's reference point (a shape's area centroid, a box's
-centre; the records' ``com``), one row per range, e.g. ``--by-com 0.015 0.025`` [m].
+centre; the records' ``com``), one row per range, e.g. ``--by-com 0.015 0.025`` [m]. ``--pool``
+adds the blocks of more folders (of other seeds) to every row: folder pairs A2 B2 ... when B is
+given, single folders with ``--within`` alone; each pair must hold one seed's blocks.
 
 The folders must hold the same seed's blocks (trial i of a table is the same block in each):
 they are refused otherwise.
@@ -21,6 +23,7 @@ they are refused otherwise.
   python benchmarks/compare_folders.py docs/paper_equiv_cal_seed0 --within npt:oracle npt:greedy
   python benchmarks/compare_folders.py docs/offset_seed0 docs/angle_centred_seed0 --gap oracle:centred
   python benchmarks/compare_folders.py docs/shapes36_seed0 --within npt:oracle centred:oracle --by-com 0.015 0.025
+  python benchmarks/compare_folders.py docs/shapes36_4k_seed0 docs/shapes36_seed0 --pool docs/shapes36_4k_seed1 docs/shapes36_tune_rm_seed1 --planners npt
 """
 
 from __future__ import annotations
@@ -101,6 +104,8 @@ def main(argv=None) -> int:
     p.add_argument("--budgets", type=float, nargs="+", help="average over exactly these budgets instead")
     p.add_argument("--by-com", type=float, nargs="+", metavar="EDGE",
                    help="also a row per range of the hidden COM's distance from the reference point, split at these [m]")
+    p.add_argument("--pool", nargs="+", metavar="FOLDER",
+                   help="more folders whose blocks join every row: pairs A2 B2 ... with folder B, single folders without")
     p.add_argument("--json", action="store_true", help="also print the rows as JSON")
     args = p.parse_args(argv)
     if args.b is None and args.within is None:
@@ -112,10 +117,17 @@ def main(argv=None) -> int:
     for x in (args.within or []) + (args.gap or []):
         if x.count(":") != 1 or not all(x.split(":")):
             p.error(f"expected P:Q (two planners), got {x!r}")
+    if args.pool and (args.gap or (args.b is not None and len(args.pool) % 2)):
+        p.error("--pool takes folder pairs A2 B2 ... when folder B is given, and does not go with --gap")
     b_folder = args.a if args.b is None else args.b
-    if args.b is not None and read_config(args.a)["experiment"]["seed"] != read_config(args.b)["experiment"]["seed"]:
-        p.error(f"{args.a} and {args.b} hold different seeds' blocks: they are not paired")
-    ra, rb = index(args.a), index(b_folder)
+    folder_pairs = [(args.a, b_folder)]
+    pool = args.pool or []
+    folder_pairs += list(zip(pool[::2], pool[1::2])) if args.b is not None else [(f, f) for f in pool]
+    for fa, fb in folder_pairs:
+        if fa != fb and read_config(fa)["experiment"]["seed"] != read_config(fb)["experiment"]["seed"]:
+            p.error(f"{fa} and {fb} hold different seeds' blocks: they are not paired")
+    sets = [(index(fa), index(fb)) for fa, fb in folder_pairs]
+    ra, rb = sets[0]
     shared = sorted({k[2] for k in ra} & {k[2] for k in rb})
     budgets = args.budgets or [b for b in shared if b >= args.min_budget] or shared
     if args.gap:
@@ -140,27 +152,37 @@ def main(argv=None) -> int:
         names = args.planners or sorted({k[1] for k in ra} & {k[1] for k in rb})
         pairs = [(n, n) for n in names]
     out = []
-    print(f"A = {args.a}" + (f", B = {b_folder}" if args.b else "") + f"; budgets {', '.join(f'{b:g}' for b in budgets)}")
+    print(f"A = {args.a}" + (f", B = {b_folder}" if args.b else "") + f"; budgets {', '.join(f'{b:g}' for b in budgets)}"
+          + "".join(f"; pooled with {fa}" + (f" - {fb}" if fa != fb else "") for fa, fb in folder_pairs[1:]))
     print("| A - B | blocks | progress points | fell points | goal points | progress A / B % | median sims / push A / B | same angles |")
     print("|---|---|---|---|---|---|---|---|")
-    offsets = com_offsets(ra) if args.by_com else {}
+    offsets = [com_offsets(x) if args.by_com else {} for x, _ in sets]
+
+    def pooled(pa, pb, lo=None, hi=None):  # [blocks, 3] over every folder pair, COM offsets in [lo, hi) if given
+        return np.concatenate([paired(x, y, pa, pb, budgets, keep=None if lo is None else
+                                      (lambda k, o=o: k in o and lo <= o[k] < hi))
+                               for (x, y), o in zip(sets, offsets)])
+
     for pa, pb in pairs:
-        d = paired(ra, rb, pa, pb, budgets)
+        d = pooled(pa, pb)
         if len(d) < 2:
             print(f"| {pa} - {pb} | {len(d)} | (fewer than 2 paired blocks) | | | | | |")
             continue
         for label, lo, hi in (com_ranges(args.by_com) if args.by_com else []):
-            dc = paired(ra, rb, pa, pb, budgets, keep=lambda k: k in offsets and lo <= offsets[k] < hi)
+            dc = pooled(pa, pb, lo, hi)
             cells = f"{fmt(dc, 0)} | {fmt(dc, 1)} | {fmt(dc, 2)}" if len(dc) >= 2 else "(fewer than 2) | |"
             print(f"| {pa} - {pb}, {label} | {len(dc)} | {cells} | | | |")
-        ka = [k for k in ra if k[1] == pa and k[2] in budgets]
-        kb = [k for k in rb if k[1] == pb and k[2] in budgets]
-        prog = lambda r, ks: 100.0 * np.mean([r[k]["progress"] for k in ks])
-        sims = lambda r, ks: np.median([np.median(r[k]["simulations"]) for k in ks if r[k]["simulations"]] or [0])
-        same = sum(1 for k in ka if (k[0], pb, k[2], k[3]) in rb and ra[k]["actions"] == rb[(k[0], pb, k[2], k[3])]["actions"])
+        ka = [[k for k in x if k[1] == pa and k[2] in budgets] for x, _ in sets]
+        kb = [[k for k in y if k[1] == pb and k[2] in budgets] for _, y in sets]
+        prog = lambda side, ks: 100.0 * np.mean([r[k]["progress"] for (x, y), kk in zip(sets, ks)
+                                                 for r in [(x, y)[side]] for k in kk])
+        sims = lambda side, ks: np.median([np.median((x, y)[side][k]["simulations"]) for (x, y), kk in zip(sets, ks)
+                                           for k in kk if (x, y)[side][k]["simulations"]] or [0])
+        same = sum(1 for (x, y), kk in zip(sets, ka) for k in kk
+                   if (k[0], pb, k[2], k[3]) in y and x[k]["actions"] == y[(k[0], pb, k[2], k[3])]["actions"])
         label = f"{pa} - {pb}" if args.within or pa != pb else pa
-        print(f"| {label} | {len(d)} | {fmt(d, 0)} | {fmt(d, 1)} | {fmt(d, 2)} | {prog(ra, ka):.1f} / {prog(rb, kb):.1f} "
-              f"| {sims(ra, ka):.0f} / {sims(rb, kb):.0f} | {same} of {len(ka)} |")
+        print(f"| {label} | {len(d)} | {fmt(d, 0)} | {fmt(d, 1)} | {fmt(d, 2)} | {prog(0, ka):.1f} / {prog(1, kb):.1f} "
+              f"| {sims(0, ka):.0f} / {sims(1, kb):.0f} | {same} of {sum(map(len, ka))} |")
         out.append({"a": pa, "b": pb, "blocks": len(d), "mean": d.mean(0).tolist()})
     if args.json:
         print(json.dumps(out))

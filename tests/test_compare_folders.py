@@ -1,5 +1,6 @@
 """benchmarks/compare_folders.py: paired per block, and the gap between two folders' gaps."""
 
+import json
 import os
 import sys
 
@@ -53,3 +54,16 @@ def test_by_com_takes_positive_edges(capsys):
     with pytest.raises(SystemExit):
         cf.main(["docs/shapes36_4k_seed0", "--within", "npt:oracle", "--by-com", "0"])
     assert "--by-com takes positive edges" in capsys.readouterr().err
+
+
+def test_pool_adds_another_seeds_blocks_to_every_row(capsys):
+    one = ["docs/shapes36_4k_seed0", "--within", "npt:oracle", "--json"]
+    assert cf.main(one) == 0 and cf.main(one + ["--pool", "docs/shapes36_4k_seed1"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("[")]
+    assert [r[0]["blocks"] for r in rows] == [48, 96]
+    with pytest.raises(SystemExit):  # with folder B, --pool takes pairs
+        cf.main(["docs/shapes36_4k_seed0", "docs/shapes36_seed0", "--pool", "docs/shapes36_4k_seed1"])
+    assert "--pool takes folder pairs" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a pair of two seeds' folders is not paired
+        cf.main(["docs/shapes36_4k_seed0", "docs/shapes36_seed0", "--pool", "docs/shapes36_4k_seed1", "docs/shapes36_seed0"])
+    assert "different seeds" in capsys.readouterr().err
