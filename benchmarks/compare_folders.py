@@ -172,17 +172,17 @@ def main(argv=None) -> int:
             dc = pooled(pa, pb, lo, hi)
             cells = f"{fmt(dc, 0)} | {fmt(dc, 1)} | {fmt(dc, 2)}" if len(dc) >= 2 else "(fewer than 2) | |"
             print(f"| {pa} - {pb}, {label} | {len(dc)} | {cells} | | | |")
-        ka = [[k for k in x if k[1] == pa and k[2] in budgets] for x, _ in sets]
-        kb = [[k for k in y if k[1] == pb and k[2] in budgets] for _, y in sets]
-        prog = lambda side, ks: 100.0 * np.mean([r[k]["progress"] for (x, y), kk in zip(sets, ks)
-                                                 for r in [(x, y)[side]] for k in kk])
-        sims = lambda side, ks: np.median([np.median((x, y)[side][k]["simulations"]) for (x, y), kk in zip(sets, ks)
-                                           for k in kk if (x, y)[side][k]["simulations"]] or [0])
-        same = sum(1 for (x, y), kk in zip(sets, ka) for k in kk
+        # per folder pair: (records, the keys of planner P's trials at the budgets), side A and side B
+        side_a = [(x, [k for k in x if k[1] == pa and k[2] in budgets]) for x, _ in sets]
+        side_b = [(y, [k for k in y if k[1] == pb and k[2] in budgets]) for _, y in sets]
+        prog = lambda side: 100.0 * np.mean([r[k]["progress"] for r, ks in side for k in ks])
+        sims = lambda side: np.median([np.median(r[k]["simulations"]) for r, ks in side for k in ks
+                                       if r[k]["simulations"]] or [0])
+        same = sum(1 for (x, ks), (y, _) in zip(side_a, side_b) for k in ks
                    if (k[0], pb, k[2], k[3]) in y and x[k]["actions"] == y[(k[0], pb, k[2], k[3])]["actions"])
         label = f"{pa} - {pb}" if args.within or pa != pb else pa
-        print(f"| {label} | {len(d)} | {fmt(d, 0)} | {fmt(d, 1)} | {fmt(d, 2)} | {prog(0, ka):.1f} / {prog(1, kb):.1f} "
-              f"| {sims(0, ka):.0f} / {sims(1, kb):.0f} | {same} of {sum(map(len, ka))} |")
+        print(f"| {label} | {len(d)} | {fmt(d, 0)} | {fmt(d, 1)} | {fmt(d, 2)} | {prog(side_a):.1f} / {prog(side_b):.1f} "
+              f"| {sims(side_a):.0f} / {sims(side_b):.0f} | {same} of {sum(len(ks) for _, ks in side_a)} |")
         out.append({"a": pa, "b": pb, "blocks": len(d), "mean": d.mean(0).tolist()})
     if args.json:
         print(json.dumps(out))

@@ -186,22 +186,6 @@ PRESETS: dict[str, Preset] = {
                                      rotate_frames=True),
         shape_vertices=8,
     ),
-    # The shape family on twice the objects (issue 36; checkpoints/shapes4k, the shapes preset's
-    # models since): 4,000 new objects (1,000 outlines x 4, seed 2, so none is in checkpoints/shapes'
-    # data nor in its seed-1 test sets), the PNP 40,000 steps (27 min on one core). Its validation loss
-    # was still falling at 20,000 steps on 2,000; on the shared test set the PNP at 10 pushes is
-    # 20.3 mm against 21.7 (1.10x the limit against 1.18x), docs/shapes.md.
-    "shapes4k": Preset(
-        name="shapes4k",
-        data=DataConfig(path="data/shapes4k.npz", n_objects=4000, n_pushes=20, seed=2, sim_preset="shape_family",
-                        per_shape=4),
-        pnp=pnp.PNPConfig(),
-        supervised=supervised.SupervisedConfig(n_hidden=4, stats=HIDDEN4_STATS),
-        pnp_train=TrainConfig(steps=40000, batch_size=32, learning_rate=1e-3, warmup_steps=300, rotate_frames=True),
-        supervised_train=TrainConfig(steps=30000, batch_size=32, learning_rate=1e-3, warmup_steps=200,
-                                     rotate_frames=True),
-        shape_vertices=8,
-    ),
     # The shape family with the contact-offset action: both models read (angle, offset), offsets
     # uniform in 0.8 of the footprint's extent across each push (`sim.shapes.offset_range`).
     "shapes_offset": Preset(
@@ -252,6 +236,16 @@ def _stress_family(preset: Preset) -> Preset:
 
 
 PRESETS.update({p.name: p for p in map(_stress_family, (PRESETS["shapes"], PRESETS["shapes_offset"]))})
+
+# The shape family on twice the objects (issue 36; checkpoints/shapes4k, the shapes preset's models
+# since): "shapes" on 4,000 new objects (1,000 outlines x 4, seed 2, so none is in checkpoints/shapes'
+# data nor in its seed-1 test sets), the PNP 40,000 steps (25 min on one core). Its validation loss
+# was still falling at 20,000 steps on 2,000; on the shared test set the PNP at 10 pushes is
+# 20.3 mm against 21.7 (1.10x the limit against 1.18x), docs/shapes.md.
+PRESETS["shapes4k"] = dataclasses.replace(
+    PRESETS["shapes"], name="shapes4k",
+    data=dataclasses.replace(PRESETS["shapes"].data, path="data/shapes4k.npz", n_objects=4000, seed=2),
+    pnp_train=dataclasses.replace(PRESETS["shapes"].pnp_train, steps=40000))
 
 
 @dataclasses.dataclass(frozen=True)
