@@ -248,6 +248,14 @@ def load_tree(
     return jax.tree_util.tree_unflatten(treedef, leaves), header
 
 
+def file_hash(path: str | os.PathLike) -> str:
+    """16 hex digits of sha256 over a file's bytes: which checkpoint file a derived network was fitted to."""
+    import hashlib
+
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()[:16]
+
+
 def resolve(path: str | os.PathLike, kind: str, name: str = "best.npz") -> str:
     """Find a model's checkpoint file from a run folder, a model folder or the file itself.
 

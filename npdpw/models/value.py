@@ -141,15 +141,15 @@ def apply_layers(kernels, biases, x: jax.Array) -> jax.Array:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class LeafValueNet:
-    """A trained leaf value network, frozen and hashable (by its config and weights' fingerprint),
-    so it can sit in `npdpw.pushing.PushProblem` and be a constant of the search's jitted calls.
+class FrozenMLP:
+    """A trained MLP, frozen and hashable (by its config and weights' fingerprint), so it can sit
+    in `npdpw.pushing.PushProblem` and be a constant of the search's jitted calls.
 
-    ``kernels`` / ``biases``: numpy arrays of the MLP's layers ([F, H], [H], ..., [H, 1], [1]).
+    ``kernels`` / ``biases``: numpy arrays of the MLP's layers ([F, H], [H], ..., [H, out], [out]).
     ``info``: the checkpoint header's extra fields (what it was trained on; not compared).
     """
 
-    config: ValueConfig
+    config: Any
     kernels: tuple
     biases: tuple
     fingerprint: str
@@ -159,7 +159,12 @@ class LeafValueNet:
         return hash((self.config, self.fingerprint))
 
     def __eq__(self, other):
-        return isinstance(other, LeafValueNet) and (self.config, self.fingerprint) == (other.config, other.fingerprint)
+        return type(other) is type(self) and (self.config, self.fingerprint) == (other.config, other.fingerprint)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LeafValueNet(FrozenMLP):
+    """A trained leaf value network (`FrozenMLP` of a `ValueConfig`)."""
 
     def residual(self, features: jax.Array) -> jax.Array:
         """[..., F] -> [...]: the predicted rollout return minus the heuristic, in returns."""
@@ -185,7 +190,8 @@ def weight_lists(params) -> tuple[tuple, tuple]:
             tuple(np.asarray(layers[k]["bias"], np.float32) for k in keys))
 
 
-def _fingerprint(kernels, biases) -> str:
+def weights_fingerprint(kernels, biases) -> str:
+    """16 hex digits of sha256 over an MLP's weight lists (`weight_lists`): what identifies a network."""
     h = hashlib.sha256()
     for a in (*kernels, *biases):
         h.update(np.ascontiguousarray(a, np.float32).tobytes())
@@ -194,30 +200,41 @@ def _fingerprint(kernels, biases) -> str:
 
 def from_params(config: ValueConfig, params, info: dict | None = None) -> LeafValueNet:
     kernels, biases = weight_lists(params)
-    return LeafValueNet(config, kernels, biases, _fingerprint(kernels, biases), dict(info or {}))
+    return LeafValueNet(config, kernels, biases, weights_fingerprint(kernels, biases), dict(info or {}))
 
 
-def save_value(path: str | os.PathLike, net: LeafValueNet) -> None:
-    """Write ``net`` to a checkpoint file (`npdpw.models.checkpoint`, kind "value")."""
-    tree = {"params": {"layers": {str(i): {"kernel": k, "bias": b}
-                                  for i, (k, b) in enumerate(zip(net.kernels, net.biases))}}}
-    checkpoint.save_tree(path, tree, {"kind": KIND, "config": checkpoint.config_to_dict(net.config), **net.info})
+def save_mlp(path: str | os.PathLike, kind: str, config, kernels, biases, info: dict) -> None:
+    """Write an MLP's weight lists with its config and ``info`` to a checkpoint file of ``kind``
+    (`npdpw.models.checkpoint`): the format of the value and the distilled decoder networks."""
+    tree = {"params": {"layers": {str(i): {"kernel": k, "bias": b} for i, (k, b) in enumerate(zip(kernels, biases))}}}
+    checkpoint.save_tree(path, tree, {"kind": kind, "config": checkpoint.config_to_dict(config), **info})
 
 
-def load_value(path: str | os.PathLike) -> LeafValueNet:
-    """Load from a checkpoint file. Raises `npdpw.models.checkpoint.CheckpointError`."""
+def load_mlp(path: str | os.PathLike, kind: str, config_cls) -> tuple[Any, Any, dict]:
+    """(config, params, info) of a `save_mlp` file of ``kind``; the config's ``sizes`` give the
+    layers' shapes. Raises `npdpw.models.checkpoint.CheckpointError`."""
     file = os.fspath(path)
     header = checkpoint.read_header(file)
-    if header.get("kind") != KIND:
-        raise checkpoint.CheckpointError(f"checkpoint {file} holds a '{header.get('kind')}' model, expected '{KIND}'")
-    config = checkpoint.config_from_dict(ValueConfig, header.get("config"), where="config")
+    if header.get("kind") != kind:
+        raise checkpoint.CheckpointError(f"checkpoint {file} holds a '{header.get('kind')}' model, expected '{kind}'")
+    config = checkpoint.config_from_dict(config_cls, header.get("config"), where="config")
     sizes = config.sizes
     template = {"params": {"layers": {str(i): {"kernel": jax.ShapeDtypeStruct((a, b), jnp.float32),
                                                "bias": jax.ShapeDtypeStruct((b,), jnp.float32)}
                                       for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:]))}}}
-    tree, header = checkpoint.load_tree(file, template, kind=KIND)
+    tree, header = checkpoint.load_tree(file, template, kind=kind)
     info = {k: v for k, v in header.items() if k not in ("format", "version", "kind", "config")}
-    return from_params(config, tree["params"], info)
+    return config, tree["params"], info
+
+
+def save_value(path: str | os.PathLike, net: LeafValueNet) -> None:
+    """Write ``net`` to a checkpoint file (`npdpw.models.checkpoint`, kind "value")."""
+    save_mlp(path, KIND, net.config, net.kernels, net.biases, net.info)
+
+
+def load_value(path: str | os.PathLike) -> LeafValueNet:
+    """Load from a checkpoint file. Raises `npdpw.models.checkpoint.CheckpointError`."""
+    return from_params(*load_mlp(path, KIND, ValueConfig))
 
 
 def value_path(run: str | os.PathLike, model: str) -> str:

@@ -302,7 +302,7 @@ def train_value(run: str, cfg: ValueTrainConfig = ValueTrainConfig(), *, overwri
         params, losses = fit(vcfg, data["features"], data["target"] - data["heuristic"], cfg.steps, cfg.batch_size,
                              cfg.learning_rate, cfg.seed, progress)
         info = {"training": {**{k: v for k, v in dataclasses.asdict(cfg).items() if k != "value"},
-                             f"{kind}_fingerprint": _file_hash(checkpoint.resolve(run, kind)),
+                             f"{kind}_fingerprint": checkpoint.file_hash(checkpoint.resolve(run, kind)),
                              "pnp_std_scale": None if kind != "pnp" or models.pnp_std_scale is None
                              else [float(v) for v in models.pnp_std_scale],
                              "tables": [t.name for t in train_tables], "heldout": [t.name for t in held_tables],
@@ -325,9 +325,3 @@ def train_value(run: str, cfg: ValueTrainConfig = ValueTrainConfig(), *, overwri
     return {"out": outs, "fingerprint": {k: n.fingerprint for k, n in nets.items()},
             "heldout": {k: m["heldout"] for k, m in metrics.items()}}
 
-
-def _file_hash(path: str) -> str:
-    import hashlib
-
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()[:16]
