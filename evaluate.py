@@ -231,7 +231,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "a simulated fall once a point that far from the centre leaves the table, for planners "
                         "without a COM; default 0, the centre's test); leaf_value=learned reads the checkpoint's leaf value "
                         "networks (value/*.npz, train.py --preset value; box models, position goals, tree planners), "
-                        "with rollout_depth=0 in place of the rollout; values are "
+                        "with rollout_depth=0 in place of the rollout; rollout_model=distilled: NPT-DPW's rollouts predict "
+                        "with the checkpoint's distilled decoder (rollout_decoder/pnp.npz, train.py --preset "
+                        "rollout_decoder; default model, the PNP's own); values are "
                         "JSON: numbers, true/false, null, or text; repeated --search options add up)")
     p.add_argument("--fall-test", choices=FALL_TESTS,
                    help="when the block fell off: com (default: its centre of mass left the table, so it tips over "

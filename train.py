@@ -5,6 +5,7 @@
     python train.py --preset box_family      # the object family: data/box_family.npz -> runs/box_family
     python train.py --preset offset          # (angle, contact offset) actions: data/pushes_offset.npz -> runs/offset
     python train.py --preset value           # the leaf value network of checkpoints/default (issue 37)
+    python train.py --preset rollout_decoder # a small decoder for NPT-DPW's rollouts, distilled from the PNP (issue 37)
     python train.py --model pnp --resume     # continue an interrupted run exactly
     python train.py --data my.npz --out runs/mine --overwrite
 
@@ -18,6 +19,11 @@ and through its PNP decoder, fits a leaf value network to each model's returns
 (`npdpw.models.value_training`) and writes ``value/supervised.npz``, ``value/pnp.npz`` and
 ``value/metrics.json`` (their calibration on held-out tables) into that run. Planners read
 them with ``--search leaf_value=learned`` (``rollout_depth=0``: no rollout at all).
+
+``--preset rollout_decoder`` trains no push model either: it distils the PNP decoder of the run in
+``--out`` (default checkpoints/default) into a narrower MLP (`npdpw.models.distilled`) and writes
+``rollout_decoder/pnp.npz`` and ``rollout_decoder/metrics.json`` (its error against the PNP's on
+held-out inputs). NPT-DPW's rollouts read it with ``--search rollout_model=distilled``.
 
 Exit codes: 0 done, 1 diverged (NaN loss), 2 bad input, 130 interrupted (``--resume`` continues).
 """
@@ -62,8 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     from npdpw.models.training import PRESETS  # cheap: no jit at import
 
     p = _Parser(prog="train.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=sorted([*PRESETS, "value"]), default="default",
-                   help="model, data and schedule sizes (default: default); value: the leaf value network of the run in --out")
+    p.add_argument("--preset", choices=sorted([*PRESETS, "value", "rollout_decoder"]), default="default",
+                   help="model, data and schedule sizes (default: default); value: the leaf value network of the run in "
+                        "--out; rollout_decoder: the distilled rollout decoder of the run in --out")
     p.add_argument("--model", choices=["pnp", "supervised", "both"], default="both", help="which model(s) to train (default: both)")
     p.add_argument("--data", help="dataset .npz (default: the preset's, generated if missing)")
     p.add_argument("--out", help="run folder (default: runs/<preset>)")
@@ -102,28 +109,34 @@ def load_or_generate(path: str, default_path: str, n_objects: int, n_pushes: int
     return ds
 
 
-def _train_value(args) -> int:
-    """``--preset value``: the leaf value network into the run folder --out (checkpoints/default)."""
-    from npdpw.models import value_training
+def _train_derived(args) -> int:
+    """``--preset value`` (the leaf value networks) or ``--preset rollout_decoder`` (the distilled
+    rollout decoder): a network fitted to the models of the run folder --out (checkpoints/default),
+    written into it."""
     from npdpw.models.checkpoint import CheckpointError
     from npdpw.models.training import OutputExistsError
 
+    if args.preset == "value":
+        from npdpw.models import value_training
+        cfg, train = value_training.ValueTrainConfig(seed=args.seed), value_training.train_value
+    else:
+        from npdpw.models import distilled
+        cfg, train = distilled.DistillTrainConfig(seed=args.seed), distilled.train_distilled
     if args.resume or args.model != "both" or args.data:
-        print("train.py: error: --preset value takes --out, --seed, --steps, --batch-size, --lr, --overwrite only",
+        print(f"train.py: error: --preset {args.preset} takes --out, --seed, --steps, --batch-size, --lr, --overwrite only",
               file=sys.stderr)
         return 2
     run = args.out or "checkpoints/default"
-    cfg = value_training.ValueTrainConfig(seed=args.seed)
     overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("learning_rate", args.lr))
                  if v is not None}
     cfg = dataclasses.replace(cfg, **overrides)
     try:
-        result = value_training.train_value(run, cfg, overwrite=args.overwrite, progress=not args.no_progress,
-                                            log=lambda s: print(s, file=sys.stderr))
+        result = train(run, cfg, overwrite=args.overwrite, progress=not args.no_progress,
+                       log=lambda s: print(s, file=sys.stderr))
     except (CheckpointError, OutputExistsError, ValueError) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
-    print(json.dumps({"out": result["out"], "preset": "value", "fingerprint": result["fingerprint"],
+    print(json.dumps({"out": result["out"], "preset": args.preset, "fingerprint": result["fingerprint"],
                       "heldout": result["heldout"]}))
     return 0
 
@@ -144,8 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     from sim.dataset import DatasetError
 
     enable_compilation_cache()  # JAX's persistent cache, shared with the simulator's CLIs
-    if args.preset == "value":
-        return _train_value(args)
+    if args.preset in ("value", "rollout_decoder"):
+        return _train_derived(args)
     preset = training.PRESETS[args.preset]
     data_path = args.data or preset.data.path
     out = args.out or os.path.join("runs", preset.name)

@@ -2,6 +2,7 @@
 
     python benchmarks/profile_calls.py                          # npt and pft30, lookahead search
     python benchmarks/profile_calls.py --planners npt --batch 16 --calls 40
+    python benchmarks/profile_calls.py --planners npt --set rollout_model=distilled
 
 For each planner, from the open table's start belief, the search's jitted ``expand`` call (and
 NPT-DPW's ``prepare``, the encoder) at search batch ``--batch`` is compiled, run ``--calls`` times
@@ -121,6 +122,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--planners", nargs="+", default=["npt", "pft30"])
     p.add_argument("--search", default="lookahead", help="search preset (default: lookahead)")
+    p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="search settings replacing the preset's, as evaluate.py --search (e.g. rollout_model=distilled)")
     p.add_argument("--batch", type=int, default=64, help="search batch of the calls (default: 64)")
     p.add_argument("--prepare-batch", type=int, default=16, help="nodes per prepare call (default: 16)")
     p.add_argument("--calls", type=int, default=30, help="calls timed and profiled (default: 30)")
@@ -130,6 +133,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from npdpw import pushing
+    from npdpw.experiment.config import parse_setting
     from npdpw.search.dpw import belief_leaves
     from npdpw.analysis.throughput import start_agent
     from sim.cache import enable_compilation_cache
@@ -138,7 +142,7 @@ def main(argv=None) -> int:
     pushing.use_sync_dispatch()
     models = pushing.load_models("checkpoints/default")
     for name in args.planners:
-        agent, belief = start_agent(name, models, args.search)
+        agent, belief = start_agent(name, models, {"preset": args.search, **dict(map(parse_setting, args.set))})
         fns = agent.planner.model_functions()
         leaves, treedef = belief_leaves(belief)
         calls = []

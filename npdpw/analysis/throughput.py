@@ -81,8 +81,9 @@ def measure(make, budgets, plans: int, seed: int = 0, progress=None) -> list[dic
 _MATMUL_RATES: dict = {}  # this process's measured matmul rate per (M, K, N), shared by every cell
 
 
-def start_agent(name: str, models, search: str = "lookahead", table: str = "open", budget: float = 1.0):
-    """(agent, belief): planner ``name`` with the search preset ``search``, compiled, at
+def start_agent(name: str, models, search: str | dict = "lookahead", table: str = "open", budget: float = 1.0):
+    """(agent, belief): planner ``name`` with the search preset ``search`` (or settings: a dict
+    as `npdpw.pushing.search_settings` reads, ``{"preset": ..., key: value}``), compiled, at
     ``table``'s start pose with an empty history and the COM at the centre (what the throughput
     table plans from, and the benchmarks' model calls are made at). ``models``:
     `npdpw.pushing.load_models`."""
@@ -90,7 +91,7 @@ def start_agent(name: str, models, search: str = "lookahead", table: str = "open
     from sim.tables import get_table
 
     t = get_table(table)
-    dpw, rollout = pushing.search_settings({"preset": search})
+    dpw, rollout = pushing.search_settings({"preset": search} if isinstance(search, str) else search)
     agent = pushing.make_agent(name, t, models, budget=budget, dpw=dpw, **rollout)
     return agent, agent.reset(jax.random.key(0), np.asarray(t.start, np.float32), np.zeros(2, np.float32))
 

@@ -22,7 +22,7 @@ class FolderError(ValueError):
 # Rollout keywords added after folders were written, at the values that reproduce those folders.
 LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": False, "decoder_calibration": False,
                   "offset_fraction": 0.8, "fall_at_com": False, "resample_particles": False, "npt_latent": "sample",
-                  "fall_margin": 0.0}
+                  "fall_margin": 0.0, "rollout_model": "model"}
 
 
 def action_dim(config_doc: dict[str, Any]) -> int:
@@ -127,6 +127,10 @@ class ResultsFolder:
         if diff is None and theirs.get("value_fingerprint") != config_doc.get("value_fingerprint"):
             diff = (f"value_fingerprint (the leaf value network, leaf_value 'learned'): {config_doc.get('value_fingerprint')!r} "
                     f"here, {theirs.get('value_fingerprint')!r} in the folder")
+        if diff is None and theirs.get("rollout_decoder_fingerprint") != config_doc.get("rollout_decoder_fingerprint"):
+            diff = (f"rollout_decoder_fingerprint (the distilled rollout decoder, rollout_model 'distilled'): "
+                    f"{config_doc.get('rollout_decoder_fingerprint')!r} here, {theirs.get('rollout_decoder_fingerprint')!r} "
+                    "in the folder")
         if diff is None and theirs.get("checkpoint_fingerprint") != config_doc["checkpoint_fingerprint"]:
             diff = "the checkpoint files differ from the ones its results were planned with"
         if diff is not None:
@@ -221,6 +225,8 @@ def config_document(config: ExperimentConfig, models=None) -> dict[str, Any]:
     if rollout.get("leaf_value") == "learned":  # the leaf value network the planners read (compared on resume)
         extra["value_fingerprint"] = {m: None if net is None else net.fingerprint
                                       for m, net in (("supervised", models.value_sup), ("pnp", models.value_pnp))}
+    if rollout.get("rollout_model") == "distilled":  # the network NPT-DPW's rollouts read (compared on resume)
+        extra["rollout_decoder_fingerprint"] = None if models.rollout_pnp is None else models.rollout_pnp.fingerprint
     if config.budget_unit == "paper":  # what each planner ran: simulations and batch per budget
         extra["paper_budgets"] = {p: {f"{b:g}": {"num_simulations": paper_simulations(p, b),
                                                  "batch_size": planner_budget(dpw, p, b, config).batch_size}

@@ -20,6 +20,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from npdpw.models import distilled
 from npdpw.models import pnp as pnp_lib
 from npdpw.pushing.base import Decision, planner_key, to_decision
 from npdpw.pushing.model_inputs import conditioned, model_action_dim, model_rows, object_properties, offset_arg, relative_actions, shape_outline, split_params
@@ -132,7 +133,10 @@ class NPTBeliefModel:
                 rel = angle_wrap(actions - pose[2])[None, :, None]
             else:
                 rel = relative_actions(actions, pose[2])[None]
-            g = pnp_lib.decode_targets(net, z[None, None], rel, model_rows(x, 1))
+            if self.problem.rollout_model == "distilled":  # the narrower decoder (`npdpw.models.distilled`)
+                g = distilled.decode_targets(self.problem.rollout_net, net, z[None, None], rel, model_rows(x, 1))
+            else:
+                g = pnp_lib.decode_targets(net, z[None, None], rel, model_rows(x, 1))
             return pnp_lib.Gaussian(g.mean[0, 0], g.std[0, 0])
 
         return self.problem.rollout(key, pose, predict, steps, shape_outline(pnp), hidden=z)

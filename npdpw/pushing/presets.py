@@ -32,7 +32,7 @@ ALG1_DPW = DPWConfig(
 ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0,
                     leaf_value="none", leaf_speed=0.1, observed_start=True, decoder_calibration=True,
                     offset_fraction=0.8, fall_at_com=False, resample_particles=False, npt_latent="sample",
-                    fall_margin=0.0)
+                    fall_margin=0.0, rollout_model="model")
 # observed_start (issue 18): both presets widen PFT-DPW's closed-loop likelihood by the start
 # pose's observation noise; sweeps before issue 18 ran without (``--search observed_start=false``).
 # decoder_calibration (issue 18): both presets widen the PNP decoder's sd by the checkpoint's
@@ -46,6 +46,8 @@ ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates
 # tree with 2 N^0.25 outcomes per action node, so that belief nodes are revisited and NPT-DPW's
 # in-tree belief q(z | h + simulated pushes) is used; the rollout spans the tree's depth.
 LOOKAHEAD_DPW = ALG1_DPW.replace(max_depth=5, k_observation=2.0, alpha_observation=0.25, value_at_depth_limit=True)
+# rollout_model (issue 37): NPT-DPW's rollouts predict with the PNP's decoder in both;
+# ``--search rollout_model=distilled`` reads a narrower one distilled from it (`npdpw.models.distilled`).
 # fall_at_com (issue 27): off in both. Judging a particle planner's simulated fall by the
 # particle's COM, as the world does, changed nothing measurable in closed loop (lookahead, 1,000
 # simulations, seed 0, docs/fall_at_com_seed0: oracle falls +2.1 [-2.1, +6.3] points, PFT-DPW(30)

@@ -44,6 +44,8 @@ ROLLOUT_POLICIES = ("greedy", "random")
 LEAF_VALUES = ("none", "euclidean", "geodesic", "learned")
 # How NPT-DPW's tree reads the PNP's latent z (`PushProblem.npt_latent`).
 NPT_LATENTS = ("sample", "mean", "rollout_mean")
+# What NPT-DPW's rollout predicts pushes with (`PushProblem.rollout_model`).
+ROLLOUT_MODELS = ("model", "distilled")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -114,6 +116,12 @@ class PushProblem:
       value_net: the `npdpw.models.value.LeafValueNet` that ``leaf_value`` "learned" reads
         (`make_agent` gives NPT-DPW the run's ``value/pnp.npz``, the particle planners its
         ``value/supervised.npz``); None otherwise. Position goals only.
+      rollout_model: what NPT-DPW's rollout predicts its pushes with: "model" (the PNP's decoder,
+        every preset) or "distilled" (``rollout_net``, a narrower decoder distilled from it,
+        `npdpw.models.distilled`; issue 37). The tree's own outcomes stay the PNP's; the other
+        planners do not read it.
+      rollout_net: the `npdpw.models.distilled.RolloutDecoderNet` that ``rollout_model``
+        "distilled" reads (`make_agent` gives NPT-DPW the run's ``rollout_decoder/pnp.npz``).
       leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic
         assumes for the yaw error (> 0). Not a search preset's field: tables without a goal yaw
         never read it.
@@ -139,6 +147,8 @@ class PushProblem:
     npt_latent: str = "sample"
     fall_margin: float = 0.0
     value_net: Any = None
+    rollout_model: str = "model"
+    rollout_net: Any = None
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
@@ -146,7 +156,7 @@ class PushProblem:
         self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra,
                            self.leaf_value, self.leaf_speed, self.observed_start, self.decoder_calibration,
                            self.offset_fraction, self.fall_at_com, self.resample_particles, self.npt_latent,
-                           self.fall_margin)
+                           self.fall_margin, self.rollout_model)
         if self.action_dim not in ACTION_DIMS:
             raise ValueError(f"PushProblem.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
         object.__setattr__(self, "leaf_speed", float(self.leaf_speed))
@@ -163,6 +173,9 @@ class PushProblem:
             if self.table.pose_goal:
                 raise ValueError(f"PushProblem.leaf_value 'learned' reads position goals only; table "
                                  f"'{self.table.name}' has a goal yaw")
+        if self.rollout_model == "distilled" and self.rollout_net is None:
+            raise ValueError("PushProblem.rollout_model 'distilled' needs a rollout_net (train one: "
+                             "python train.py --preset rollout_decoder)")
 
     @property
     def symmetry(self) -> float:
@@ -175,7 +188,7 @@ class PushProblem:
     def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
                       leaf_speed=0.1, observed_start=False, decoder_calibration=False, offset_fraction=0.8,
                       fall_at_com=False, resample_particles=False, npt_latent="sample",
-                      fall_margin=0.0) -> None:
+                      fall_margin=0.0, rollout_model="model") -> None:
         """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
         if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
             raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
@@ -200,6 +213,8 @@ class PushProblem:
             raise ValueError(f"PushProblem.resample_particles must be true or false, got {resample_particles!r}")
         if npt_latent not in NPT_LATENTS:
             raise ValueError(f"PushProblem.npt_latent must be one of {NPT_LATENTS}, got {npt_latent!r}")
+        if rollout_model not in ROLLOUT_MODELS:
+            raise ValueError(f"PushProblem.rollout_model must be one of {ROLLOUT_MODELS}, got {rollout_model!r}")
         if (isinstance(fall_margin, bool) or not isinstance(fall_margin, (int, float))
                 or not 0.0 <= fall_margin < 0.1):
             raise ValueError(f"PushProblem.fall_margin must be a distance in [0, 0.1) m, got {fall_margin!r}")

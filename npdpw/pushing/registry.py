@@ -45,6 +45,9 @@ class Models(NamedTuple):
     # supervised model's (read by the particle planners) and the PNP's (NPT-DPW).
     value_sup: Any = None
     value_pnp: Any = None
+    # The run's distilled rollout decoder (`npdpw.models.distilled.RolloutDecoderNet`), if it has
+    # one (``rollout_decoder/pnp.npz``): what NPT-DPW's rollouts read with rollout_model "distilled".
+    rollout_pnp: Any = None
 
     @property
     def action_dim(self) -> int:
@@ -67,7 +70,8 @@ class Models(NamedTuple):
 def load_models(run: str | os.PathLike) -> Models:
     """The PNP, supervised model and training `SimConfig` of a training run folder (train.py's output),
     with its leaf value networks where it has them (``value/supervised.npz``, ``value/pnp.npz``:
-    `python train.py --preset value`).
+    `python train.py --preset value`) and its distilled rollout decoder (``rollout_decoder/pnp.npz``:
+    `python train.py --preset rollout_decoder`).
 
     Raises `npdpw.models.checkpoint.CheckpointError` (missing or mismatched files).
     """
@@ -78,11 +82,15 @@ def load_models(run: str | os.PathLike) -> Models:
         sim_cfg = SimConfig.from_dict(data_cfg["sim_config"]["sim"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{run}: data_config.json has no readable sim config ({e})") from None
+    from npdpw.models import distilled
     from npdpw.models import value as value_lib
 
     values = [value_lib.load_value(f) if os.path.isfile(f) else None
               for f in (value_lib.value_path(run, m) for m in ("supervised", "pnp"))]
-    return Models(pnp_lib.load_pnp(run), sup_lib.load_supervised(run), sim_cfg, pnp_lib.load_calibration(run), *values)
+    rollout_file = distilled.distilled_path(run)
+    rollout_pnp = distilled.load_distilled(rollout_file) if os.path.isfile(rollout_file) else None
+    return Models(pnp_lib.load_pnp(run), sup_lib.load_supervised(run), sim_cfg, pnp_lib.load_calibration(run), *values,
+                  rollout_pnp)
 
 
 PLANNERS = ("npt", "pft10", "pft30", "pft100", "oracle", "centred", "greedy", "random", "nptroot")
@@ -141,7 +149,7 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                leaf_speed: float = _UNSET, observed_start: bool = _UNSET, decoder_calibration: bool = _UNSET,
                fall_at_com: bool = _UNSET, resample_particles: bool = _UNSET,
                offset_fraction: float = _UNSET, npt_latent: str = _UNSET, fall_margin: float = _UNSET,
-               max_history: int = 10,
+               rollout_model: str = _UNSET, max_history: int = 10,
                filter_config: ParticleFilterConfig = ParticleFilterConfig()):
     """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
     ``oracle``, ``centred`` (the oracle's search with its one particle at COM (0, 0): a planner
@@ -165,7 +173,7 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                                    observed_start=observed_start, decoder_calibration=decoder_calibration,
                                    fall_at_com=fall_at_com, resample_particles=resample_particles,
                                    offset_fraction=offset_fraction, npt_latent=npt_latent,
-                                   fall_margin=fall_margin).items()
+                                   fall_margin=fall_margin, rollout_model=rollout_model).items()
              if v is not _UNSET}
     base = base_name(name)
     if base is not None and given.get("leaf_value") == "learned":
@@ -190,6 +198,13 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
         if rollout["value_net"] is None:
             raise ValueError(f"planner {name!r}: leaf_value 'learned' needs the run's leaf value network of the "
                              f"{kind} model (value/{kind}.npz; train it with python train.py --preset value)")
+    if rollout["rollout_model"] == "distilled" and name in ("npt", "nptroot"):
+        rollout["rollout_net"] = models.rollout_pnp
+        if models.rollout_pnp is None:
+            raise ValueError(f"planner {name!r}: rollout_model 'distilled' needs the run's distilled rollout decoder "
+                             "(rollout_decoder/pnp.npz; train it with python train.py --preset rollout_decoder)")
+    elif rollout["rollout_model"] == "distilled":
+        rollout["rollout_model"] = "model"  # no PNP rollout to replace: the particle planners and baselines
     problem = PushProblem(table, models.sim.com_range, discount=dpw.discount, action_dim=action_dim,
                           **rollout, **shapes)
 

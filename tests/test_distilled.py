@@ -1,0 +1,129 @@
+"""The distilled rollout decoder (issue 37): its decoder path, checkpoint, training and planning."""
+
+import dataclasses
+import json
+import math
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from npdpw import pushing
+from npdpw.models import checkpoint
+from npdpw.models import distilled
+from npdpw.models import pnp as pnp_lib
+from npdpw.models import value as value_lib
+from sim.tables import strip_table
+
+RUN = "checkpoints/default"
+TINY = distilled.DistillTrainConfig(hidden=(8,), steps=20, batch_size=64, pool=200, heldout=500)
+
+
+@pytest.fixture(scope="module")
+def models():
+    return pushing.load_models(RUN)
+
+
+def _teacher_as_student(pnp) -> distilled.RolloutDecoderNet:
+    """The PNP's own decoder MLP as a `RolloutDecoderNet`: the same function, so the student's
+    path must give the PNP's decode."""
+    kernels, biases = value_lib.weight_lists(pnp.params["decoder"])
+    cfg = distilled.DistilledConfig(hidden=tuple(k.shape[1] for k in kernels[:-1]), input_dim=kernels[0].shape[0],
+                                    min_outcome_std=pnp.config.min_outcome_std)
+    return distilled.RolloutDecoderNet(cfg, kernels, biases, value_lib.weights_fingerprint(kernels, biases))
+
+
+def test_the_student_path_is_the_pnp_decode_when_the_student_is_the_pnp_decoder(models):
+    """Inputs, output scaling and the closed-loop sd factor are the PNP's: with the PNP's own
+    decoder weights in the student's place, `distilled.decode_targets` is `pnp.decode_targets`."""
+    pnp = pnp_lib.with_std_scale(models.pnp, (1.1, 1.2, 1.3))
+    net = _teacher_as_student(pnp)
+    key = jax.random.key(3)
+    z = jax.random.normal(key, (4, 2, pnp.config.latent_dim))
+    actions = jax.random.uniform(jax.random.fold_in(key, 1), (4, 8, 1), minval=-math.pi, maxval=math.pi)
+    a, b = distilled.decode_targets(net, pnp, z, actions), pnp_lib.decode_targets(pnp, z, actions)
+    assert a.mean.shape == (4, 2, 8, 3)
+    np.testing.assert_allclose(a.mean, b.mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(a.std, b.std, rtol=1e-5, atol=1e-6)
+
+
+def test_the_shipped_decoder_is_within_the_pnps_own_spread(models):
+    """checkpoints/default/rollout_decoder (train.py --preset rollout_decoder): on held-out inputs
+    its mean is off the PNP's by well under the PNP's own predicted sd, its sd within 25% of the
+    PNP's for the middle 90%, at a quarter of the multiply-adds or fewer."""
+    with open(os.path.join(RUN, distilled.KIND, "metrics.json")) as f:
+        m = json.load(f)
+    assert models.rollout_pnp is not None and models.rollout_pnp.fingerprint == m["fingerprint"]
+    for comp in ("dx", "dy", "dyaw"):
+        h = m["heldout"][comp]
+        assert h["mean_rmse"] < 0.6 * h["teacher_std"], comp
+        lo, hi = h["std_ratio_p5_p95"]
+        assert 0.75 < lo and hi < 1.3, comp
+    assert 4 * m["multiply_adds"]["student"] <= m["multiply_adds"]["teacher"] * 1.05
+
+
+def test_checkpoint_round_trip_and_refusals(tmp_path, models):
+    net = _teacher_as_student(models.pnp)
+    path = tmp_path / "d.npz"
+    distilled.save_distilled(path, net)
+    back = distilled.load_distilled(path)
+    assert back == net and back.config == net.config
+    value_file = value_lib.value_path(RUN, "pnp")
+    with pytest.raises(checkpoint.CheckpointError, match="expected 'rollout_decoder'"):
+        distilled.load_distilled(value_file)
+
+
+def test_train_writes_refuses_and_plans(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    for name in ("data_config.json", "pnp", "supervised", "pushes.npz"):
+        src = os.path.join(RUN, name)
+        (shutil.copytree if os.path.isdir(src) else shutil.copy)(src, run / name)
+    models = pushing.load_models(str(run))
+    dpw = pushing.LOOKAHEAD_DPW.replace(num_simulations=16, time_budget=None, batch_size=8)
+    with pytest.raises(ValueError, match="train.py --preset rollout_decoder"):
+        pushing.make_agent("npt", strip_table(), models, dpw=dpw, rollout_model="distilled")
+    res = distilled.train_distilled(str(run), TINY, progress=False, log=lambda s: None)
+    assert os.path.isfile(res["out"]) and os.path.isfile(run / distilled.KIND / "metrics.json")
+    before = (run / distilled.KIND / "pnp.npz").read_bytes()
+    with pytest.raises(ValueError, match="--overwrite"):
+        distilled.train_distilled(str(run), TINY, progress=False, log=lambda s: None)
+    assert (run / distilled.KIND / "pnp.npz").read_bytes() == before  # nothing lost
+    models = pushing.load_models(str(run))
+    assert models.rollout_pnp.fingerprint == res["fingerprint"]
+
+    key = jax.random.key(0)
+    agent = pushing.make_agent("npt", strip_table(), models, dpw=dpw, rollout_model="distilled")
+    assert agent.problem.rollout_net == models.rollout_pnp
+    state = agent.reset(key, np.array([-0.75, 0.0, 0.0], np.float32))
+    decision = agent.act(key, state)
+    assert 0.0 <= float(decision.action) < 2 * math.pi and decision.num_simulations == 16
+    # The particle planners have no PNP rollout: the setting leaves them as they are.
+    pft = pushing.make_agent("pft10", strip_table(), models, dpw=dpw, rollout_model="distilled")
+    assert pft.problem.rollout_model == "model" and pft.problem.rollout_net is None
+
+
+def test_distilling_refuses_a_run_it_does_not_apply_to(tmp_path):
+    with pytest.raises(ValueError, match="single box"):
+        distilled.train_distilled("checkpoints/shapes4k", TINY, progress=False, log=lambda s: None)
+    assert not os.path.exists(distilled.distilled_path("checkpoints/shapes4k"))
+    with pytest.raises(ValueError, match="rollout_model must be one of"):
+        pushing.search_settings({"rollout_model": "tiny"})
+
+
+def test_a_folder_records_the_decoder_and_resumes_only_with_it(tmp_path, models):
+    from npdpw import experiment as ex
+    from npdpw.experiment.folder import FolderError, ResultsFolder, config_document
+
+    cfg = ex.preset("lookahead", planners=("npt",), trials=1, search={"rollout_model": "distilled"})
+    doc = config_document(cfg, models)
+    assert doc["rollout_decoder_fingerprint"] == models.rollout_pnp.fingerprint
+    folder = ResultsFolder(str(tmp_path / "f"))
+    folder.create(doc)
+    assert folder.check(doc) == []
+    other = dict(doc, rollout_decoder_fingerprint="0" * 16)
+    with pytest.raises(FolderError, match="rollout_decoder_fingerprint"):
+        folder.check(other)
