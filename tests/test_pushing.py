@@ -306,9 +306,10 @@ def _eq1(x, y):
     return -10.0 * d - 100.0 * (not on) + 10000.0 * (on and d <= 0.2)
 
 
+@pytest.mark.parametrize("draws", ["per_push", "batched"])
 @pytest.mark.parametrize("policy", ["greedy", "random"])
-def test_rollout_discounts_limits_steps_and_stops_at_terminal(policy):
-    problem = pushing.PushProblem(STRIP, rollout_depth=3, rollout_policy=policy, discount=0.8)
+def test_rollout_discounts_limits_steps_and_stops_at_terminal(policy, draws):
+    problem = pushing.PushProblem(STRIP, rollout_depth=3, rollout_policy=policy, discount=0.8, rollout_draws=draws)
     key = jax.random.key(0)
     run = jax.jit(lambda pose, steps: problem.rollout(key, pose, _forward, steps))
     start = jnp.array([-0.75, 0.0, 0.0], jnp.float32)
@@ -331,6 +332,32 @@ def test_rollout_discounts_limits_steps_and_stops_at_terminal(policy):
     assert float(run(jnp.array([0.75, 0.0, 0.0], jnp.float32), 3)) == 0.0
     assert float(run(jnp.array([0.0, 0.5, 0.0], jnp.float32), 3)) == 0.0
     assert float(pushing.PushProblem(STRIP, rollout_depth=0).rollout(key, start, _forward)) == 0.0
+
+
+def _along(pose, actions):
+    """A noisy model: a push moves the block 0.1 m along its world angle (sd 0.03 m)."""
+    a = (actions if actions.ndim == 1 else actions[:, 0]) - pose[2]
+    mean = 0.1 * jnp.stack([jnp.cos(a), jnp.sin(a), jnp.zeros_like(a)], -1)
+    return pnp_lib.Gaussian(mean, jnp.full_like(mean, 0.03))
+
+
+def test_batched_rollout_draws_are_the_same_distribution():
+    """``rollout_draws`` "batched" (issue 37) draws other random numbers from the same
+    distribution: over 2,048 keys the greedy rollout's mean return matches the per-push draws'
+    within 4 standard errors, with angles alone and with (angle, offset) actions."""
+    start = jnp.array([-0.75, 0.0, 0.3], jnp.float32)
+    keys = jax.random.split(jax.random.key(5), 2048)
+    for action_dim in (1, 2):
+        means = {}
+        for draws in ("per_push", "batched"):
+            problem = pushing.PushProblem(STRIP, rollout_depth=5, discount=0.8, action_dim=action_dim,
+                                          rollout_draws=draws)
+            ret = np.asarray(jax.jit(jax.vmap(lambda k: problem.rollout(k, start, _along)))(keys))
+            means[draws] = (ret.mean(), ret.std() / math.sqrt(len(ret)))
+        (a, sa), (b, sb) = means["per_push"], means["batched"]
+        assert abs(a - b) < 4 * math.hypot(sa, sb), (action_dim, means)
+    with pytest.raises(ValueError, match="rollout_draws must be one of"):
+        pushing.search_settings({"rollout_draws": "once"})
 
 
 @pytest.mark.parametrize("leaf", ["euclidean", "geodesic"])

@@ -454,6 +454,37 @@ def test_prepare_runs_once_before_a_nodes_first_expansion(batch):
     assert leaves and all(ready[h] == 0.0 for h in leaves)  # leaves never paid for it
 
 
+@pytest.mark.parametrize("batch", [1, 8])
+def test_prepare_at_2_leaves_a_nodes_first_expansion_unprepared(batch):
+    """``prepare_at`` 2 (issue 37): a node expands once with the belief it was made with and is
+    prepared before its second expansion, so the nodes expanded only once never pay for it."""
+    cfg = dict(batch_size=batch, num_simulations=160, k_action=1.0, k_observation=1.0,
+               alpha_observation=0.3, merge_repeated_observations=False)
+    res = make(PrepareToy(), prepare_at=2, **cfg).plan(None, jax.random.key(3), {**BELIEF, "ready": np.float32(0.0)})
+    tree = res.tree
+    a_parent, b_parent, reward = tree.a_parent, tree.b_parent, tree.b_reward
+    children = {}
+    for h in range(1, tree.num_belief_nodes):
+        children.setdefault(a_parent[b_parent[h]], []).append(h)
+    twice = [h for h, ch in children.items() if len(ch) >= 2]
+    assert twice and any(len(ch) == 1 for h, ch in children.items() if h != 0)
+    for h, ch in children.items():
+        got = [reward[c] for c in sorted(ch)]
+        if h == 0:  # the root is prepared before the search
+            assert got == [1.0] * len(ch)
+        elif len(ch) == 1:  # expanded once: never prepared
+            assert got == [0.0], h
+        elif batch == 1:  # the first expansion unprepared, prepared before the second
+            assert got == [0.0] + [1.0] * (len(ch) - 1), h
+        else:  # two expansions in one round's call are both its second's: prepared before both
+            assert got[1:] == [1.0] * (len(ch) - 1), h
+    assert res.num_prepared == 1 + sum(1 for h in twice if h != 0)
+    once = make(PrepareToy(), **cfg).plan(None, jax.random.key(3), {**BELIEF, "ready": np.float32(0.0)})
+    assert res.num_prepared < once.num_prepared
+    with pytest.raises(ValueError, match="prepare_at"):
+        make(PrepareToy(), prepare_at=0, **cfg)
+
+
 @pytest.mark.parametrize("budget", [dict(num_simulations=5), dict(num_simulations=5, pad_to_batch_size=True),
                                     dict(num_simulations=300), dict(time_budget=0.3)])
 def test_compile_covers_every_call_a_plan_makes_and_no_more(budget):

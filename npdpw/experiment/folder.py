@@ -19,10 +19,13 @@ class FolderError(ValueError):
 
 
 
+# DPWConfig fields added after folders were written, at the values that reproduce those folders.
+LEGACY_DPW = {"prepare_at": 1}
 # Rollout keywords added after folders were written, at the values that reproduce those folders.
 LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": False, "decoder_calibration": False,
                   "offset_fraction": 0.8, "fall_at_com": False, "resample_particles": False, "npt_latent": "sample",
-                  "fall_margin": 0.0, "rollout_model": "model"}
+                  "fall_margin": 0.0, "rollout_model": "model",
+                  "rollout_draws": "per_push"}
 
 
 def action_dim(config_doc: dict[str, Any]) -> int:
@@ -103,7 +106,7 @@ class ResultsFolder:
             # defaults changed means that day's defaults, which its config.json resolved.
             diff = _first_difference({k: v for k, v in theirs_exp.items() if k != "search"},
                                      {k: v for k, v in mine_exp.items() if k != "search"})
-            diff = diff or _first_difference(theirs["dpw"], config_doc["dpw"])
+            diff = diff or _first_difference({**LEGACY_DPW, **theirs["dpw"]}, config_doc["dpw"])
             theirs_rollout, mine_rollout = {**LEGACY_ROLLOUT, **theirs["rollout"]}, dict(config_doc["rollout"])
             if not any(_filters_real_pushes(p) for p in mine_exp.get("planners", ())):
                 for d in (theirs_rollout, mine_rollout):  # no planner reads it: the records do not depend on it

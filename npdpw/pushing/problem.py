@@ -44,6 +44,8 @@ ROLLOUT_POLICIES = ("greedy", "random")
 LEAF_VALUES = ("none", "euclidean", "geodesic", "learned")
 # How NPT-DPW's tree reads the PNP's latent z (`PushProblem.npt_latent`).
 NPT_LATENTS = ("sample", "mean", "rollout_mean")
+# How a rollout draws its random numbers (`PushProblem.rollout_draws`).
+ROLLOUT_DRAWS = ("per_push", "batched")
 # What NPT-DPW's rollout predicts pushes with (`PushProblem.rollout_model`).
 ROLLOUT_MODELS = ("model", "distilled")
 
@@ -122,6 +124,10 @@ class PushProblem:
         planners do not read it.
       rollout_net: the `npdpw.models.distilled.RolloutDecoderNet` that ``rollout_model``
         "distilled" reads (`make_agent` gives NPT-DPW the run's ``rollout_decoder/pnp.npz``).
+      rollout_draws: "per_push" (every preset: each rollout push splits its key and draws its
+        candidate actions and its outcome noise on its own) or "batched" (a rollout draws all its
+        pushes' candidates and noise in two calls before it starts: the same distribution, other
+        random numbers, fewer random-bit kernels; issue 37).
       leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic
         assumes for the yaw error (> 0). Not a search preset's field: tables without a goal yaw
         never read it.
@@ -149,6 +155,7 @@ class PushProblem:
     value_net: Any = None
     rollout_model: str = "model"
     rollout_net: Any = None
+    rollout_draws: str = "per_push"
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
@@ -156,7 +163,7 @@ class PushProblem:
         self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra,
                            self.leaf_value, self.leaf_speed, self.observed_start, self.decoder_calibration,
                            self.offset_fraction, self.fall_at_com, self.resample_particles, self.npt_latent,
-                           self.fall_margin, self.rollout_model)
+                           self.fall_margin, self.rollout_model, self.rollout_draws)
         if self.action_dim not in ACTION_DIMS:
             raise ValueError(f"PushProblem.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
         object.__setattr__(self, "leaf_speed", float(self.leaf_speed))
@@ -188,7 +195,7 @@ class PushProblem:
     def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
                       leaf_speed=0.1, observed_start=False, decoder_calibration=False, offset_fraction=0.8,
                       fall_at_com=False, resample_particles=False, npt_latent="sample",
-                      fall_margin=0.0, rollout_model="model") -> None:
+                      fall_margin=0.0, rollout_model="model", rollout_draws="per_push") -> None:
         """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
         if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
             raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
@@ -213,6 +220,8 @@ class PushProblem:
             raise ValueError(f"PushProblem.resample_particles must be true or false, got {resample_particles!r}")
         if npt_latent not in NPT_LATENTS:
             raise ValueError(f"PushProblem.npt_latent must be one of {NPT_LATENTS}, got {npt_latent!r}")
+        if rollout_draws not in ROLLOUT_DRAWS:
+            raise ValueError(f"PushProblem.rollout_draws must be one of {ROLLOUT_DRAWS}, got {rollout_draws!r}")
         if rollout_model not in ROLLOUT_MODELS:
             raise ValueError(f"PushProblem.rollout_model must be one of {ROLLOUT_MODELS}, got {rollout_model!r}")
         if (isinstance(fall_margin, bool) or not isinstance(fall_margin, (int, float))
@@ -276,9 +285,17 @@ class PushProblem:
         """
         if self.action_dim == 1:
             return self.random_angles(key, (*shape, 1))
+        angles, u = self.action_draws(key, shape)
+        return self.actions_from_draws(angles, u, yaw, outline)
+
+    def action_draws(self, key: jax.Array, shape: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
+        """The random numbers of 2-D `random_actions`: (angles uniform in [0, 2 pi), u uniform in
+        [-1, 1]), each [*shape], from two keys split from ``key``."""
         k_a, k_o = jax.random.split(key)
-        angles = self.random_angles(k_a, shape)
-        u = jax.random.uniform(k_o, shape, jnp.float32, -1.0, 1.0)
+        return self.random_angles(k_a, shape), jax.random.uniform(k_o, shape, jnp.float32, -1.0, 1.0)
+
+    def actions_from_draws(self, angles: jax.Array, u: jax.Array, yaw: jax.Array, outline=None) -> jax.Array:
+        """2-D world actions [*shape, 2] from `action_draws` at yaw ``yaw`` (`random_actions`)."""
         if outline is not None:
             lo, hi = offset_range(outline, angles - yaw)
             offsets = 0.5 * (lo + hi) + self.offset_fraction * u * 0.5 * (hi - lo)
@@ -360,13 +377,20 @@ class PushProblem:
         k = self.rollout_candidates if self.rollout_policy == "greedy" else 1
         use_leaf = self.leaf_value != "none"
 
+        batched = self.rollout_draws == "batched"
+
         def body(carry, xs):
             pose, ret, disc, live = carry
-            key, i = xs
+            if batched:  # this push's share of the draws made before the scan
+                draws, noise, i = xs
+            else:
+                key, i = xs
+                k_a, k_o = jax.random.split(key)
             active = live if steps is None else live & (i < steps)
-            k_a, k_o = jax.random.split(key)
             if self.action_dim == 1:
-                g = predict(pose, self.random_angles(k_a, (k,)))
+                g = predict(pose, draws if batched else self.random_angles(k_a, (k,)))
+            elif batched:
+                g = predict(pose, self.actions_from_draws(draws[0], draws[1], pose[2], outline))
             else:
                 g = predict(pose, self.random_actions(k_a, pose[2], (k,), outline))
             if k > 1:  # one-hot select (cheaper than a gather under vmap on CPU)
@@ -375,7 +399,9 @@ class PushProblem:
                 mean, std = pick @ g.mean, pick @ g.std
             else:
                 mean, std = g.mean[0], g.std[0]
-            new = compose(pose, mean + std * jax.random.normal(k_o, mean.shape, mean.dtype))
+            if not batched:
+                noise = jax.random.normal(k_o, mean.shape, mean.dtype)
+            new = compose(pose, mean + std * noise)
             ret = ret + jnp.where(active, disc * self.reward(new), 0.0)
             live = jnp.where(active, ~self.terminal(new), live)
             pose = jnp.where(active, new, pose)
@@ -383,7 +409,17 @@ class PushProblem:
             return (pose, ret, disc, live), None
 
         init = (pose, jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32), live0)
-        xs = (jax.random.split(key, self.rollout_depth), jnp.arange(self.rollout_depth))
+        n = self.rollout_depth
+        if batched:
+            k_a, k_o = jax.random.split(key)
+            if self.action_dim == 1:
+                draws = self.random_angles(k_a, (n, k))
+            else:
+                angles, u = self.action_draws(k_a, (n, k))
+                draws = jnp.stack([angles, u], axis=1)  # [n, 2, k]
+            xs = (draws, jax.random.normal(k_o, (n, 3), jnp.float32), jnp.arange(n))
+        else:
+            xs = (jax.random.split(key, n), jnp.arange(n))
         (end, ret, disc, live), _ = jax.lax.scan(body, init, xs, unroll=True)
         if use_leaf:  # where the rollout stopped short of a terminal pose: + gamma^pushes V(end)
             ret = ret + jnp.where(live, disc * self.leaf(end, hidden), 0.0)

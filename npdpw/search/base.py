@@ -160,6 +160,12 @@ class DPWConfig:
     # The root action a plan returns: "q" the highest Q (PFT-DPW, MCTS.jl), "visits" the most
     # completed simulations, ties broken by Q (the robust child; MuZero, mctx).
     final_action: str = "q"
+    # A belief node is prepared (`BeliefModel.prepare`: NPT-DPW's encoder) just before its
+    # ``prepare_at``-th expansion; until then it expands with the belief it was made with (for
+    # NPT-DPW its parent's q, without the one simulated push). 1: before its first (every sweep
+    # before issue 37). 2 leaves the nodes that one simulation goes on from and none comes back to
+    # unencoded: about 40% of the encoder calls of a 1 s lookahead plan.
+    prepare_at: int = 1
 
     def __post_init__(self):
         if self.num_simulations is None and self.time_budget is None:
@@ -197,6 +203,8 @@ class DPWConfig:
             _fail("batch_size", "an int >= 1", self.batch_size)
         if not (_is_int(self.num_proposed_actions) and self.num_proposed_actions >= 1):
             _fail("num_proposed_actions", "an int >= 1", self.num_proposed_actions)
+        if not (_is_int(self.prepare_at) and self.prepare_at >= 1):
+            _fail("prepare_at", "an int >= 1", self.prepare_at)
 
     def replace(self, **changes) -> "DPWConfig":
         return dataclasses.replace(self, **changes)

@@ -501,6 +501,8 @@ class _Search:
         self.beliefs = tree.beliefs
         self.model_time = prepare_time  # seconds inside model calls (dispatch + compute + transfer)
         self.prepared = [True]  # per belief node: BeliefModel.prepare has run on its stored belief
+        self.prepare_at = cfg.prepare_at
+        self.expanded = [0]  # per belief node: expansions from it so far (read with prepare_at > 1)
         self.propose_time = 0.0
 
         self.root_pool = root_pool = self.propose(0)
@@ -721,8 +723,14 @@ class _Search:
             aids += [aids[-1]] * (size - n)
         parents = [a_parent[a] for a in aids]
         t_call = _perf()
-        if prepare_fn is not None:  # nodes expanded for the first time: prepare them, once
-            todo_ids = sorted({p for p in parents if not prepared[p]})
+        if prepare_fn is not None:  # nodes expanded for the first (prepare_at-th) time: prepare them, once
+            if self.prepare_at == 1:
+                todo_ids = sorted({p for p in parents if not prepared[p]})
+            else:
+                expanded, at = self.expanded, self.prepare_at
+                for p in parents[:n]:
+                    expanded[p] += 1
+                todo_ids = sorted({p for p in parents[:n] if not prepared[p] and expanded[p] >= at})
             if todo_ids:
                 m = len(todo_ids)
                 ids = todo_ids + [todo_ids[-1]] * (_bucket(m, batch) - m)  # always a power of two
@@ -791,6 +799,7 @@ class _Search:
             h = len(b_visits)
             b_visits.append(0)
             prepared.append(unprepared)
+            self.expanded.append(0)
             b_info.append((a, dc, t, r, v, pool, j))  # _PARENT, _DEPTH, ... _POOLS, _ROW
             b_node.append(None)
             ch = a_children[a]
