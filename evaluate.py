@@ -233,7 +233,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "networks (value/*.npz, train.py --preset value; box models, position goals, tree planners), "
                         "with rollout_depth=0 in place of the rollout; rollout_model=distilled: NPT-DPW's rollouts predict "
                         "with the checkpoint's distilled decoder (rollout_decoder/pnp.npz, train.py --preset "
-                        "rollout_decoder; default model, the PNP's own); values are "
+                        "rollout_decoder; default model, the PNP's own) / rollout_draws (batched: a rollout's random "
+                        "numbers drawn at once; default per_push); prepare_at=2 encodes an NPT-DPW node at its second "
+                        "expansion; preset=lookahead_fast is the lookahead with those three; values are "
                         "JSON: numbers, true/false, null, or text; repeated --search options add up)")
     p.add_argument("--fall-test", choices=FALL_TESTS,
                    help="when the block fell off: com (default: its centre of mass left the table, so it tips over "

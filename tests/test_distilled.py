@@ -127,3 +127,14 @@ def test_a_folder_records_the_decoder_and_resumes_only_with_it(tmp_path, models)
     other = dict(doc, rollout_decoder_fingerprint="0" * 16)
     with pytest.raises(FolderError, match="rollout_decoder_fingerprint"):
         folder.check(other)
+
+
+def test_the_fast_preset_is_the_lookahead_with_three_levers():
+    """`--search preset=lookahead_fast` (issue 37) is the lookahead preset with prepare_at 2, the
+    distilled rollout decoder and batched rollout draws, and nothing else changed."""
+    dpw, rollout = pushing.search_settings({"preset": "lookahead_fast"})
+    base_dpw, base_rollout = pushing.search_settings({"preset": "lookahead"})
+    assert dpw == base_dpw.replace(prepare_at=2)
+    assert rollout == {**base_rollout, "rollout_model": "distilled", "rollout_draws": "batched"}
+    assert base_dpw.prepare_at == 1 and base_rollout["rollout_model"] == "model"
+    assert base_rollout["rollout_draws"] == "per_push"

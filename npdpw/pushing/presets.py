@@ -1,4 +1,4 @@
-"""The search settings of the pushing planners: two named sets, the paper's and the default.
+"""The search settings of the pushing planners: named sets, the paper's, the default and a faster one.
 
 Each preset is a `npdpw.search.DPWConfig` and the rollout keywords of
 `npdpw.pushing.make_agent` (`npdpw.pushing.PushProblem` fields). `make_agent` and
@@ -12,7 +12,7 @@ from typing import Any
 
 from npdpw.search import DPWConfig
 
-# Search settings of the pushing planners, two named sets (`SEARCH_PRESETS`), each a `DPWConfig`
+# Search settings of the pushing planners, named sets (`SEARCH_PRESETS`), each a `DPWConfig`
 # and the rollout keywords of `make_agent` (`PushProblem` fields).
 #
 # "alg1": the paper's Algorithm 1 (depth 3, gamma 0.8, a rollout to the depth limit and nothing
@@ -32,7 +32,7 @@ ALG1_DPW = DPWConfig(
 ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0,
                     leaf_value="none", leaf_speed=0.1, observed_start=True, decoder_calibration=True,
                     offset_fraction=0.8, fall_at_com=False, resample_particles=False, npt_latent="sample",
-                    fall_margin=0.0, rollout_model="model")
+                    fall_margin=0.0, rollout_model="model", rollout_draws="per_push")
 # observed_start (issue 18): both presets widen PFT-DPW's closed-loop likelihood by the start
 # pose's observation noise; sweeps before issue 18 ran without (``--search observed_start=false``).
 # decoder_calibration (issue 18): both presets widen the PNP decoder's sd by the checkpoint's
@@ -58,8 +58,17 @@ LOOKAHEAD_DPW = ALG1_DPW.replace(max_depth=5, k_observation=2.0, alpha_observati
 # preset's PFT-DPW; lookahead sweeps with PFT-DPW from before resume with
 # ``--search resample_particles=false``.
 LOOKAHEAD_ROLLOUT = {**ALG1_ROLLOUT, "rollout_depth": 5, "leaf_value": "geodesic", "resample_particles": True}
+# "lookahead_fast" (issue 37; docs/speed.md "Three cheaper simulations together"): the lookahead
+# search with NPT-DPW's simulations made cheaper by three levers: a node encoded at its second
+# expansion (prepare_at 2), the rollouts through the decoder distilled from the PNP (rollout_model
+# "distilled": the run needs rollout_decoder/pnp.npz, checkpoints/default has it), and a rollout's
+# random numbers drawn at once (rollout_draws "batched", which PFT-DPW's rollouts read too).
+# Opt-in: the default stays "lookahead".
+LOOKAHEAD_FAST_DPW = LOOKAHEAD_DPW.replace(prepare_at=2)
+LOOKAHEAD_FAST_ROLLOUT = {**LOOKAHEAD_ROLLOUT, "rollout_model": "distilled", "rollout_draws": "batched"}
 SEARCH_PRESETS: dict[str, tuple[DPWConfig, dict[str, Any]]] = {
-    "alg1": (ALG1_DPW, ALG1_ROLLOUT), "lookahead": (LOOKAHEAD_DPW, LOOKAHEAD_ROLLOUT)}
+    "alg1": (ALG1_DPW, ALG1_ROLLOUT), "lookahead": (LOOKAHEAD_DPW, LOOKAHEAD_ROLLOUT),
+    "lookahead_fast": (LOOKAHEAD_FAST_DPW, LOOKAHEAD_FAST_ROLLOUT)}
 DEFAULT_SEARCH = "lookahead"  # what `make_agent` and `search_settings` give without a preset
 DEFAULT_DPW, DEFAULT_ROLLOUT = SEARCH_PRESETS[DEFAULT_SEARCH]
 
