@@ -138,3 +138,23 @@ def test_the_fast_preset_is_the_lookahead_with_three_levers():
     assert rollout == {**base_rollout, "rollout_model": "distilled", "rollout_draws": "batched"}
     assert base_dpw.prepare_at == 1 and base_rollout["rollout_model"] == "model"
     assert base_rollout["rollout_draws"] == "per_push"
+
+
+def test_a_decoder_distilled_from_another_pnp_is_not_taken(tmp_path, models):
+    """A PNP retrained after its rollout decoder was distilled: load_models does not pair them,
+    and asking for the decoder says why in one line."""
+    run = tmp_path / "run"
+    run.mkdir()
+    for name in ("data_config.json", "pnp", "supervised"):
+        src = os.path.join(RUN, name)
+        (shutil.copytree if os.path.isdir(src) else shutil.copy)(src, run / name)
+    stale = dataclasses.replace(models.rollout_pnp, info={"training": {"pnp_fingerprint": "0" * 16}})
+    (run / distilled.KIND).mkdir()
+    distilled.save_distilled(distilled.distilled_path(run), stale)
+    loaded = pushing.load_models(str(run))
+    assert loaded.rollout_pnp is None and "another PNP" in loaded.rollout_pnp_note
+    assert distilled.mismatch(models.rollout_pnp, models.pnp, RUN) is None
+    dpw = pushing.LOOKAHEAD_DPW.replace(num_simulations=16, time_budget=None, batch_size=8)
+    with pytest.raises(ValueError, match="distilled from another PNP") as e:
+        pushing.make_agent("npt", strip_table(), loaded, dpw=dpw, rollout_model="distilled")
+    assert "\n" not in str(e.value)

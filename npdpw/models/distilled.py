@@ -106,6 +106,22 @@ def decode_targets(net: RolloutDecoderNet, pnp: pnp_lib.PNPInference, z: jax.Arr
     return g
 
 
+def mismatch(net: RolloutDecoderNet, pnp: pnp_lib.PNPInference, run: str | os.PathLike) -> str | None:
+    """Why ``net`` cannot stand in for the decoder of the PNP ``pnp`` of run folder ``run``: a
+    deterministic path, another input width, or another PNP file than it was distilled from
+    (its header's ``pnp_fingerprint``); None where it can."""
+    if pnp.config.deterministic_path:
+        return "the run's PNP has a deterministic path"
+    width = int(pnp.model().decoder.layers[0].in_features)
+    if net.config.input_dim != width:
+        return f"its input is {net.config.input_dim} wide, the PNP decoder's {width}"
+    recorded = net.info.get("training", {}).get("pnp_fingerprint")
+    actual = checkpoint.file_hash(checkpoint.resolve(run, "pnp"))
+    if recorded != actual:
+        return f"rollout_decoder/pnp.npz was distilled from another PNP ({recorded}, the run's is {actual})"
+    return None
+
+
 def from_params(config: DistilledConfig, params, info: dict | None = None) -> RolloutDecoderNet:
     kernels, biases = value_lib.weight_lists(params)
     return RolloutDecoderNet(config, kernels, biases, value_lib.weights_fingerprint(kernels, biases), dict(info or {}))

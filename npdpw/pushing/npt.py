@@ -4,7 +4,7 @@ history belief.
 `NPTBeliefModel` implements `npdpw.search.BeliefModel`; ``params`` is the PNP (`PNPInference`, or
 a `Conditioned` one). The belief is the history: `NPTBelief` keeps the pose, up to H (action,
 outcome) rows and q(z | history) from the PNP encoder, computed once per node (the search's
-``prepare`` hook, just before the node's first expansion). A step samples one z from the cached
+``prepare`` hook, just before the node's first expansion, or its ``DPWConfig.prepare_at``-th). A step samples one z from the cached
 q, one outcome from the decoder and appends the push to the history; the rollout uses the same z.
 `NPTRootBeliefModel` keeps the root's q at every depth (planner ``nptroot``). `NPTAgent` is the
 closed-loop agent; `npt_observe` the belief update on a real push, which the greedy baseline
@@ -76,7 +76,8 @@ class NPTBeliefModel:
     """`npdpw.search.BeliefModel` of NPT-DPW (Algorithm 1); ``params`` is a `PNPInference`.
 
     ``prepare`` encodes q(z | history) into a node's belief; the search runs it once per node,
-    just before the node's first expansion, so leaves (most nodes) never pay for the encoder.
+    just before the node's first expansion (``DPWConfig.prepare_at``: its k-th; until then it
+    keeps the q it was made with), so leaves (most nodes) never pay for the encoder.
     ``step`` draws one z from the parent's cached q, one outcome from the decoder, appends the
     push to the history, and rolls out with the same z. The PNP must not have a deterministic
     path (the step uses z alone, as Algorithm 1). Actions are world angles [B, 1], or (angle,

@@ -46,7 +46,7 @@ ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates
 # tree with 2 N^0.25 outcomes per action node, so that belief nodes are revisited and NPT-DPW's
 # in-tree belief q(z | h + simulated pushes) is used; the rollout spans the tree's depth.
 LOOKAHEAD_DPW = ALG1_DPW.replace(max_depth=5, k_observation=2.0, alpha_observation=0.25, value_at_depth_limit=True)
-# rollout_model (issue 37): NPT-DPW's rollouts predict with the PNP's decoder in both;
+# rollout_model (issue 37): NPT-DPW's rollouts predict with the PNP's decoder in alg1 and lookahead;
 # ``--search rollout_model=distilled`` reads a narrower one distilled from it (`npdpw.models.distilled`).
 # fall_at_com (issue 27): off in both. Judging a particle planner's simulated fall by the
 # particle's COM, as the world does, changed nothing measurable in closed loop (lookahead, 1,000
@@ -62,8 +62,8 @@ LOOKAHEAD_ROLLOUT = {**ALG1_ROLLOUT, "rollout_depth": 5, "leaf_value": "geodesic
 # search with NPT-DPW's simulations made cheaper by three levers: a node encoded at its second
 # expansion (prepare_at 2), the rollouts through the decoder distilled from the PNP (rollout_model
 # "distilled": the run needs rollout_decoder/pnp.npz, checkpoints/default has it), and a rollout's
-# random numbers drawn at once (rollout_draws "batched", which PFT-DPW's rollouts read too).
-# Opt-in: the default stays "lookahead".
+# random numbers drawn at once (rollout_draws "batched"). All three are NPT-DPW's alone: the
+# particle planners plan exactly as with "lookahead". Opt-in: the default stays "lookahead".
 LOOKAHEAD_FAST_DPW = LOOKAHEAD_DPW.replace(prepare_at=2)
 LOOKAHEAD_FAST_ROLLOUT = {**LOOKAHEAD_ROLLOUT, "rollout_model": "distilled", "rollout_draws": "batched"}
 SEARCH_PRESETS: dict[str, tuple[DPWConfig, dict[str, Any]]] = {

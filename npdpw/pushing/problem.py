@@ -119,15 +119,17 @@ class PushProblem:
         (`make_agent` gives NPT-DPW the run's ``value/pnp.npz``, the particle planners its
         ``value/supervised.npz``); None otherwise. Position goals only.
       rollout_model: what NPT-DPW's rollout predicts its pushes with: "model" (the PNP's decoder,
-        every preset) or "distilled" (``rollout_net``, a narrower decoder distilled from it,
+        every preset but lookahead_fast) or "distilled" (``rollout_net``, a narrower decoder distilled from it,
         `npdpw.models.distilled`; issue 37). The tree's own outcomes stay the PNP's; the other
         planners do not read it.
       rollout_net: the `npdpw.models.distilled.RolloutDecoderNet` that ``rollout_model``
         "distilled" reads (`make_agent` gives NPT-DPW the run's ``rollout_decoder/pnp.npz``).
-      rollout_draws: "per_push" (every preset: each rollout push splits its key and draws its
-        candidate actions and its outcome noise on its own) or "batched" (a rollout draws all its
-        pushes' candidates and noise in two calls before it starts: the same distribution, other
-        random numbers, fewer random-bit kernels; issue 37).
+      rollout_draws: how `rollout` draws its random numbers: "per_push" (every preset but
+        lookahead_fast: each push splits its key and draws its candidate actions and its outcome
+        noise on its own) or "batched" (all of them in two calls before the first push: the same
+        distribution, other random numbers, fewer random-bit kernels; issue 37). `rollout` is
+        NPT-DPW's (and the value training's); the particle planners roll out through
+        `npdpw.search.particles` and do not read it.
       leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic
         assumes for the yaw error (> 0). Not a search preset's field: tables without a goal yaw
         never read it.

@@ -46,8 +46,10 @@ class Models(NamedTuple):
     value_sup: Any = None
     value_pnp: Any = None
     # The run's distilled rollout decoder (`npdpw.models.distilled.RolloutDecoderNet`), if it has
-    # one (``rollout_decoder/pnp.npz``): what NPT-DPW's rollouts read with rollout_model "distilled".
+    # one (``rollout_decoder/pnp.npz``) distilled from its PNP: what NPT-DPW's rollouts read with
+    # rollout_model "distilled". ``rollout_pnp_note``: why a decoder file there was not taken.
     rollout_pnp: Any = None
+    rollout_pnp_note: str | None = None
 
     @property
     def action_dim(self) -> int:
@@ -87,10 +89,14 @@ def load_models(run: str | os.PathLike) -> Models:
 
     values = [value_lib.load_value(f) if os.path.isfile(f) else None
               for f in (value_lib.value_path(run, m) for m in ("supervised", "pnp"))]
+    pnp = pnp_lib.load_pnp(run)
     rollout_file = distilled.distilled_path(run)
     rollout_pnp = distilled.load_distilled(rollout_file) if os.path.isfile(rollout_file) else None
-    return Models(pnp_lib.load_pnp(run), sup_lib.load_supervised(run), sim_cfg, pnp_lib.load_calibration(run), *values,
-                  rollout_pnp)
+    note = None if rollout_pnp is None else distilled.mismatch(rollout_pnp, pnp, run)
+    if note is not None:
+        rollout_pnp = None
+    return Models(pnp, sup_lib.load_supervised(run), sim_cfg, pnp_lib.load_calibration(run), *values,
+                  rollout_pnp, note)
 
 
 PLANNERS = ("npt", "pft10", "pft30", "pft100", "oracle", "centred", "greedy", "random", "nptroot")
@@ -162,8 +168,8 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
     for models trained on contact offsets (``offset_fraction``: the share of the face's reach the
     offsets are sampled in); an object family with offsets is refused.
 
-    ``search`` names the search settings (`SEARCH_PRESETS`: "lookahead", the default, or "alg1",
-    the paper's Algorithm 1); ``dpw`` replaces its `DPWConfig` and the rollout keywords
+    ``search`` names the search settings (`SEARCH_PRESETS`: "lookahead", the default, "alg1",
+    the paper's Algorithm 1, or "lookahead_fast", NPT-DPW's cheaper simulations); ``dpw`` replaces its `DPWConfig` and the rollout keywords
     (`PushProblem`'s fields) its rollout. ``budget`` is the planning time per push [s] (overrides
     the budget of ``dpw``). Raises ValueError for an unknown name or a model the planner needs but lacks.
     """
@@ -202,8 +208,9 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
     if rollout["rollout_model"] == "distilled" and name in ("npt", "nptroot"):
         rollout["rollout_net"] = models.rollout_pnp
         if models.rollout_pnp is None:
-            raise ValueError(f"planner {name!r}: rollout_model 'distilled' needs the run's distilled rollout decoder "
-                             "(rollout_decoder/pnp.npz; train it with python train.py --preset rollout_decoder)")
+            why = f" ({models.rollout_pnp_note})" if models.rollout_pnp_note else ""
+            raise ValueError(f"planner {name!r}: rollout_model 'distilled' needs the run's distilled rollout decoder"
+                             f"{why}; train it with python train.py --preset rollout_decoder [--overwrite]")
     elif rollout["rollout_model"] == "distilled":
         rollout["rollout_model"] = "model"  # no PNP rollout to replace: the particle planners and baselines
     problem = PushProblem(table, models.sim.com_range, discount=dpw.discount, action_dim=action_dim,

@@ -95,10 +95,12 @@ class BeliefModel(Protocol):
 #       """Per-node work done once, lazily: B beliefs (leaves [B, ...]) -> the same structure."""
 #
 # The search runs ``prepare`` on the root before the search and on every other node just before
-# its first expansion as a parent (batched over the round, one jitted call), and stores the
-# result in place of the node's belief. So ``step`` may rely on prepared beliefs and
-# ``Transition.belief`` can defer expensive work (NPT-DPW: the encoder's q(z | history)) to the
-# few nodes that are ever expanded; in a 1 s search most nodes are leaves that never are.
+# its first expansion as a parent (its ``DPWConfig.prepare_at``-th with that setting above 1;
+# batched over the round, one jitted call), and stores the result in place of the node's belief.
+# So ``Transition.belief`` can defer expensive work (NPT-DPW: the encoder's q(z | history)) to the
+# few nodes that are ever expanded; in a 1 s search most nodes are leaves that never are. With
+# ``prepare_at`` 1 ``step`` may rely on prepared beliefs; above 1 it must also accept the
+# unprepared belief a ``step`` made (NPT-DPW's carries the q of its nearest prepared ancestor).
 # ``sample_actions`` may see unprepared beliefs.
 
 
@@ -162,8 +164,8 @@ class DPWConfig:
     final_action: str = "q"
     # A belief node is prepared (`BeliefModel.prepare`: NPT-DPW's encoder) just before its
     # ``prepare_at``-th expansion; until then it expands with the belief it was made with (for
-    # NPT-DPW its parent's q, without the one simulated push). 1: before its first (every sweep
-    # before issue 37). 2 leaves the nodes that one simulation goes on from and none comes back to
+    # NPT-DPW the q of its nearest prepared ancestor, without the pushes simulated since). 1:
+    # before its first (every preset but lookahead_fast, and every sweep before issue 37). 2 leaves the nodes that one simulation goes on from and none comes back to
     # unencoded: about 40% of the encoder calls of a 1 s lookahead plan.
     prepare_at: int = 1
 

@@ -712,7 +712,8 @@ class _Search:
 
     def generate(self) -> list[np.ndarray]:
         """o, r, b' <- G(b, a) for every expansion queued this round, in one batched model call
-        padded to a bucket size (parents expanded for the first time are prepared first).
+        padded to a bucket size (parents expanded for the first, or ``prepare_at``-th, time are
+        prepared first).
         Returns [observation [B, O], [3, B] reward / terminal / value, pool, *new leaves]."""
         (expansions, a_parent, beliefs, params, treedef, batch, buckets, prepare_fn, prepared,
          key) = self._generate_locals
