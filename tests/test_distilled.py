@@ -158,3 +158,27 @@ def test_a_decoder_distilled_from_another_pnp_is_not_taken(tmp_path, models):
     with pytest.raises(ValueError, match="distilled from another PNP") as e:
         pushing.make_agent("npt", strip_table(), loaded, dpw=dpw, rollout_model="distilled")
     assert "\n" not in str(e.value)
+
+
+def test_the_lookahead_presets_old_folders_resume_one_setting_away(tmp_path, models):
+    """The lookahead experiment plans NPT-DPW with lookahead_fast (issue 37): a folder of it from
+    before, with NPT-DPW, is refused naming prepare_at and resumes with preset=lookahead; one of
+    the particle planners alone resumes as it is (no lever reaches them)."""
+    from npdpw import experiment as ex
+    from npdpw.experiment.folder import FolderError, ResultsFolder, config_document
+
+    for planners, refused in ((("npt", "pft30"), True), (("pft30", "oracle"), False)):
+        old = config_document(ex.preset("lookahead", planners=planners, search={"preset": "lookahead"}), models)
+        for d in (old["dpw"], old["rollout"]):  # as written before the fields existed
+            for k in ("prepare_at", "rollout_model", "rollout_draws"):
+                d.pop(k, None)
+        folder = ResultsFolder(str(tmp_path / "_".join(planners)))
+        folder.create(old)
+        now = config_document(ex.preset("lookahead", planners=planners), models)
+        if refused:
+            with pytest.raises(FolderError, match="prepare_at: 2 here, 1 in the folder"):
+                folder.check(now)
+        else:
+            assert folder.check(now) == []
+        again = config_document(ex.preset("lookahead", planners=planners, search={"preset": "lookahead"}), models)
+        assert folder.check(again) == []

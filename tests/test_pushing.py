@@ -537,7 +537,10 @@ def test_search_presets_name_the_papers_algorithm_and_the_default():
     for name in ("quick", "paper", "family"):  # the paper's experiment keeps the paper's algorithm
         assert experiment.preset(name).search == {"preset": "alg1"}
         assert experiment.preset(name, search={"k_action": 2.0}).search == {"preset": "alg1", "k_action": 2.0}
-    assert experiment.preset("lookahead").search == {}
+    # issue 37: the lookahead experiment's NPT-DPW plans with the cheaper simulations; today's
+    # default search, under which its committed folders ran, is one setting away
+    assert experiment.preset("lookahead").search == {"preset": "lookahead_fast"}
+    assert experiment.preset("lookahead", search={"preset": "lookahead"}).search == {"preset": "lookahead"}
 
 
 @pytest.mark.parametrize("latent", ["sample", "mean", "rollout_mean"])

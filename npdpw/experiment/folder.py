@@ -60,6 +60,13 @@ def _reads_decoder(planner: str) -> bool:
     return (base_name(planner) or planner) in ("npt", "nptroot", "greedy")
 
 
+def _runs_npt_tree(planner: str) -> bool:
+    """Whether ``planner``'s records depend on ``prepare_at``, ``rollout_model`` and
+    ``rollout_draws`` (issue 37): NPT-DPW's tree search and its ablation; CEM over the NPT belief
+    neither expands nodes nor rolls out, and the particle planners roll out on their own."""
+    return planner in ("npt", "nptroot")
+
+
 def decoder_std_scale(config_doc: dict[str, Any]) -> list[float] | None:
     """The decoder sd factor a folder's PNP planners ran with: ``pnp_std_scale`` in config.json
     (None, or absent in a folder from before, means the decoder as trained)."""
@@ -106,8 +113,16 @@ class ResultsFolder:
             # defaults changed means that day's defaults, which its config.json resolved.
             diff = _first_difference({k: v for k, v in theirs_exp.items() if k != "search"},
                                      {k: v for k, v in mine_exp.items() if k != "search"})
-            diff = diff or _first_difference({**LEGACY_DPW, **theirs["dpw"]}, config_doc["dpw"])
+            theirs_dpw, mine_dpw = {**LEGACY_DPW, **theirs["dpw"]}, dict(config_doc["dpw"])
             theirs_rollout, mine_rollout = {**LEGACY_ROLLOUT, **theirs["rollout"]}, dict(config_doc["rollout"])
+            npt_tree = any(_runs_npt_tree(p) for p in mine_exp.get("planners", ()))
+            if not npt_tree:  # issue 37's levers reach NPT-DPW's tree and rollout only
+                for d in (theirs_dpw, mine_dpw):
+                    d.pop("prepare_at", None)
+                for d in (theirs_rollout, mine_rollout):
+                    d.pop("rollout_model", None)
+                    d.pop("rollout_draws", None)
+            diff = diff or _first_difference(theirs_dpw, mine_dpw)
             if not any(_filters_real_pushes(p) for p in mine_exp.get("planners", ())):
                 for d in (theirs_rollout, mine_rollout):  # no planner reads it: the records do not depend on it
                     d.pop("observed_start", None)
@@ -130,7 +145,8 @@ class ResultsFolder:
         if diff is None and theirs.get("value_fingerprint") != config_doc.get("value_fingerprint"):
             diff = (f"value_fingerprint (the leaf value network, leaf_value 'learned'): {config_doc.get('value_fingerprint')!r} "
                     f"here, {theirs.get('value_fingerprint')!r} in the folder")
-        if diff is None and theirs.get("rollout_decoder_fingerprint") != config_doc.get("rollout_decoder_fingerprint"):
+        if (diff is None and any(_runs_npt_tree(p) for p in config_doc["experiment"].get("planners", ()))
+                and theirs.get("rollout_decoder_fingerprint") != config_doc.get("rollout_decoder_fingerprint")):
             diff = (f"rollout_decoder_fingerprint (the distilled rollout decoder, rollout_model 'distilled'): "
                     f"{config_doc.get('rollout_decoder_fingerprint')!r} here, {theirs.get('rollout_decoder_fingerprint')!r} "
                     "in the folder")
