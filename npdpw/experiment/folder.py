@@ -108,6 +108,7 @@ class ResultsFolder:
             raise FolderError(f"{self.path} holds another experiment (action_dim, the push action: "
                               f"{action_dim(config_doc)} ({names.get(action_dim(config_doc), '?')}) here, {action_dim(theirs)} "
                               f"({names.get(action_dim(theirs), '?')}) in the folder); use another --out")
+        npt_tree = any(_runs_npt_tree(p) for p in mine_exp.get("planners", ()))
         if "dpw" in theirs and "rollout" in theirs:
             # The search settings that ran, not how they were named: {} in a folder from before the
             # defaults changed means that day's defaults, which its config.json resolved.
@@ -115,7 +116,6 @@ class ResultsFolder:
                                      {k: v for k, v in mine_exp.items() if k != "search"})
             theirs_dpw, mine_dpw = {**LEGACY_DPW, **theirs["dpw"]}, dict(config_doc["dpw"])
             theirs_rollout, mine_rollout = {**LEGACY_ROLLOUT, **theirs["rollout"]}, dict(config_doc["rollout"])
-            npt_tree = any(_runs_npt_tree(p) for p in mine_exp.get("planners", ()))
             if not npt_tree:  # issue 37's levers reach NPT-DPW's tree and rollout only
                 for d in (theirs_dpw, mine_dpw):
                     d.pop("prepare_at", None)
@@ -145,7 +145,7 @@ class ResultsFolder:
         if diff is None and theirs.get("value_fingerprint") != config_doc.get("value_fingerprint"):
             diff = (f"value_fingerprint (the leaf value network, leaf_value 'learned'): {config_doc.get('value_fingerprint')!r} "
                     f"here, {theirs.get('value_fingerprint')!r} in the folder")
-        if (diff is None and any(_runs_npt_tree(p) for p in config_doc["experiment"].get("planners", ()))
+        if (diff is None and npt_tree
                 and theirs.get("rollout_decoder_fingerprint") != config_doc.get("rollout_decoder_fingerprint")):
             diff = (f"rollout_decoder_fingerprint (the distilled rollout decoder, rollout_model 'distilled'): "
                     f"{config_doc.get('rollout_decoder_fingerprint')!r} here, {theirs.get('rollout_decoder_fingerprint')!r} "

@@ -381,28 +381,30 @@ class PushProblem:
 
         batched = self.rollout_draws == "batched"
 
+        def push_draws(xs, yaw):
+            """(candidate actions, outcome noise [3], push index) of one push at block yaw ``yaw``:
+            this push's share of the draws made before the scan, or drawn from its own key."""
+            if batched:
+                draws, noise, i = xs
+                acts = draws if self.action_dim == 1 else self.actions_from_draws(draws[0], draws[1], yaw, outline)
+                return acts, noise, i
+            key, i = xs
+            k_a, k_o = jax.random.split(key)
+            acts = (self.random_angles(k_a, (k,)) if self.action_dim == 1
+                    else self.random_actions(k_a, yaw, (k,), outline))
+            return acts, jax.random.normal(k_o, (pnp_lib.OUTCOME_DIM,), jnp.float32), i
+
         def body(carry, xs):
             pose, ret, disc, live = carry
-            if batched:  # this push's share of the draws made before the scan
-                draws, noise, i = xs
-            else:
-                key, i = xs
-                k_a, k_o = jax.random.split(key)
+            acts, noise, i = push_draws(xs, pose[2])
             active = live if steps is None else live & (i < steps)
-            if self.action_dim == 1:
-                g = predict(pose, draws if batched else self.random_angles(k_a, (k,)))
-            elif batched:
-                g = predict(pose, self.actions_from_draws(draws[0], draws[1], pose[2], outline))
-            else:
-                g = predict(pose, self.random_actions(k_a, pose[2], (k,), outline))
+            g = predict(pose, acts)
             if k > 1:  # one-hot select (cheaper than a gather under vmap on CPU)
                 score = self.greedy_score(compose(pose[None], g.mean), hidden=hidden)
                 pick = jax.nn.one_hot(jnp.argmax(score), k, dtype=g.mean.dtype)
                 mean, std = pick @ g.mean, pick @ g.std
             else:
                 mean, std = g.mean[0], g.std[0]
-            if not batched:
-                noise = jax.random.normal(k_o, mean.shape, mean.dtype)
             new = compose(pose, mean + std * noise)
             ret = ret + jnp.where(active, disc * self.reward(new), 0.0)
             live = jnp.where(active, ~self.terminal(new), live)

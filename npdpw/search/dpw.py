@@ -54,6 +54,7 @@ There are no jnp calls per node: per round one model dispatch and one np.asarray
 
 from __future__ import annotations
 
+import collections
 import functools
 import gc
 import math
@@ -502,7 +503,7 @@ class _Search:
         self.model_time = prepare_time  # seconds inside model calls (dispatch + compute + transfer)
         self.prepared = [True]  # per belief node: BeliefModel.prepare has run on its stored belief
         self.prepare_at = cfg.prepare_at
-        self.expanded = [0]  # per belief node: expansions from it so far (read with prepare_at > 1)
+        self.expanded = collections.Counter()  # expansions so far per unprepared node (prepare_at > 1)
         self.propose_time = 0.0
 
         self.root_pool = root_pool = self.propose(0)
@@ -800,7 +801,6 @@ class _Search:
             h = len(b_visits)
             b_visits.append(0)
             prepared.append(unprepared)
-            self.expanded.append(0)
             b_info.append((a, dc, t, r, v, pool, j))  # _PARENT, _DEPTH, ... _POOLS, _ROW
             b_node.append(None)
             ch = a_children[a]
