@@ -179,8 +179,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "0.5 1 2 3 5 10 s, 15 trials, about 45 min; family: the object family's checkpoints "
                         "(checkpoints/box_family), strip and ring, npt pft10 pft30 pft100 oracle greedy, paper budgets "
                         "1 and 5 s, 30 trials, about 25 min; all three plan with the paper's Algorithm 1, search "
-                        "preset alg1; lookahead: the default planners, search preset lookahead_fast (NPT-DPW's cheaper "
-                        "simulations; its folders from before issue 37 resume with --search preset=lookahead), on strip, ring and "
+                        "preset alg1; lookahead: the default planners, search preset lookahead_fast2 (cheaper "
+                        "simulations; its folders from before issue 37 resume with --search preset=lookahead, those of "
+                        "lookahead_fast with --search preset=lookahead_fast), on strip, ring and "
                         "sim/tables_json/bend.json, npt pft30 oracle greedy, 1000 simulations per push in the "
                         "MuJoCo C world, 16 trials, about 3 min; offset: the action (angle, contact offset), the "
                         "models of checkpoints/offset (train.py --preset offset), open strip ring bend, oracle npt "
@@ -236,7 +237,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "with the checkpoint's distilled decoder (rollout_decoder/pnp.npz, train.py --preset "
                         "rollout_decoder; default model, the PNP's own) / rollout_draws (batched: a rollout's random "
                         "numbers drawn at once; default per_push); prepare_at=2 encodes an NPT-DPW node at its second "
-                        "expansion; preset=lookahead_fast is the lookahead with those three; values are "
+                        "expansion; preset=lookahead_fast is the lookahead with those three; npt_history=8: NPT-DPW's tree "
+                        "beliefs hold 8 history slots while a trial's real pushes and the tree's depth fit (default 0: "
+                        "all); preset=lookahead_fast2 is lookahead_fast with prepare_at=3 rollout_candidates=4 "
+                        "npt_history=8, the lookahead experiment's; values are "
                         "JSON: numbers, true/false, null, or text; repeated --search options add up)")
     p.add_argument("--fall-test", choices=FALL_TESTS,
                    help="when the block fell off: com (default: its centre of mass left the table, so it tips over "

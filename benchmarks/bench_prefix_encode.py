@@ -6,8 +6,8 @@ much faster is it? (issue 29's dropped idea, docs/speed.md "What a model call sp
 
 Exactness: for each run's PNP, histories of capacity 15 whose real rows fill at most w slots are
 encoded at the full width and at width w (each width its own jitted call), over ``--seeds`` seeds x
-batches 1, 2, 16, 64; prints how many batches differ in any bit, per w in 6-14. Speed (first run
-only): the full width against w = 8 at 16 and 64 nodes with 5 pushes each, best of 7 x 40 calls.
+batches 1, 2, 3, 4, 8, 16, 32, 64 (the search's prepare buckets, and 3); prints how many
+batches differ in any bit, per w in 6-14. Speed (first run only): the full width against w = 8 at 16 and 64 nodes with 5 pushes each, best of 7 x 40 calls.
 The machine should be quiet for the speed part.
 """
 
@@ -21,6 +21,9 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 CAPACITY = 15  # the NPT-DPW agent's default: 10 real pushes + the tree's depth 5
+# Batches of the exactness check: until issue 37 only 1, 2, 16 and 64, which hid that at 3-8
+# nodes width 8 is not the full width bit for bit (npt_history, docs/speed.md).
+BATCHES = (1, 2, 3, 4, 8, 16, 32, 64)
 
 
 def main(argv=None) -> int:
@@ -51,7 +54,7 @@ def main(argv=None) -> int:
         total = 0
         for seed in range(args.seeds):
             rng = np.random.default_rng(seed)
-            for b in (1, 2, 16, 64):
+            for b in BATCHES:
                 hist = (rng.normal(size=(b, CAPACITY, a + 3)) * ([1.0] * a + [0.02, 0.02, 0.1])).astype(np.float32)
                 total += 1
                 for w in widths:

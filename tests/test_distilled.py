@@ -140,6 +140,16 @@ def test_the_fast_preset_is_the_lookahead_with_three_levers():
     assert base_rollout["rollout_draws"] == "per_push"
 
 
+def test_the_fast2_preset_is_the_fast_one_with_three_more_levers():
+    """`--search preset=lookahead_fast2` (issue 37) is lookahead_fast with prepare_at 3, 4 rollout
+    candidates and the tree's history cut to 8 slots, and nothing else changed."""
+    dpw, rollout = pushing.search_settings({"preset": "lookahead_fast2"})
+    fast_dpw, fast_rollout = pushing.search_settings({"preset": "lookahead_fast"})
+    assert dpw == fast_dpw.replace(prepare_at=3)
+    assert rollout == {**fast_rollout, "rollout_candidates": 4, "npt_history": 8}
+    assert fast_rollout["rollout_candidates"] == 8 and fast_rollout["npt_history"] == 0
+
+
 def test_a_decoder_distilled_from_another_pnp_is_not_taken(tmp_path, models):
     """A PNP retrained after its rollout decoder was distilled: load_models does not pair them,
     and asking for the decoder says why in one line."""
@@ -161,24 +171,25 @@ def test_a_decoder_distilled_from_another_pnp_is_not_taken(tmp_path, models):
 
 
 def test_the_lookahead_presets_old_folders_resume_one_setting_away(tmp_path, models):
-    """The lookahead experiment plans NPT-DPW with lookahead_fast (issue 37): a folder of it from
-    before, with NPT-DPW, is refused naming prepare_at and resumes with preset=lookahead; one of
-    the particle planners alone resumes as it is (no lever reaches them)."""
+    """The lookahead experiment plans with lookahead_fast2 (issue 37): a folder of it from before
+    issue 37 is refused naming the first setting that differs (prepare_at with NPT-DPW; the
+    particle planners' rollout_candidates, the one lever that reaches them) and resumes with
+    preset=lookahead; one of lookahead_fast resumes with preset=lookahead_fast."""
     from npdpw import experiment as ex
     from npdpw.experiment.folder import FolderError, ResultsFolder, config_document
 
-    for planners, refused in ((("npt", "pft30"), True), (("pft30", "oracle"), False)):
-        old = config_document(ex.preset("lookahead", planners=planners, search={"preset": "lookahead"}), models)
+    cases = ((("npt", "pft30"), "lookahead", "prepare_at: 3 here, 1 in the folder"),
+             (("pft30", "oracle"), "lookahead", "rollout_candidates: 4 here, 8 in the folder"),
+             (("npt",), "lookahead_fast", "prepare_at: 3 here, 2 in the folder"))
+    for planners, search, refusal in cases:
+        old = config_document(ex.preset("lookahead", planners=planners, search={"preset": search}), models)
         for d in (old["dpw"], old["rollout"]):  # as written before the fields existed
-            for k in ("prepare_at", "rollout_model", "rollout_draws"):
+            for k in ("npt_history",) + (("prepare_at", "rollout_model", "rollout_draws") if search == "lookahead" else ()):
                 d.pop(k, None)
-        folder = ResultsFolder(str(tmp_path / "_".join(planners)))
+        folder = ResultsFolder(str(tmp_path / f"{search}_{'_'.join(planners)}"))
         folder.create(old)
         now = config_document(ex.preset("lookahead", planners=planners), models)
-        if refused:
-            with pytest.raises(FolderError, match="prepare_at: 2 here, 1 in the folder"):
-                folder.check(now)
-        else:
-            assert folder.check(now) == []
-        again = config_document(ex.preset("lookahead", planners=planners, search={"preset": "lookahead"}), models)
+        with pytest.raises(FolderError, match=refusal):
+            folder.check(now)
+        again = config_document(ex.preset("lookahead", planners=planners, search={"preset": search}), models)
         assert folder.check(again) == []

@@ -537,9 +537,9 @@ def test_search_presets_name_the_papers_algorithm_and_the_default():
     for name in ("quick", "paper", "family"):  # the paper's experiment keeps the paper's algorithm
         assert experiment.preset(name).search == {"preset": "alg1"}
         assert experiment.preset(name, search={"k_action": 2.0}).search == {"preset": "alg1", "k_action": 2.0}
-    # issue 37: the lookahead experiment's NPT-DPW plans with the cheaper simulations; today's
-    # default search, under which its committed folders ran, is one setting away
-    assert experiment.preset("lookahead").search == {"preset": "lookahead_fast"}
+    # issue 37: the lookahead experiment plans with the cheaper simulations; the default search,
+    # under which its committed folders ran, is one setting away
+    assert experiment.preset("lookahead").search == {"preset": "lookahead_fast2"}
     assert experiment.preset("lookahead", search={"preset": "lookahead"}).search == {"preset": "lookahead"}
 
 
@@ -583,3 +583,25 @@ def test_fall_margin_counts_a_centre_near_the_edge_as_fallen():
     for bad in (-0.01, 0.2, True, "1"):
         with pytest.raises(ValueError, match="fall_margin"):
             pushing.PushProblem(table, fall_margin=bad)
+
+
+def test_npt_history_cuts_the_tree_beliefs_of_a_trials_first_pushes(models, table, npt):
+    """``npt_history`` 8 (issue 37): while the root's real pushes plus the tree's depth (5) fit
+    in 8 slots the tree grows from a belief cut to 8, later from the agent's 15; the search it
+    builds is the full width's, the values equal but for the encoder's last bits."""
+    agent = pushing.make_agent("npt", table, models, dpw=DPW, npt_history=8)
+    assert agent.tree_width == 8 and npt.tree_width == npt.capacity == 15
+    belief = agent.reset(None, np.array(table.start, np.float32))
+    widths = []
+    for i in range(5):
+        widths.append(agent.tree_belief(belief).history.shape[0])
+        belief = agent.observe(None, belief, 0.5 * i, np.array([0.01 * (i + 1), 0.0, 0.0], np.float32))
+    assert widths == [8, 8, 8, 8, 15]  # 3 real pushes + 5 fit in 8; 4 + 5 do not
+    start = agent.reset(None, np.array(table.start, np.float32))
+    cut = agent.act(jax.random.key(3), start).plan
+    full = npt.act(jax.random.key(3), npt.reset(None, np.array(table.start, np.float32))).plan
+    assert cut.tree.belief(0).history.shape == (8, 4) and full.tree.belief(0).history.shape == (15, 4)
+    assert cut.stats == full.stats and np.array_equal(cut.root_n, full.root_n)
+    np.testing.assert_allclose(cut.root_q, full.root_q, rtol=1e-4)
+    with pytest.raises(ValueError, match="npt_history must be an int >= 0"):
+        pushing.search_settings({"npt_history": -1})

@@ -187,9 +187,12 @@ class ExperimentConfig:
 # paper's Algorithm 1 (`npdpw.pushing.SEARCH_PRESETS` "alg1"), so the reproduction stays one;
 # lookahead runs the default planners at 1,000 simulations per push in the MuJoCo C world on strip,
 # ring and the bend, 16 blocks per table (about 3 minutes on 2 cores), with the search
-# "lookahead_fast" (issue 37: NPT-DPW's simulations 1.56x cheaper, judged on seed 0 at 1,000
-# simulations and at 0.1 s; the particle planners plan exactly as with "lookahead", issue 17's).
-# Its folders from before issue 37 resume with ``--search preset=lookahead``.
+# "lookahead_fast2" (issue 37, docs/speed.md: NPT-DPW's simulations about 2.3x cheaper than under
+# "lookahead", PFT-DPW's rollouts 4 candidates a step, not 8; judged on seed 0 at 1,000
+# simulations for npt, pft30 and the oracle, and for NPT-DPW at 0.1 s). Its folders from before
+# issue 37 resume with ``--search preset=lookahead``, those of "lookahead_fast" (issue 37's first
+# step; the particle planners plan there exactly as with "lookahead") with
+# ``--search preset=lookahead_fast``.
 # quick: the README's main job, about 3 minutes on the 2-core CPU with a warm compilation cache
 # (measured; docs/experiment.md): paper-equivalent budgets in the C world, so the paired intervals
 # mean something. paper: the paper's tables, planners (and the oracle and greedy as ceiling and
@@ -239,7 +242,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                    search=ALG1),
     "lookahead": dict(tables=("strip", "ring", BEND_TABLE), planners=("npt", "pft30", "oracle", "greedy"),
                       budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
-                      search={"preset": "lookahead_fast"}),
+                      search={"preset": "lookahead_fast2"}),
     "offset": dict(tables=("open", "strip", "ring", BEND_TABLE),
                    planners=("oracle", "npt", "pft30", "pft100", "centred", "greedy"),
                    budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",

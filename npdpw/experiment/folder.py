@@ -25,7 +25,7 @@ LEGACY_DPW = {"prepare_at": 1}
 LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": False, "decoder_calibration": False,
                   "offset_fraction": 0.8, "fall_at_com": False, "resample_particles": False, "npt_latent": "sample",
                   "fall_margin": 0.0, "rollout_model": "model",
-                  "rollout_draws": "per_push"}
+                  "rollout_draws": "per_push", "npt_history": 0}
 
 
 def action_dim(config_doc: dict[str, Any]) -> int:
@@ -61,8 +61,8 @@ def _reads_decoder(planner: str) -> bool:
 
 
 def _runs_npt_tree(planner: str) -> bool:
-    """Whether ``planner``'s records depend on ``prepare_at``, ``rollout_model`` and
-    ``rollout_draws`` (issue 37): NPT-DPW's tree search and its ablation; CEM over the NPT belief
+    """Whether ``planner``'s records depend on ``prepare_at``, ``rollout_model``, ``rollout_draws``
+    and ``npt_history`` (issue 37): NPT-DPW's tree search and its ablation; CEM over the NPT belief
     neither expands nodes nor rolls out, and the particle planners roll out on their own."""
     return planner in ("npt", "nptroot")
 
@@ -122,6 +122,7 @@ class ResultsFolder:
                 for d in (theirs_rollout, mine_rollout):
                     d.pop("rollout_model", None)
                     d.pop("rollout_draws", None)
+                    d.pop("npt_history", None)
             diff = diff or _first_difference(theirs_dpw, mine_dpw)
             if not any(_filters_real_pushes(p) for p in mine_exp.get("planners", ())):
                 for d in (theirs_rollout, mine_rollout):  # no planner reads it: the records do not depend on it

@@ -18,6 +18,7 @@ import functools
 from typing import NamedTuple
 
 import jax
+import numpy as np
 import jax.numpy as jnp
 
 from npdpw.models import distilled
@@ -183,7 +184,25 @@ class NPTAgent:
         belief = empty_belief(self.params, pose, self.capacity)
         if self.precompile and not self._compiled:
             self.planner.compile(self.params, belief, planner_key(None))
+            if self.tree_width < self.capacity:  # the narrower tree beliefs of a trial's first pushes
+                self.planner.compile(self.params, self.tree_belief(belief), planner_key(None))
             self._compiled = True
+        return belief
+
+    @property
+    def tree_width(self) -> int:
+        """History slots of the tree's beliefs while the root's pushes and the tree's depth fit
+        (`PushProblem.npt_history`; the full ``capacity`` when 0 or not smaller)."""
+        w = self.problem.npt_history
+        return w if 0 < w < self.capacity else self.capacity
+
+    def tree_belief(self, belief: NPTBelief) -> NPTBelief:
+        """The root belief the tree grows from: ``belief`` cut to `tree_width` history slots when
+        its real pushes plus the tree's depth fit in them (a trial's first pushes), else itself.
+        The cut slots are empty, so only the encoder's padding shrinks."""
+        w = self.tree_width
+        if w < self.capacity and int(np.sum(np.asarray(belief.mask))) + self.config.max_depth <= w:
+            return belief._replace(history=belief.history[:w], mask=belief.mask[:w])
         return belief
 
     @property
@@ -191,7 +210,7 @@ class NPTAgent:
         return self.problem.action_dim
 
     def act(self, key, belief: NPTBelief) -> Decision:
-        res = self.planner.plan(self.params, planner_key(key), belief)
+        res = self.planner.plan(self.params, planner_key(key), self.tree_belief(belief))
         return to_decision(res.action, res.num_simulations, res.elapsed, res)
 
     def observe(self, key, belief: NPTBelief, action: float, pose, offset: float = 0.0) -> NPTBelief:

@@ -32,7 +32,7 @@ ALG1_DPW = DPWConfig(
 ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0,
                     leaf_value="none", leaf_speed=0.1, observed_start=True, decoder_calibration=True,
                     offset_fraction=0.8, fall_at_com=False, resample_particles=False, npt_latent="sample",
-                    fall_margin=0.0, rollout_model="model", rollout_draws="per_push")
+                    fall_margin=0.0, rollout_model="model", rollout_draws="per_push", npt_history=0)
 # observed_start (issue 18): both presets widen PFT-DPW's closed-loop likelihood by the start
 # pose's observation noise; sweeps before issue 18 ran without (``--search observed_start=false``).
 # decoder_calibration (issue 18): both presets widen the PNP decoder's sd by the checkpoint's
@@ -66,9 +66,16 @@ LOOKAHEAD_ROLLOUT = {**ALG1_ROLLOUT, "rollout_depth": 5, "leaf_value": "geodesic
 # particle planners plan exactly as with "lookahead". Opt-in: the default stays "lookahead".
 LOOKAHEAD_FAST_DPW = LOOKAHEAD_DPW.replace(prepare_at=2)
 LOOKAHEAD_FAST_ROLLOUT = {**LOOKAHEAD_ROLLOUT, "rollout_model": "distilled", "rollout_draws": "batched"}
+# "lookahead_fast2" (issue 37; docs/speed.md "Cheaper again"): lookahead_fast with a node encoded
+# at its third expansion (prepare_at 3), rollouts that score 4 candidate pushes, not 8, at each
+# step (rollout_candidates 4: the one lever here that reaches the particle planners' rollouts
+# too), and the tree's beliefs cut to 8 history slots in a trial's first pushes (npt_history 8).
+LOOKAHEAD_FAST2_DPW = LOOKAHEAD_FAST_DPW.replace(prepare_at=3)
+LOOKAHEAD_FAST2_ROLLOUT = {**LOOKAHEAD_FAST_ROLLOUT, "rollout_candidates": 4, "npt_history": 8}
 SEARCH_PRESETS: dict[str, tuple[DPWConfig, dict[str, Any]]] = {
     "alg1": (ALG1_DPW, ALG1_ROLLOUT), "lookahead": (LOOKAHEAD_DPW, LOOKAHEAD_ROLLOUT),
-    "lookahead_fast": (LOOKAHEAD_FAST_DPW, LOOKAHEAD_FAST_ROLLOUT)}
+    "lookahead_fast": (LOOKAHEAD_FAST_DPW, LOOKAHEAD_FAST_ROLLOUT),
+    "lookahead_fast2": (LOOKAHEAD_FAST2_DPW, LOOKAHEAD_FAST2_ROLLOUT)}
 DEFAULT_SEARCH = "lookahead"  # what `make_agent` and `search_settings` give without a preset
 DEFAULT_DPW, DEFAULT_ROLLOUT = SEARCH_PRESETS[DEFAULT_SEARCH]
 

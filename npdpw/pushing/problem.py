@@ -119,17 +119,23 @@ class PushProblem:
         (`make_agent` gives NPT-DPW the run's ``value/pnp.npz``, the particle planners its
         ``value/supervised.npz``); None otherwise. Position goals only.
       rollout_model: what NPT-DPW's rollout predicts its pushes with: "model" (the PNP's decoder,
-        every preset but lookahead_fast) or "distilled" (``rollout_net``, a narrower decoder distilled from it,
+        the presets but lookahead_fast and lookahead_fast2) or "distilled" (``rollout_net``, a narrower decoder distilled from it,
         `npdpw.models.distilled`; issue 37). The tree's own outcomes stay the PNP's; the other
         planners do not read it.
       rollout_net: the `npdpw.models.distilled.RolloutDecoderNet` that ``rollout_model``
         "distilled" reads (`make_agent` gives NPT-DPW the run's ``rollout_decoder/pnp.npz``).
       rollout_draws: how `rollout` draws its random numbers: "per_push" (every preset but
-        lookahead_fast: each push splits its key and draws its candidate actions and its outcome
+        lookahead_fast and lookahead_fast2: each push splits its key and draws its candidate actions and its outcome
         noise on its own) or "batched" (all of them in two calls before the first push: the same
         distribution, other random numbers, fewer random-bit kernels; issue 37). `rollout` is
         NPT-DPW's (and the value training's); the particle planners roll out through
         `npdpw.search.particles` and do not read it.
+      npt_history: the history slots of the beliefs NPT-DPW's tree holds while the root's real
+        pushes plus the tree's depth fit in them (0, every preset but lookahead_fast2: the agent's
+        full capacity, ``max_history`` + the tree's depth, 15 in the lookahead presets). The encoder
+        then reads 8 slots, not 15, in a trial's first pushes (issue 37). Not bit for bit: at 3-8
+        nodes a call the encoder's matmuls round differently over 8 slots than over 15 (q's last
+        bits). Read by `NPTAgent` alone.
       leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic
         assumes for the yaw error (> 0). Not a search preset's field: tables without a goal yaw
         never read it.
@@ -158,6 +164,7 @@ class PushProblem:
     rollout_model: str = "model"
     rollout_net: Any = None
     rollout_draws: str = "per_push"
+    npt_history: int = 0
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
@@ -165,7 +172,7 @@ class PushProblem:
         self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra,
                            self.leaf_value, self.leaf_speed, self.observed_start, self.decoder_calibration,
                            self.offset_fraction, self.fall_at_com, self.resample_particles, self.npt_latent,
-                           self.fall_margin, self.rollout_model, self.rollout_draws)
+                           self.fall_margin, self.rollout_model, self.rollout_draws, self.npt_history)
         if self.action_dim not in ACTION_DIMS:
             raise ValueError(f"PushProblem.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
         object.__setattr__(self, "leaf_speed", float(self.leaf_speed))
@@ -197,7 +204,7 @@ class PushProblem:
     def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
                       leaf_speed=0.1, observed_start=False, decoder_calibration=False, offset_fraction=0.8,
                       fall_at_com=False, resample_particles=False, npt_latent="sample",
-                      fall_margin=0.0, rollout_model="model", rollout_draws="per_push") -> None:
+                      fall_margin=0.0, rollout_model="model", rollout_draws="per_push", npt_history=0) -> None:
         """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
         if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
             raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
@@ -224,6 +231,8 @@ class PushProblem:
             raise ValueError(f"PushProblem.npt_latent must be one of {NPT_LATENTS}, got {npt_latent!r}")
         if rollout_draws not in ROLLOUT_DRAWS:
             raise ValueError(f"PushProblem.rollout_draws must be one of {ROLLOUT_DRAWS}, got {rollout_draws!r}")
+        if isinstance(npt_history, bool) or not isinstance(npt_history, int) or npt_history < 0:
+            raise ValueError(f"PushProblem.npt_history must be an int >= 0 (history slots; 0: all), got {npt_history!r}")
         if rollout_model not in ROLLOUT_MODELS:
             raise ValueError(f"PushProblem.rollout_model must be one of {ROLLOUT_MODELS}, got {rollout_model!r}")
         if (isinstance(fall_margin, bool) or not isinstance(fall_margin, (int, float))

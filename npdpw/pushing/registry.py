@@ -155,7 +155,7 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                leaf_speed: float = _UNSET, observed_start: bool = _UNSET, decoder_calibration: bool = _UNSET,
                fall_at_com: bool = _UNSET, resample_particles: bool = _UNSET,
                offset_fraction: float = _UNSET, npt_latent: str = _UNSET, fall_margin: float = _UNSET,
-               rollout_model: str = _UNSET, rollout_draws: str = _UNSET, max_history: int = 10,
+               rollout_model: str = _UNSET, rollout_draws: str = _UNSET, npt_history: int = _UNSET, max_history: int = 10,
                filter_config: ParticleFilterConfig = ParticleFilterConfig()):
     """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
     ``oracle``, ``centred`` (the oracle's search with its one particle at COM (0, 0): a planner
@@ -169,7 +169,7 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
     offsets are sampled in); an object family with offsets is refused.
 
     ``search`` names the search settings (`SEARCH_PRESETS`: "lookahead", the default, "alg1",
-    the paper's Algorithm 1, or "lookahead_fast", NPT-DPW's cheaper simulations); ``dpw`` replaces its `DPWConfig` and the rollout keywords
+    the paper's Algorithm 1, "lookahead_fast", NPT-DPW's cheaper simulations, or "lookahead_fast2", cheaper again); ``dpw`` replaces its `DPWConfig` and the rollout keywords
     (`PushProblem`'s fields) its rollout. ``budget`` is the planning time per push [s] (overrides
     the budget of ``dpw``). Raises ValueError for an unknown name or a model the planner needs but lacks.
     """
@@ -180,7 +180,7 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                                    fall_at_com=fall_at_com, resample_particles=resample_particles,
                                    offset_fraction=offset_fraction, npt_latent=npt_latent,
                                    fall_margin=fall_margin, rollout_model=rollout_model,
-                                   rollout_draws=rollout_draws).items()
+                                   rollout_draws=rollout_draws, npt_history=npt_history).items()
              if v is not _UNSET}
     base = base_name(name)
     if base is not None and given.get("leaf_value") == "learned":
