@@ -18,8 +18,8 @@ import functools
 from typing import NamedTuple
 
 import jax
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 
 from npdpw.models import distilled
 from npdpw.models import pnp as pnp_lib
