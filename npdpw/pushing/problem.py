@@ -133,7 +133,7 @@ class PushProblem:
       npt_history: the history slots of the beliefs NPT-DPW's tree holds while the root's real
         pushes plus the tree's depth fit in them (0, every preset but lookahead_fast2: the agent's
         full capacity, ``max_history`` + the tree's depth, 15 in the lookahead presets). The encoder
-        then reads 8 slots, not 15, in a trial's first pushes (issue 37). Not bit for bit: at 3-8
+        then reads that many slots, not 15, in a trial's first pushes (lookahead_fast2: 8; issue 37). Not bit for bit: at 3-8
         nodes a call the encoder's matmuls round differently over 8 slots than over 15 (q's last
         bits). Read by `NPTAgent` alone.
       leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic

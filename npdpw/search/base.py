@@ -165,7 +165,8 @@ class DPWConfig:
     # A belief node is prepared (`BeliefModel.prepare`: NPT-DPW's encoder) just before its
     # ``prepare_at``-th expansion; until then it expands with the belief it was made with (for
     # NPT-DPW the q of its nearest prepared ancestor, without the pushes simulated since). 1:
-    # before its first (every preset but lookahead_fast, and every sweep before issue 37). 2 leaves the nodes that one simulation goes on from and none comes back to
+    # before its first (every preset but lookahead_fast's 2 and lookahead_fast2's 3, and every sweep
+    # before issue 37). 2 leaves the nodes that one simulation goes on from and none comes back to
     # unencoded: about 40% of the encoder calls of a 1 s lookahead plan.
     prepare_at: int = 1
 

@@ -729,10 +729,13 @@ class _Search:
             if self.prepare_at == 1:
                 todo_ids = sorted({p for p in parents if not prepared[p]})
             else:
-                expanded, at = self.expanded, self.prepare_at
-                for p in parents[:n]:
-                    expanded[p] += 1
-                todo_ids = sorted({p for p in parents[:n] if not prepared[p] and expanded[p] >= at})
+                expanded, at, todo = self.expanded, self.prepare_at, set()
+                for p in parents[:n]:  # counted for unprepared nodes only: the count is read until prepared
+                    if not prepared[p]:
+                        c = expanded[p] = expanded[p] + 1
+                        if c >= at:
+                            todo.add(p)
+                todo_ids = sorted(todo)
             if todo_ids:
                 m = len(todo_ids)
                 ids = todo_ids + [todo_ids[-1]] * (_bucket(m, batch) - m)  # always a power of two
