@@ -77,6 +77,17 @@ def sample_offsets(objects: np.ndarray, angles: np.ndarray, seed: int, fraction:
     return (fraction * u * bound).astype(np.float32)
 
 
+def sample_lengths(shape, seed: int, length_range) -> np.ndarray:
+    """Push lengths [N, K] float32 [m] uniform in ``length_range`` (lo, hi), from the seed's own
+    stream (issue 45; the COMs, angles, offsets and noise are drawn as without lengths)."""
+    lo, hi = (float(v) for v in length_range)
+    if not (0.0 < lo <= hi <= sim_push.MAX_PUSH_LENGTH):
+        raise ValueError(f"length range must satisfy 0 < lo <= hi <= {sim_push.MAX_PUSH_LENGTH} m, got ({lo}, {hi})")
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), 3)
+    u = np.asarray(jax.random.uniform(key, tuple(shape)), np.float64)
+    return (lo + u * (hi - lo)).astype(np.float32)
+
+
 @functools.partial(jax.jit, static_argnums=0)
 def _noise_by_index(cfg: SimConfig, seed, index):
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
@@ -106,6 +117,7 @@ def generate(
     progress: bool = True,
     offset_fraction: float = 0.0,
     per_shape: int = 1,
+    length_range: tuple[float, float] | None = None,
 ) -> PushDataset:
     """Simulate `n_objects` x `n_pushes` pushes and return them as a PushDataset.
 
@@ -113,7 +125,8 @@ def generate(
     (`sample_offsets`); 0 (the default) pushes through the centre and gives the dataset of the
     generator before offsets existed, bit for bit. `per_shape` k > 1 (the shape family only): each
     outline is drawn for k objects with their own COM, friction and mass
-    (`sim.shapes.sample_shapes`).
+    (`sim.shapes.sample_shapes`). `length_range` (lo, hi) [m] (the shape family only, issue 45):
+    each push's pusher travel uniform in it (`sample_lengths`); None: speed x duration.
     """
     if n_objects < 1 or n_pushes < 1:
         raise ValueError(f"need at least one object and one push, got {n_objects} x {n_pushes}")
@@ -136,6 +149,10 @@ def generate(
         coms = objects[:, layout.com].astype(np.float32)
     else:
         objects = sim_objects.object_rows(cfg, coms)
+    if length_range is not None and not shapes:
+        raise ValueError("a length range applies to the shape family only (sim.push: pushes of chosen length)")
+    lengths = None if length_range is None else sample_lengths(angles.shape, seed, length_range)
+    flat_lengths = None if lengths is None else lengths.reshape(-1)
     total = n_objects * n_pushes
     flat_angles = angles.reshape(-1)
     flat_coms = np.repeat(coms if cfg.family is None and not shapes else objects, n_pushes, axis=0)
@@ -158,12 +175,14 @@ def generate(
                 padded = lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)]) if pad else a
                 noise_p = sim_push.PushNoise(*(jnp.asarray(padded(np.asarray(x))) for x in noise))
                 off = None if flat_offsets is None else padded(flat_offsets[lo:hi])
+                ln = None if flat_lengths is None else padded(flat_lengths[lo:hi])
                 res = sim_push.push_batch(cfg, padded(poses), padded(flat_angles[lo:hi]), padded(flat_coms[lo:hi]),
-                                          noise=noise_p, offsets=off)
+                                          noise=noise_p, offsets=off, lengths=ln)
                 obs, ok = np.asarray(res.observed)[: hi - lo], np.asarray(res.valid)[: hi - lo]
             else:
                 off = None if flat_offsets is None else flat_offsets[lo:hi]
-                res = c_engine.push(poses, flat_angles[lo:hi], flat_coms[lo:hi], noise, offsets=off)
+                ln = None if flat_lengths is None else flat_lengths[lo:hi]
+                res = c_engine.push(poses, flat_angles[lo:hi], flat_coms[lo:hi], noise, offsets=off, lengths=ln)
                 obs, ok = res.observed, res.valid
             out = sim_push.block_frame_outcome(poses.astype(np.float64), obs.astype(np.float64))
             outcomes[lo:hi] = np.where(ok[:, None], out, 0.0)
@@ -182,6 +201,8 @@ def generate(
         config["generation"]["offset_fraction"] = offset_fraction
     if per_shape != 1:
         config["generation"]["per_shape"] = per_shape
+    if lengths is not None:
+        config["generation"]["length_range"] = [float(v) for v in length_range]
     ok = valid.reshape(n_objects, n_pushes)
     angles_out = np.where(ok, angles, 0.0).astype(np.float32)
     ds = PushDataset(
@@ -192,6 +213,7 @@ def generate(
         properties=objects[:, layout.properties].astype(np.float32),
         dynamics=objects[:, layout.dynamics].astype(np.float32),
         offsets=None if offsets is None else np.where(ok, offsets, 0.0).astype(np.float32),
+        lengths=None if lengths is None else np.where(ok, lengths, 0.0).astype(np.float32),
         config=config,
     )
     generate.last_rate = total / max(elapsed, 1e-9)  # pushes/s of the last call (for sim.bench)
@@ -227,6 +249,9 @@ def main(argv=None) -> int:
     p.add_argument("--per-shape", type=int, default=1, metavar="K",
                    help="shape family only: each outline is drawn for K objects with their own COM, friction and "
                         "mass (default 1; the shapes training preset uses 4)")
+    p.add_argument("--length-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="shape family only: each push's pusher travel uniform in [LO, HI] m (issue 45, the action "
+                        "(angle, offset, length)), e.g. 0.01 0.15; default: speed x duration (0.15 m) for every push")
     p.add_argument("--chunk", type=int, default=256, help="pushes per batch (memory stays flat)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -243,7 +268,8 @@ def main(argv=None) -> int:
             cfg = cfg.replace(noise=dict(contact_offset_std=0.0, friction_rel_std=0.0, obs_xy_std=0.0, obs_yaw_std=0.0))
         enable_compilation_cache()
         ds = generate(cfg, args.objects, args.pushes, args.seed, args.backend, args.chunk, not args.quiet,
-                      offset_fraction=args.offset_fraction, per_shape=args.per_shape)
+                      offset_fraction=args.offset_fraction, per_shape=args.per_shape,
+                      length_range=None if args.length_range is None else tuple(args.length_range))
         save_dataset(args.out, ds, overwrite=args.force)
     except (ValueError, ConfigError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)

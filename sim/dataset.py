@@ -12,6 +12,10 @@ Fields (shapes in brackets):
                               (angle, offset). Written only when some offset is non-zero: files
                               without it (angle-only pushes, and every file from before offsets
                               existed) load with zeros
+  lengths:    [N, K] float32  the pusher's travel in each push [m] (issue 45: the action (angle,
+                              offset, length), shape rows only). Written only when the data was
+                              generated with a length range (``config["generation"]["length_range"]``);
+                              files without it load with the config's speed x duration
   outcomes:   [N, K, 3] float32  block-frame displacement (dx [m], dy [m], dyaw [rad])
   valid:      [N, K] bool     False where the physics failed; those entries are zero, mask them out
   coms:       [N, 2] float32  COM offset from the geometric centre in the block frame [m] (the label;
@@ -43,8 +47,9 @@ _ARRAYS = {
     "properties": (np.float32, 2),
     "dynamics": (np.float32, 2),
     "offsets": (np.float32, 2),
+    "lengths": (np.float32, 2),
 }
-_OPTIONAL = ("dynamics", "offsets")
+_OPTIONAL = ("dynamics", "offsets", "lengths")
 
 
 class DatasetError(ValueError):
@@ -63,6 +68,7 @@ class PushDataset:
     config: dict[str, Any]  # simulator + generation config, JSON-serialisable
     dynamics: np.ndarray | None = None  # [N, 2] (friction, mass); None: the config's block values
     offsets: np.ndarray | None = None  # [N, K] commanded push offsets [m]; None: zeros (angle-only pushes)
+    lengths: np.ndarray | None = None  # [N, K] pusher travel [m]; None: the config's speed x duration
 
     @property
     def n_objects(self) -> int:
@@ -81,6 +87,18 @@ class PushDataset:
         """Whether any push has a non-zero commanded offset (else every push is angle-only)."""
         return bool(np.any(self.offsets != 0))
 
+    @property
+    def length_range(self) -> tuple[float, float] | None:
+        """(lo, hi) [m] the push lengths were drawn in (issue 45), or None: every push the default."""
+        gen = self.config.get("generation", {}) if isinstance(self.config, dict) else {}
+        r = gen.get("length_range")
+        return None if r is None else (float(r[0]), float(r[1]))
+
+    @property
+    def has_lengths(self) -> bool:
+        """Whether the pushes have chosen lengths (`length_range`), read by a model with action_dim 3."""
+        return self.length_range is not None
+
     def __post_init__(self):
         if self.dynamics is None:
             block = self.config.get("sim", {}).get("block", {}) if isinstance(self.config, dict) else {}
@@ -88,6 +106,10 @@ class PushDataset:
             object.__setattr__(self, "dynamics", np.tile(row, (self.angles.shape[0], 1)))
         if self.offsets is None:
             object.__setattr__(self, "offsets", np.zeros(np.shape(self.angles), np.float32))
+        if self.lengths is None:
+            pusher = self.config.get("sim", {}).get("pusher", {}) if isinstance(self.config, dict) else {}
+            travel = float(pusher.get("speed", 0.1)) * float(pusher.get("duration", 1.5))
+            object.__setattr__(self, "lengths", np.full(np.shape(self.angles), travel, np.float32))
         check_shapes(self)
 
     def hidden(self, dim: int = 2) -> np.ndarray:
@@ -109,6 +131,7 @@ class PushDataset:
             properties=self.properties[objects],
             dynamics=self.dynamics[objects],
             offsets=self.offsets[objects],
+            lengths=self.lengths[objects],
         )
 
 
@@ -122,7 +145,7 @@ def check_shapes(ds: PushDataset) -> None:
                 f"{getattr(a, 'dtype', type(a).__name__)} with shape {getattr(a, 'shape', None)}"
             )
     n, k = ds.angles.shape
-    expected = {"outcomes": (n, k, 3), "valid": (n, k), "coms": (n, 2), "dynamics": (n, 2), "offsets": (n, k)}
+    expected = {"outcomes": (n, k, 3), "valid": (n, k), "coms": (n, 2), "dynamics": (n, 2), "offsets": (n, k), "lengths": (n, k)}
     for name, shape in expected.items():
         if getattr(ds, name).shape != shape:
             raise DatasetError(
@@ -153,7 +176,8 @@ def save_dataset(path: str | os.PathLike, ds: PushDataset, *, overwrite: bool = 
         tmp,
         version=np.array(DATASET_VERSION, np.int64),
         config_json=np.array(json.dumps(ds.config, sort_keys=True)),
-        **{name: getattr(ds, name) for name in _ARRAYS if name != "offsets" or ds.has_offsets},
+        **{name: getattr(ds, name) for name in _ARRAYS
+           if (name != "offsets" or ds.has_offsets) and (name != "lengths" or ds.has_lengths)},
     )
     os.replace(tmp, path)
 

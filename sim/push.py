@@ -6,7 +6,9 @@ across itself by the commanded `offset` (the action is (angle, offset); offset 0
 runs the line through the centre) and jittered by the contact-offset noise, at
 `cfg.pusher.speed` for `cfg.pusher.duration`, starting `standoff` short of the block; then it
 backs off and the block settles for `cfg.physics.settle_time`. The observation is the block's
-new pose (x, y, yaw) in SE(2), with Gaussian observation noise.
+new pose (x, y, yaw) in SE(2), with Gaussian observation noise. A shape row's push may also
+choose its length (issue 45, ``lengths=``: the action (angle, offset, length)): the pusher then
+travels ``length`` at ``length / duration`` in the same number of steps.
 
 Poses are [..., 3] = (x [m], y [m], yaw [rad]); COMs are [..., 2] offsets from the geometric
 centre in the block frame [m]. Offsets are [B] metres along n = (-sin rel, cos rel) in the block
@@ -153,14 +155,17 @@ def pusher_path(cfg: SimConfig, pose, angle, contact_offset, half=None):
     return xp.concatenate([world, xp.zeros((world.shape[0], 1), world.dtype) + z], axis=1)
 
 
-def shape_pusher_path(cfg: SimConfig, rel_angle: float, contact_offset: float, row) -> np.ndarray:
+def shape_pusher_path(cfg: SimConfig, rel_angle: float, contact_offset: float, row,
+                      length: float | None = None) -> np.ndarray:
     """`pusher_path` of a push on an extruded polygon (a shape row [22], `sim.shapes`) at rest at
     the origin with yaw 0: [n_steps, 3] (numpy, float64).
 
     The pusher starts where its disk (radius + standoff) first touches the footprint along the
     line `contact_offset` n + s u (`sim.shapes.disk_contact_s`), so it pushes for the whole
     duration; a line whose disk misses the footprint (only the contact noise can push it there)
-    starts behind the object and passes it by.
+    starts behind the object and passes it by. ``length`` [m]: the pusher's travel in the push
+    (issue 45), at speed ``length / cfg.pusher.duration`` for the same duration, so every push is
+    the same number of steps; None: ``cfg.pusher.speed``, the paper's 15 cm push.
     """
     from sim import shapes as sh
 
@@ -170,7 +175,8 @@ def shape_pusher_path(cfg: SimConfig, rel_angle: float, contact_offset: float, r
     u, n = sh.push_frame(float(rel_angle))
     if not np.isfinite(s0):
         s0 = float(np.min(v @ u)) - rho
-    vel, dt = cfg.pusher.speed, cfg.physics.timestep
+    vel = cfg.pusher.speed if length is None else float(length) / cfg.pusher.duration
+    dt = cfg.physics.timestep
     s = s0 + vel * dt * np.arange(cfg.n_push_steps)
     s_settle = np.full((cfg.n_settle_steps,), s0 + vel * dt * cfg.n_push_steps - 0.02)
     s = np.concatenate([s, s_settle])
@@ -195,6 +201,35 @@ def check_shape_offsets(offsets, rel_angles, rows) -> np.ndarray:
                              f"within the footprint's extent [{lo:.6g}, {hi:.6g}] m across the push "
                              f"(sim.shapes.offset_range): the line misses the object")
     return off
+
+
+# The pusher travels at most this far in a push of chosen length [m] (`check_lengths`): twice the
+# paper's 15 cm, the longest a model of this package is trained on being 15 cm.
+MAX_PUSH_LENGTH = 0.3
+
+
+def default_length(cfg: SimConfig) -> float:
+    """The pusher's travel in a push of no chosen length [m]: speed x duration (the paper's 0.15)."""
+    return cfg.pusher.speed * cfg.pusher.duration
+
+
+def check_lengths(lengths, batch: int) -> np.ndarray:
+    """Commanded push lengths [B] [m] (issue 45) as float64, refused (ValueError) if not [B], not
+    finite or outside (0, `MAX_PUSH_LENGTH`]."""
+    ln = np.asarray(lengths, np.float64)
+    if ln.shape != (batch,):
+        raise ValueError(f"lengths must be [B] = [{batch}], got shape {ln.shape}")
+    bad = ~(np.isfinite(ln) & (ln > 0) & (ln <= MAX_PUSH_LENGTH))
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        raise ValueError(f"push {i}: length {ln[i]:.6g} m must be finite and in (0, {MAX_PUSH_LENGTH}] m")
+    return ln
+
+
+def _refuse_box_lengths(lengths):
+    if lengths is not None:
+        raise ValueError("a push of chosen length (lengths=) is for shape rows [B, 22] (sim.shapes); a box's "
+                         "push is the pusher's speed x duration")
 
 
 def yaw_from_quat(q):
@@ -357,15 +392,17 @@ def _make_shape_push_fn(cfg: SimConfig):
     return jax.jit(jax.vmap(one))
 
 
-def _mjx_shape_push(cfg: SimConfig, poses, angles, rows, noise: PushNoise, offsets) -> PushResult:
-    """`push_batch` of shape rows [B, 22]: one jitted call per structure, its models stacked."""
+def _mjx_shape_push(cfg: SimConfig, poses, angles, rows, noise: PushNoise, offsets, lengths=None) -> PushResult:
+    """`push_batch` of shape rows [B, 22]: one jitted call per structure, its models stacked;
+    ``lengths`` [B] checked push lengths [m] or None."""
     from sim import shapes as sh
 
     line = np.asarray(noise.contact_offset, np.float64)
     if offsets is not None:
         line = line + np.asarray(offsets, np.float64)
     rel = np.asarray(angles, np.float64) - np.asarray(poses, np.float64)[:, 2]
-    paths = np.stack([shape_pusher_path(cfg, rel[i], float(line[i]), rows[i]) for i in range(len(rows))])
+    paths = np.stack([shape_pusher_path(cfg, rel[i], float(line[i]), rows[i], None if lengths is None else lengths[i])
+                      for i in range(len(rows))])
     fscale = np.asarray(noise.friction_scale, np.float64)
     hz = sh.row_hz(rows)
     b = len(rows)
@@ -390,7 +427,7 @@ def _mjx_shape_push(cfg: SimConfig, poses, angles, rows, noise: PushNoise, offse
 
 
 def push_batch(cfg: SimConfig, poses, angles, coms, key=None, noise: PushNoise | None = None,
-               *, offsets=None) -> PushResult:
+               *, offsets=None, lengths=None) -> PushResult:
     """Simulate B pushes in MJX, jitted and vmapped.
 
     Args:
@@ -404,6 +441,8 @@ def push_batch(cfg: SimConfig, poses, angles, coms, key=None, noise: PushNoise |
       offsets: [B] commanded offsets of the push lines [m] (module docstring), each within
         `offset_bound` (ValueError otherwise, checked where the values are concrete); the
         contact-offset noise adds to them. None: 0, the angle-only push.
+      lengths: [B] the pusher's travel per push [m] (issue 45; shape rows only, `check_lengths`):
+        its speed is length / duration. None: speed x duration, the paper's push.
     Returns:
       PushResult with pose [B, 3], observed [B, 3], valid [B].
     """
@@ -420,7 +459,9 @@ def push_batch(cfg: SimConfig, poses, angles, coms, key=None, noise: PushNoise |
         if offsets is not None:
             offsets = check_shape_offsets(offsets, np.asarray(angles, np.float64) - np.asarray(poses[:, 2], np.float64),
                                           rows)
-        return _mjx_shape_push(cfg, poses, angles, rows, noise, offsets)
+        lengths = None if lengths is None else check_lengths(lengths, len(rows))
+        return _mjx_shape_push(cfg, poses, angles, rows, noise, offsets, lengths)
+    _refuse_box_lengths(lengths)
     is_objects = np.shape(coms)[1] == sim_objects.OBJECT_DIM
     objects = sim_objects.check_objects(coms) if is_objects else None
     if offsets is not None:
@@ -524,16 +565,17 @@ class CEngine:
         mujoco.mj_getState(m, d, state, self._spec)
         return state
 
-    def push(self, poses, angles, coms, noise: PushNoise, *, offsets=None) -> PushResult:
+    def push(self, poses, angles, coms, noise: PushNoise, *, offsets=None, lengths=None) -> PushResult:
         """Simulate B pushes; inputs as `push_batch` (numpy; COMs [B, 2] or object rows [B, 7]),
         noise from `sample_noise`, `offsets` [B] the commanded offsets (None: 0; ValueError
-        beyond `offset_bound`)."""
+        beyond `offset_bound`), `lengths` [B] the pusher's travel [m] (shape rows only)."""
         poses = np.asarray(poses, np.float64)
         angles = np.asarray(angles, np.float64)
         coms = np.asarray(coms, np.float64)
         _check_batch(poses, angles, coms)
         if _is_shapes(coms):
-            return self._push_shapes(poses, angles, coms, noise, offsets)
+            return self._push_shapes(poses, angles, coms, noise, offsets, lengths)
+        _refuse_box_lengths(lengths)
         if coms.shape[1] == sim_objects.OBJECT_DIM:
             half = sim_objects.check_objects(coms)[:, :3]
         else:
@@ -568,11 +610,12 @@ class CEngine:
         return _finish(self.cfg, poses, final_qpos, np.asarray(noise.obs, np.float64), worst)
 
 
-    def _push_shapes(self, poses, angles, rows, noise: PushNoise, offsets) -> PushResult:
+    def _push_shapes(self, poses, angles, rows, noise: PushNoise, offsets, lengths=None) -> PushResult:
         """`push` of shape rows [B, 22] (`sim.shapes`): one rollout per structure and chunk."""
         from sim import shapes as sh
 
         rows = sh.check_shape_rows(rows)
+        lengths = None if lengths is None else check_lengths(lengths, len(rows))
         line = np.asarray(noise.contact_offset, np.float64)
         if offsets is not None:
             line = check_shape_offsets(offsets, angles - poses[:, 2], rows) + line
@@ -587,7 +630,8 @@ class CEngine:
                 if sig not in self._shape_datas:
                     self._shape_datas[sig] = [mujoco.MjData(models[0]) for _ in range(self.nthread)]
                 datas = self._shape_datas[sig]
-                controls = [shape_pusher_path(self.cfg, angles[i] - poses[i, 2], line[i], rows[i]) for i in part]
+                controls = [shape_pusher_path(self.cfg, angles[i] - poses[i, 2], line[i], rows[i],
+                                              None if lengths is None else lengths[i]) for i in part]
                 initial = np.stack([self._initial_state(m, datas[0], _ORIGIN, path[0], hz[i])
                                     for m, i, path in zip(models, part, controls)])
                 control = np.stack(controls)

@@ -285,6 +285,55 @@ def test_mjx_and_mujoco_c_agree_on_a_shape():
     assert np.hypot(c.pose[:, 0], c.pose[:, 1]).min() > 0.05  # they moved
 
 
+def test_mjx_and_mujoco_c_agree_on_pushes_of_chosen_length():
+    """Issue 45's push (angle, offset, length): at three lengths and three offsets each, float32
+    MJX within 3 mm and 2 degrees of MuJoCo C (batches of 2, the compile of the test above), a
+    longer push moves the object further, and a push of the default length is the push without one."""
+    cfg = preset("shape_family").replace(noise=QUIET)
+    quad = [[-0.04, -0.03], [0.05, -0.035], [0.045, 0.04], [-0.035, 0.03]]
+    row = sh.canonical(quad, 0.04)[0].row((0.01, -0.01), 0.5, 0.3)
+    rel = 0.4
+    lo, hi = sh.offset_range(sh.row_vertices(row), rel)
+    offsets = [0.5 * (lo + hi) + f * 0.5 * (hi - lo) for f in (-0.6, 0.0, 0.6)]
+    cases = [(L, o) for L in (0.02, 0.07, 0.15) for o in offsets]
+    cases.append(cases[-1])  # an even count: batches of 2
+    rows = np.tile(row, (2, 1))
+    moved = {}
+    for i in range(0, len(cases), 2):
+        lengths = np.array([c[0] for c in cases[i:i + 2]])
+        offs = np.array([c[1] for c in cases[i:i + 2]])
+        with sim_push.CEngine(cfg, nthread=1) as eng:
+            c = eng.push(np.zeros((2, 3)), np.full(2, rel), rows, sim_push.zero_noise(2), offsets=offs, lengths=lengths)
+        m = sim_push.push_batch(cfg, np.zeros((2, 3)), np.full(2, rel), rows, noise=sim_push.zero_noise(2),
+                                offsets=offs, lengths=lengths)
+        d = np.asarray(m.pose, np.float64) - c.pose
+        assert np.asarray(m.valid).all() and c.valid.all()
+        assert np.hypot(d[:, 0], d[:, 1]).max() < 3e-3 and np.abs(d[:, 2]).max() < 2 * DEG, (lengths, offs, d)
+        for j in range(2):
+            moved[cases[i + j]] = float(np.hypot(*c.pose[j, :2]))
+    for o in offsets:  # the pusher's travel less the gap it closes; off the centre a long push turns the
+        assert 0.0 < moved[(0.02, o)] < 0.02 and moved[(0.02, o)] < moved[(0.07, o)]  # object and slides off it
+    centre = offsets[1]
+    assert moved[(0.07, centre)] < moved[(0.15, centre)]
+    plain = _c_push(cfg, rows[:1], [rel], np.array([offsets[0]]))
+    with sim_push.CEngine(cfg, nthread=1) as eng:
+        full = eng.push(np.zeros((1, 3)), np.array([rel]), rows[:1], sim_push.zero_noise(1), offsets=np.array([offsets[0]]),
+                        lengths=np.array([sim_push.default_length(cfg)]))
+    np.testing.assert_allclose(full.pose, plain.pose, atol=1e-9)
+
+
+@pytest.mark.parametrize("lengths, message", [([0.0], r"length 0 m must be finite and in \(0, 0.3\]"),
+                                              ([0.31], "length 0.31 m"), ([float("nan")], "length nan"),
+                                              ([0.05, 0.05], r"lengths must be \[B\] = \[1\]")])
+def test_bad_push_lengths_are_refused_in_one_line(lengths, message):
+    cfg = preset("shape_family")
+    row = sh.canonical(hexagon(), 0.04)[0].row()
+    with sim_push.CEngine(cfg, nthread=1) as eng, pytest.raises(ValueError, match=message):
+        eng.push(np.zeros((1, 3)), np.zeros(1), row[None], sim_push.zero_noise(1), lengths=np.asarray(lengths))
+    with pytest.raises(ValueError, match="for shape rows"):
+        sim_push.push_batch(preset("default"), np.zeros((1, 3)), np.zeros(1), np.zeros((1, 2)), lengths=[0.05])
+
+
 def test_a_turned_object_frame_is_the_same_push_turned():
     """What `npdpw.models.training.rotate_frames` assumes (friction is isotropic): the outline and COM
     turned by theta in the object frame, pushed at the relative angle + theta, give the outcome's
