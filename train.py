@@ -89,7 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def load_or_generate(path: str, default_path: str, n_objects: int, n_pushes: int, seed: int, progress: bool,
-                     sim_preset: str = "default", offset_fraction: float = 0.0, per_shape: int = 1):
+                     sim_preset: str = "default", offset_fraction: float = 0.0, per_shape: int = 1,
+                     length_range: tuple[float, float] | None = None):
     """Load `path`; when it is the preset's default file and missing, simulate it first."""
     from sim.dataset import DatasetError, load_dataset, save_dataset
 
@@ -104,7 +105,7 @@ def load_or_generate(path: str, default_path: str, n_objects: int, n_pushes: int
         raise DatasetError(f"no dataset at {path} and the simulator cannot generate one ({e})") from None
     print(f"generating {n_objects} objects x {n_pushes} pushes into {path} ...", file=sys.stderr)
     ds = datagen.generate(preset(sim_preset), n_objects, n_pushes, seed, progress=progress,
-                          offset_fraction=offset_fraction, per_shape=per_shape)
+                          offset_fraction=offset_fraction, per_shape=per_shape, length_range=length_range)
     save_dataset(path, ds)
     return ds
 
@@ -170,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         ds = load_or_generate(
             data_path, preset.data.path, args.objects or preset.data.n_objects, args.pushes or preset.data.n_pushes,
             preset.data.seed, progress, preset.data.sim_preset, preset.data.offset_fraction, preset.data.per_shape,
+            preset.data.length_range,
         )
         training.check_data_for_preset(ds, preset)
         overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("learning_rate", args.lr)) if v is not None}

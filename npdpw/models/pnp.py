@@ -63,7 +63,7 @@ from npdpw.models.shape_encoder import ShapeEncoder
 HISTORY_DIM = 4  # (angle, dx, dy, dyaw): the paper's action; with a contact offset 5 (`history_dim`)
 ACTION_DIM = 1  # (angle,); with a contact offset 2, (angle, offset) (`PNPConfig.action_dim`)
 OUTCOME_DIM = 3  # (dx, dy, dyaw)
-ACTION_DIMS = (1, 2)  # the paper's angle; angle and contact offset (issue 20)
+ACTION_DIMS = (1, 2, 3)  # the paper's angle; angle and contact offset (issue 20); and the push's length (issue 45)
 _ANGLE_FEATURES = 2  # cos, sin
 _HISTORY_FEATURES = _ANGLE_FEATURES + OUTCOME_DIM
 
@@ -74,7 +74,8 @@ def history_dim(action_dim: int = ACTION_DIM) -> int:
 
 
 def action_feature_dim(action_dim: int = ACTION_DIM) -> int:
-    """Network features of an action: (cos, sin) of its angle, then its normalised offset if any."""
+    """Network features of an action: (cos, sin) of its angle, then its normalised offset and
+    length if any."""
     return _ANGLE_FEATURES + action_dim - 1
 
 KIND = "pnp"
@@ -111,7 +112,8 @@ class PushBatch(NamedTuple):
     """Pushes of B objects, K each, in raw units (a slice of `sim.dataset.PushDataset`).
 
     ``offsets`` [B, K]: each push's commanded contact offset [m] (issue 20), read only by a model
-    whose config has ``action_dim`` 2; None for the paper's angle-only pushes.
+    whose config has ``action_dim`` 2 or 3; None for the paper's angle-only pushes. ``lengths``
+    [B, K]: the pusher's travel [m] (issue 45), read only with ``action_dim`` 3.
     """
 
     angles: jax.Array  # [B, K] relative push angle [rad]
@@ -119,7 +121,8 @@ class PushBatch(NamedTuple):
     valid: jax.Array  # [B, K] bool
     coms: jax.Array  # [B, H] hidden label: COM [m] (H = 2) or COM, friction, mass (H = 4); only the supervised model reads it
     properties: jax.Array  # [B, P] observable properties x
-    offsets: jax.Array | None = None  # [B, K] contact offsets [m] (action_dim 2 only)
+    offsets: jax.Array | None = None  # [B, K] contact offsets [m] (action_dim 2 and 3)
+    lengths: jax.Array | None = None  # [B, K] push lengths [m] (action_dim 3 only)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,14 +144,21 @@ class FeatureStats:
     # The contact offset's scale [m] (issue 20; 1 where the data has none): an offset enters the
     # networks as offset / offset_std. A field added after checkpoints were written: absent in them.
     offset_std: float = 1.0
+    # The push length's scale [m] and the range the data drew it in (issue 45; 1 and None where the
+    # data has none): a length enters the networks as length / length_std, and a planner samples
+    # lengths in length_range. Fields added after checkpoints were written: absent in them.
+    length_std: float = 1.0
+    length_range: tuple[float, float] | None = None
 
     @classmethod
     def from_arrays(
         cls, outcomes: np.ndarray, valid: np.ndarray, properties: np.ndarray, coms: np.ndarray,
-        offsets: np.ndarray | None = None,
+        offsets: np.ndarray | None = None, lengths: np.ndarray | None = None,
+        length_range: tuple[float, float] | None = None,
     ) -> "FeatureStats":
         """Statistics of outcomes [N, K, 3] (valid [N, K] only), properties [N, P], hidden labels
-        coms [N, H], and contact offsets [N, K] (None or all zero: offset_std 1)."""
+        coms [N, H], contact offsets [N, K] (None or all zero: offset_std 1) and push lengths
+        [N, K] with the ``length_range`` they were drawn in (None: length_std 1)."""
         o = np.asarray(outcomes, np.float64)[np.asarray(valid, bool)]
         if o.shape[0] < 2:
             raise ValueError("need at least 2 valid pushes to compute normalisation statistics")
@@ -164,13 +174,19 @@ class FeatureStats:
         offset_std = 1.0
         if offsets is not None and np.any(np.asarray(offsets)[np.asarray(valid, bool)] != 0):
             offset_std = float(np.sqrt(np.mean(np.square(np.asarray(offsets, np.float64)[np.asarray(valid, bool)]))))
-        return cls(om, os_, pm, ps, cm, cs, offset_std)
+        length_std = 1.0
+        if lengths is not None:
+            length_std = float(np.sqrt(np.mean(np.square(np.asarray(lengths, np.float64)[np.asarray(valid, bool)]))))
+            length_range = tuple(float(v) for v in length_range)
+        return cls(om, os_, pm, ps, cm, cs, offset_std, length_std, None if lengths is None else length_range)
 
     @classmethod
     def from_dataset(cls, ds, n_hidden: int = 2) -> "FeatureStats":
         """Statistics of a `sim.dataset.PushDataset` (pass the training split); the hidden label has
         `n_hidden` dimensions (`PushDataset.hidden`)."""
-        return cls.from_arrays(ds.outcomes, ds.valid, ds.properties, ds.hidden(n_hidden), getattr(ds, "offsets", None))
+        with_lengths = bool(getattr(ds, "has_lengths", False))
+        return cls.from_arrays(ds.outcomes, ds.valid, ds.properties, ds.hidden(n_hidden), getattr(ds, "offsets", None),
+                               ds.lengths if with_lengths else None, ds.length_range if with_lengths else None)
 
 
 def float32_constant(values) -> jax.Array:
@@ -185,12 +201,15 @@ def angle_features(angle: jax.Array) -> jax.Array:
 
 
 def action_features(stats: FeatureStats, action: jax.Array) -> jax.Array:
-    """Network input for actions: [..., A] raw (angle[, offset]) -> [..., 2 + A - 1]
-    (cos, sin[, offset / offset_std]). For A = 1 exactly `angle_features`."""
+    """Network input for actions: [..., A] raw (angle[, offset[, length]]) -> [..., 2 + A - 1]
+    (cos, sin[, offset / offset_std[, length / length_std]]). For A = 1 exactly `angle_features`."""
     feats = angle_features(action[..., 0])
     if action.shape[-1] == 1:
         return feats
-    return jnp.concatenate([feats, action[..., 1:] / jnp.float32(stats.offset_std)], axis=-1)
+    if action.shape[-1] == 2:
+        return jnp.concatenate([feats, action[..., 1:] / jnp.float32(stats.offset_std)], axis=-1)
+    return jnp.concatenate([feats, action[..., 1:2] / jnp.float32(stats.offset_std),
+                            action[..., 2:3] / jnp.float32(stats.length_std)], axis=-1)
 
 
 def history_features(stats: FeatureStats, history: jax.Array, action_dim: int = ACTION_DIM) -> jax.Array:
@@ -216,10 +235,13 @@ def denormalize_outcome(stats: FeatureStats, g: Gaussian) -> Gaussian:
     return Gaussian(g.mean * scale + float32_constant(stats.outcome_mean), g.std * scale)
 
 
-def make_history(angles: jax.Array, outcomes: jax.Array, offsets: jax.Array | None = None) -> jax.Array:
-    """History rows from angles [..., T], outcomes [..., T, 3] and contact offsets [..., T] (None:
-    the paper's angle-only rows): -> [..., T, 4], or [..., T, 5] (angle, offset, dx, dy, dyaw)."""
+def make_history(angles: jax.Array, outcomes: jax.Array, offsets: jax.Array | None = None,
+                 lengths: jax.Array | None = None) -> jax.Array:
+    """History rows from angles [..., T], outcomes [..., T, 3], contact offsets [..., T] (None:
+    the paper's angle-only rows) and push lengths [..., T] (None: none): -> [..., T, 4],
+    [..., T, 5] (angle, offset, dx, dy, dyaw) or [..., T, 6] (angle, offset, length, dx, dy, dyaw)."""
     action = [jnp.asarray(angles)[..., None]] + ([] if offsets is None else [jnp.asarray(offsets)[..., None]])
+    action += [] if lengths is None else [jnp.asarray(lengths)[..., None]]
     return jnp.concatenate([*action, jnp.asarray(outcomes)], axis=-1)
 
 
@@ -420,7 +442,7 @@ def elbo_terms(model: PNP, batch: PushBatch, context: jax.Array, key: jax.Array)
     context = context.astype(bool) & valid
     A = model.config.action_dim
     offsets = batch_offsets(batch, A)
-    feats = history_features(stats, make_history(batch.angles, batch.outcomes, offsets), A)
+    feats = history_features(stats, make_history(batch.angles, batch.outcomes, offsets, batch_lengths(batch, A)), A)
     props = model.property_input(batch.properties)
     # One encoder call for both D_T and D_t.
     q = model.latent(
@@ -447,14 +469,25 @@ def batch_offsets(batch: PushBatch, action_dim: int) -> jax.Array | None:
     if action_dim == 1:
         return None
     if batch.offsets is None:
-        raise ValueError("a model with action_dim 2 needs the pushes' contact offsets (PushBatch.offsets)")
+        raise ValueError(f"a model with action_dim {action_dim} needs the pushes' contact offsets (PushBatch.offsets)")
     return batch.offsets
 
 
+def batch_lengths(batch: PushBatch, action_dim: int) -> jax.Array | None:
+    """The batch's push lengths [B, K] a model with ``action_dim`` reads (None below 3)."""
+    if action_dim < 3:
+        return None
+    if batch.lengths is None:
+        raise ValueError("a model with action_dim 3 needs the pushes' lengths (PushBatch.lengths)")
+    return batch.lengths
+
+
 def batch_actions(batch: PushBatch, action_dim: int) -> jax.Array:
-    """The batch's actions as rows [B, K, action_dim]: (angle,) or (angle, offset)."""
-    offsets = batch_offsets(batch, action_dim)
+    """The batch's actions as rows [B, K, action_dim]: (angle,), (angle, offset) or (angle,
+    offset, length)."""
+    offsets, lengths = batch_offsets(batch, action_dim), batch_lengths(batch, action_dim)
     parts = [batch.angles[..., None]] + ([] if offsets is None else [offsets[..., None]])
+    parts += [] if lengths is None else [lengths[..., None]]
     return jnp.concatenate(parts, axis=-1)
 
 

@@ -98,6 +98,9 @@ class DataConfig:
     # The shape family: each outline drawn for this many objects with their own COM, friction and
     # mass (`sim.shapes.sample_shapes`), so that no model can learn an outline's hidden values.
     per_shape: int = 1
+    # Push lengths (issue 45, the shape family): each push's pusher travel uniform in (lo, hi) [m]
+    # (`sim.datagen.generate`'s length_range); None: speed x duration, the paper's 15 cm.
+    length_range: tuple[float, float] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,6 +250,23 @@ PRESETS["shapes4k"] = dataclasses.replace(
     data=dataclasses.replace(PRESETS["shapes"].data, path="data/shapes4k.npz", n_objects=4000, seed=2),
     pnp_train=dataclasses.replace(PRESETS["shapes"].pnp_train, steps=40000))
 
+# Precise placement (issue 45; checkpoints/shapes_precise, the shapes preset's models since): the
+# action (angle, contact offset, length), offsets in 0.8 of the footprint's extent across each push
+# and the pusher's travel uniform in 1-15 cm, on shapes4k's 4,000 objects (seed 2) and schedule.
+PRESETS["shapes_precise"] = dataclasses.replace(
+    PRESETS["shapes4k"], name="shapes_precise",
+    data=dataclasses.replace(PRESETS["shapes4k"].data, path="data/shapes_precise.npz", offset_fraction=0.8,
+                             length_range=(0.01, 0.15)),
+    pnp=pnp.PNPConfig(action_dim=3),
+    supervised=supervised.SupervisedConfig(n_hidden=4, action_dim=3, stats=HIDDEN4_STATS))
+# For tests and smoke runs of the precise action: "tiny_shapes" with (angle, offset, length) actions.
+PRESETS["tiny_precise"] = dataclasses.replace(
+    PRESETS["tiny_shapes"], name="tiny_precise",
+    data=dataclasses.replace(PRESETS["tiny_shapes"].data, path="data/shapes_tiny_precise.npz", offset_fraction=0.8,
+                             length_range=(0.01, 0.15)),
+    pnp=dataclasses.replace(PRESETS["tiny_shapes"].pnp, action_dim=3),
+    supervised=dataclasses.replace(PRESETS["tiny_shapes"].supervised, action_dim=3))
+
 
 @dataclasses.dataclass(frozen=True)
 class ModelSpec:
@@ -312,7 +332,7 @@ def dataset_fingerprint(ds) -> str:
     offsets = getattr(ds, "offsets", None)
     with_offsets = offsets is not None and bool(np.any(np.asarray(offsets) != 0))
     for name in (("angles", "outcomes", "valid", "coms", "properties") + (("dynamics",) if family else ())
-                 + (("offsets",) if with_offsets else ())):
+                 + (("offsets",) if with_offsets else ()) + (("lengths",) if getattr(ds, "has_lengths", False) else ())):
         a = np.ascontiguousarray(getattr(ds, name))
         h.update(f"{name}{a.dtype.str}{a.shape}".encode())
         h.update(a.tobytes())
@@ -342,6 +362,14 @@ def check_data_for_preset(ds, preset: Preset) -> None:
     if V and n_props != 2 * V + 2:
         raise ValueError(f"preset {preset.name!r} reads polygons of at most {V} vertices ({2 * V + 2} properties: "
                          f"n, x_0, y_0, ..., hz), but this dataset's objects have {n_props} properties")
+    has_lengths = bool(getattr(ds, "has_lengths", False))
+    if preset.pnp.action_dim == 3 and not (has_offsets and has_lengths):
+        raise ValueError(f"preset {preset.name!r} learns from (angle, contact offset, length) actions, but this "
+                         f"dataset's pushes have no {'lengths' if has_offsets else 'contact offsets'} (generate one "
+                         f"with `python -m sim.datagen --offset-fraction 0.8 --length-range 0.01 0.15`)")
+    if preset.pnp.action_dim < 3 and has_lengths:
+        raise ValueError(f"preset {preset.name!r} learns from pushes of one length, but this dataset's pushes have "
+                         f"chosen lengths (train it with --preset shapes_precise)")
     if preset.pnp.action_dim == 2 and not has_offsets:
         raise ValueError(f"preset {preset.name!r} learns from (angle, contact offset) actions, but every push of this "
                          f"dataset runs through the centre (generate one with `python -m sim.datagen "
@@ -365,6 +393,7 @@ def to_batch(ds, n_hidden: int = 2) -> pnp.PushBatch:
         coms=jnp.asarray(ds.hidden(n_hidden), jnp.float32),
         properties=jnp.asarray(ds.properties, jnp.float32),
         offsets=None if getattr(ds, "offsets", None) is None else jnp.asarray(ds.offsets, jnp.float32),
+        lengths=jnp.asarray(ds.lengths, jnp.float32) if getattr(ds, "has_lengths", False) else None,
     )
 
 
