@@ -288,7 +288,7 @@ def test_json_table_trials_are_named_by_the_table_not_the_path(tmp_path):
     # the figures draw the JSON table, found through the folder's config (its name is not a built-in)
     assert report.folder_tables(str(tmp_path / "a"))["bend"] == get_table(BEND)
     made = report.write_figures(str(tmp_path / "a"), res.rows, list(bend.values()))
-    assert made == ["results.png", "example_plan.png", "episode.gif"]
+    assert made == ["results.png", "tolerance.png", "example_plan.png", "episode.gif"]
     report.write_report(str(tmp_path / "a"), figures=False)
     assert "Tables bend (" in open(tmp_path / "a" / "report.md").read()
 

@@ -5,6 +5,9 @@
                     by side, one column per table; below, goal and fall rates per planner
   paired.png        NPT-DPW minus each PFT-DPW per table vs budget: the paired difference of
                     progress over the same blocks, with its 95% interval
+  tolerance.png     what a user reads to choose a tolerance (issue 45): per table, the fraction of
+                    each planner's trials whose final position error is within r (and, for a pose
+                    goal, whose yaw is within the table's tolerance) against r = 1-20 cm
   example_plan.png  the paper's "example plan": one NPT-DPW trial on the ring table, the block's
                     trajectory and each push drawn at the pose it was made from
   episode.gif       the same episode, one frame per push
@@ -25,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from npdpw import experiment as ex
+from npdpw.experiment.summary import table_resolver, trial_errors
 
 PLANNER_LABELS = {"npt": "NPT-DPW", "oracle": "oracle (true COM)", "greedy": "greedy (PNP)", "random": "random",
                   "nptroot": "NPT-DPW, root belief"}
@@ -252,6 +256,117 @@ def plot_sims(records: list[dict[str, Any]], path: str) -> bool:
     return True
 
 
+TOLERANCE_RADII = np.round(np.linspace(0.01, 0.20, 191), 6)  # [m]: 1 to 20 cm, 1 mm apart
+_BUDGET_UNIT = {"seconds": " s", "paper": " paper-s", "simulations": " sims"}
+
+
+def tolerance_curve(records: list[dict[str, Any]], radii_m, yaw_tolerance: float | None = None,
+                    table=None) -> np.ndarray:
+    """[len(radii_m)] the fraction of ``records``' finished trials (failed ones are left out) that
+    end within each radius r [m] of the goal centre and, given ``yaw_tolerance`` [rad], within it of
+    the goal yaw: fallen trials, and trials whose error is unknown, count as misses. Errors are
+    `npdpw.experiment.summary.trial_errors`' (``table`` derives them for records from before
+    ``final_error_mm``). NaN everywhere without finished trials."""
+    radii_mm = 1000.0 * np.asarray(radii_m, np.float64)
+    ok = [r for r in records if not r.get("failed")]
+    if not ok:
+        return np.full(radii_mm.shape, np.nan)
+    hits = np.zeros(radii_mm.shape)
+    tol_deg = None if yaw_tolerance is None else math.degrees(yaw_tolerance)
+    for r in ok:
+        err, yaw, _ = trial_errors(r, table)
+        if r.get("fell") or err is None:
+            continue
+        if tol_deg is not None and (yaw is None or yaw > tol_deg + 1e-6):
+            continue
+        hits += err <= radii_mm + 1e-6  # the records' errors are rounded to 1 um (1e-3 deg)
+    return hits / len(ok)
+
+
+def _tolerance_panels(records: list[dict[str, Any]], tables: dict[str, Any] | None = None) -> list[tuple]:
+    """[(table name, table or None, yaw tolerance [rad] or None, usable records)] per table, in
+    first-seen order: the latest record of each finished trial whose final errors are known
+    (`trial_errors`); a pose-goal table (a resolved table's ``goal_yaw``, else records with a yaw
+    error) needs its table for the tolerance and is left out without it."""
+    resolve = table_resolver(tables)
+    by_table: dict[str, list[dict[str, Any]]] = {}
+    for r in ex.latest_by_trial(records).values():
+        if not r.get("failed"):
+            by_table.setdefault(r["table"], []).append(r)
+    panels = []
+    for name, rs in by_table.items():
+        table = resolve(name)
+        errs = [trial_errors(r, table) for r in rs]
+        pose = table.pose_goal if table is not None else any(e[1] is not None for e in errs)
+        if pose and table is None:
+            continue
+        usable = [r for r, e in zip(rs, errs) if e[0] is not None and (not pose or e[1] is not None)]
+        if usable:
+            panels.append((name, table, table.yaw_tolerance if pose else None, usable))
+    return panels
+
+
+def plot_tolerance(records: list[dict[str, Any]], path: str, tables: dict[str, Any] | None = None) -> bool:
+    """What a user reads to choose a tolerance (issue 45): one panel per table, the fraction of a
+    planner's trials whose final position error is <= r against r = 1-20 cm (`tolerance_curve`;
+    for a pose goal its final yaw error must also be within the table's ``yaw_tolerance``, as the
+    panel's title says), fallen trials counting as misses. One curve per planner, or per planner
+    and budget where the table has several budgets; the table's goal radius dashed. ``tables``:
+    {name: `sim.tables.Table`} for tables that are not built-ins (e.g. `folder_tables`). False
+    (nothing written) without usable records (finished trials with a known final error)."""
+    fig = tolerance_figure(records, tables)
+    if fig is None:
+        return False
+    fig.savefig(path, dpi=120)
+    _plt().close(fig)
+    return True
+
+
+def tolerance_figure(records: list[dict[str, Any]], tables: dict[str, Any] | None = None):
+    """`plot_tolerance`'s figure (None without usable records)."""
+    panels = _tolerance_panels(records, tables)
+    if not panels:
+        return None
+    plt = _plt()
+    planners = list(dict.fromkeys(r["planner"] for *_, rs in panels for r in rs))
+    colours = {p: f"C{i % 10}" for i, p in enumerate(planners)}
+    styles = ("-", "--", "-.", ":")
+    ncols = min(len(panels), 3)
+    nrows = -(-len(panels) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.8 * nrows), squeeze=False, sharey=True)
+    cm = 100.0 * TOLERANCE_RADII
+    for ax, (name, table, yaw_tol, rs) in zip(axes.ravel(), panels):
+        budgets = sorted({float(r["budget"]) for r in rs})
+        for p in planners:
+            for j, b in enumerate(budgets):
+                cell = [r for r in rs if r["planner"] == p and float(r["budget"]) == b]
+                if not cell:
+                    continue
+                label = planner_label(p)
+                if len(budgets) > 1:
+                    label += f", {b:g}{_BUDGET_UNIT.get(cell[0].get('budget_unit'), '')}"
+                ax.plot(cm, tolerance_curve(cell, TOLERANCE_RADII, yaw_tol, table), color=colours[p],
+                        ls=styles[j % len(styles)], lw=1.5, label=f"{label} (n={len(cell)})")
+        if table is not None and cm[0] <= 100.0 * table.goal_radius <= cm[-1]:
+            ax.axvline(100.0 * table.goal_radius, color="0.45", lw=0.9, ls="--",
+                       label=f"goal radius ({100.0 * table.goal_radius:g} cm)")
+        title = name
+        if yaw_tol is not None:
+            title += f" (yaw within {f'{math.degrees(yaw_tol):.1f}'.rstrip('0').rstrip('.')}°)"
+        ax.set_title(title, fontsize=10)
+        ax.set_xlim(cm[0] - 0.3, cm[-1] + 0.3)  # the paper's 20 cm goal radius stays in sight
+        ax.set_ylim(0.0, 1.02)
+        ax.set_xlabel("tolerance radius r [cm]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    for row in axes:
+        row[0].set_ylabel("fraction of trials ending within r\n(fallen trials: misses)")
+    for ax in axes.ravel()[len(panels):]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    return fig
+
+
 def pick_example(records: list[dict[str, Any]], table: str = "ring", planner: str = "npt") -> dict[str, Any] | None:
     """The trial to draw: on ``table`` by ``planner`` at its largest budget, the best progress;
     falling back to any planner on the table, then to any trial."""
@@ -416,10 +531,12 @@ def animate_episode(record: dict[str, Any], path: str, fps: float = 2.0, table=N
 
 def write_figures(path: str, rows: list[dict[str, Any]], records: list[dict[str, Any]],
                   tables: dict[str, Any] | None = None, paired: list[dict[str, Any]] | None = None) -> list[str]:
-    """results.png, paired.png, sims.png (time budgets), example_plan.png and episode.gif in folder
-    ``path``; returns the files written. ``tables`` maps the records' table names to tables (default: the folder's
+    """results.png, paired.png, sims.png (time budgets), tolerance.png, example_plan.png and
+    episode.gif in folder ``path``; returns the files written. ``tables`` maps the records' table names to tables (default: the folder's
     `folder_tables`); ``paired`` is the records' `paired_differences` (computed when None)."""
     written = []
+    if tables is None:
+        tables = folder_tables(path)
     if any(r["progress_mean"] is not None for r in rows):
         plot_results(rows, os.path.join(path, "results.png"), records)
         written.append("results.png")
@@ -427,9 +544,11 @@ def write_figures(path: str, rows: list[dict[str, Any]], records: list[dict[str,
         written.append("paired.png")
     if plot_sims(records, os.path.join(path, "sims.png")):
         written.append("sims.png")
+    if plot_tolerance(records, os.path.join(path, "tolerance.png"), tables):
+        written.append("tolerance.png")
     example = pick_example(records)
     if example is not None:
-        table = (folder_tables(path) if tables is None else tables).get(example["table"])
+        table = tables.get(example["table"])
         plot_example(example, os.path.join(path, "example_plan.png"), table)
         animate_episode(example, os.path.join(path, "episode.gif"), table=table)
         written += ["example_plan.png", "episode.gif"]
@@ -513,6 +632,14 @@ def write_report(path: str, figures: bool = True) -> str:
                   *paired_verdicts(paired), ""]
     if "results.png" in made:
         lines += ["## Progress vs budget", "", "![results](results.png)", ""]
+    if "tolerance.png" in made:
+        lines += ["## Final error vs tolerance", "",
+                  "The fraction of each planner's trials that end within r of the goal centre (and, for a pose goal, "
+                  "with the yaw within the table's tolerance), fallen trials counting as misses. The planners aimed "
+                  "at the table's own goal and a trial ends on reaching it, so below the goal radius (dashed) this is "
+                  "where they stopped, not what they would reach if asked for r. The summary's last columns give the "
+                  "medians.", "",
+                  "![tolerance](tolerance.png)", ""]
     if "example_plan.png" in made:
         lines += ["## Example plan", "", "![example plan](example_plan.png)", "", "![episode](episode.gif)", ""]
     if os.path.exists(os.path.join(path, "context.png")):

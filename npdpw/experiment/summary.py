@@ -20,13 +20,62 @@ SUMMARY_FIELDS = ("table", "planner", "budget", "budget_unit", "trials", "crashe
                   "fall_rate", "goal_rate", "tipped_rate", "steps_mean", "sims_per_step", "plan_time_per_step",
                   "wall_time_per_step", "us_per_sim", "sims_p10", "sims_p90", "sims_first_median", "sims_first_cv",
                   *(f"tree_{k}" for k in ("depth", "visited", "revisited",
-                                                                               "root_actions", "outcomes", "prepared")))
+                                                                               "root_actions", "outcomes", "prepared")),
+                  "median_error_mm", "median_yaw_error_deg", "median_goal_push")
 # What the search built, per plan (records' ``tree``, `npdpw.search.TreeStats`): the mean deepest
 # node, belief nodes below the root that a simulation went on from (visited) and that two or more
 # did (revisited), root actions, outcome children per root action, and encoder calls (prepared).
 _TREE = {"depth": lambda t: t["depth"], "visited": lambda t: sum(t["visited"][1:]),
          "revisited": lambda t: sum(t["revisited"][1:]), "root_actions": lambda t: t["root_actions"],
          "outcomes": lambda t: t["outcomes_root"], "prepared": lambda t: t["prepared"]}
+
+
+def table_resolver(tables: dict[str, Any] | None = None):
+    """name -> `sim.tables.Table` or None: ``tables`` ({name: table}, e.g. a config's
+    ``tables_by_name``) first, else `sim.tables.get_table` (a built-in name or a JSON path), None
+    where neither knows it; each name is looked up once."""
+    cache: dict[str, Any] = dict(tables or {})
+
+    def resolve(name: str):
+        if name not in cache:
+            from sim.tables import get_table
+
+            try:
+                cache[name] = get_table(name)
+            except (ValueError, OSError, KeyError, TypeError):  # TableError is a ValueError
+                cache[name] = None
+        return cache[name]
+
+    return resolve
+
+
+def trial_errors(record: dict[str, Any], table=None) -> tuple[float | None, float | None, int | None]:
+    """What a user reads to choose a tolerance (issue 45), of one finished trial's record: (final
+    position error [mm] of the block's centre from the goal centre, final yaw error [deg] or None
+    without a pose goal, push at which the goal was first reached (1-based) or None).
+
+    Read from the record's ``final_error_mm`` / ``final_yaw_error_deg`` / ``goal_push``
+    (`npdpw.experiment.trial.final_errors`); records from before them derive the position error
+    from ``final_pose`` and ``table``'s goal (None without a table), the yaw error from ``yaw_error``
+    [rad] where they have it, and the goal push from ``steps`` where the trial reached the goal (a
+    trial ends there)."""
+    err = record.get("final_error_mm")
+    if err is None and table is not None and record.get("final_pose") is not None:
+        err = round(1000.0 * float(table.goal_distance(np.asarray(record["final_pose"][:2], np.float64))), 3)
+    yaw = record.get("final_yaw_error_deg")
+    if yaw is None and record.get("yaw_error") is not None:
+        yaw = round(math.degrees(float(record["yaw_error"])), 3)
+    if "goal_push" in record:
+        push = record["goal_push"]
+    else:
+        push = int(record["steps"]) if record.get("goal") and record.get("steps") is not None else None
+    return (None if err is None else float(err), None if yaw is None else float(yaw),
+            None if push is None else int(push))
+
+
+def _median(values) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.median(vals)) if vals else None
 
 
 def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None = None) -> list[dict[str, Any]]:
@@ -45,6 +94,13 @@ def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None
     over trials of the first push's simulations. Every trial's first push plans from the same start
     on a fresh belief, so at a time budget only load and the search's own randomness move it
     (`budget_markdown`; on `docs/paper_1s_fair_seed0` mostly the latter).
+    What a user reads to choose a tolerance (issue 45; `trial_errors`), medians over the finished
+    trials (fallen ones included, where they fell): ``median_error_mm``, the final distance [mm] of
+    the block's centre from the goal centre; ``median_yaw_error_deg``, the final yaw error [deg]
+    (None without a pose goal); ``median_goal_push``, the push at which the goal was first reached,
+    over the trials that reached it (None if none did). Records from before these were kept derive
+    them from ``final_pose`` and the table (``config``'s tables, else `sim.tables.get_table`; None
+    where the table cannot be found).
     """
     latest = latest_by_trial(records)
     groups: dict[tuple, list[dict]] = {}
@@ -55,9 +111,11 @@ def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None
                     groups[(t, p, float(b))] = []
     for r in latest.values():
         groups.setdefault((r["table"], r["planner"], float(r["budget"])), []).append(r)
+    resolve = table_resolver(config.tables_by_name if config is not None else None)
     rows = []
     for (t, p, b), rs in groups.items():
         ok = [r for r in rs if not r.get("failed")]
+        errors = [trial_errors(r, resolve(r["table"]) if r.get("final_error_mm") is None else None) for r in ok]
         prog = np.asarray([100.0 * r["progress"] for r in ok], np.float64)
         n = len(ok)
         steps = sum(r["steps"] for r in ok)
@@ -93,6 +151,9 @@ def summarize(records: Iterable[dict[str, Any]], config: ExperimentConfig | None
             "sims_first_median": float(np.median(first)) if searched and first.size else None,
             "sims_first_cv": float(first.std(ddof=1) / first.mean()) if searched and first.size >= 2 else None,
             **{f"tree_{k}": float(np.mean([f(t) for t in trees])) if trees else None for k, f in _TREE.items()},
+            "median_error_mm": _median(e[0] for e in errors),
+            "median_yaw_error_deg": _median(e[1] for e in errors),
+            "median_goal_push": _median(e[2] for e in errors),
         })
     return rows
 
@@ -105,17 +166,20 @@ _UNIT = {"seconds": "s", "simulations": "sims", "paper": "paper-s"}
 
 
 def summary_markdown(rows: list[dict[str, Any]]) -> str:
-    """The summary as a markdown table (progress in % +- standard error, rates in %)."""
+    """The summary as a markdown table (progress in % +- standard error, rates in %; last, the
+    medians of the final position error [mm], yaw error [deg] and pushes to the goal, `summarize`)."""
     unit = _UNIT
     out = ["| table | planner | budget | trials | progress % | fell % | goal % | tipped % | steps | sims / step "
-           "| plan s / step | wall s / step | crashed |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| plan s / step | wall s / step | crashed | median error mm | median yaw error ° | median pushes to goal |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         prog = _fmt(r["progress_mean"], ".1f") + ("" if r["progress_se"] is None else f" ± {r['progress_se']:.1f}")
         pct = [_fmt(None if r[k] is None else 100 * r[k], ".0f") for k in ("fall_rate", "goal_rate", "tipped_rate")]
         out.append(f"| {r['table']} | {r['planner']} | {r['budget']:g} {unit.get(r['budget_unit'], '')} | {r['trials']} "
                    f"| {prog} | {' | '.join(pct)} | {_fmt(r['steps_mean'], '.1f')} | {_fmt(r['sims_per_step'], '.0f')} "
-                   f"| {_fmt(r['plan_time_per_step'], '.3f')} | {_fmt(r['wall_time_per_step'], '.2f')} | {r['crashed']} |")
+                   f"| {_fmt(r['plan_time_per_step'], '.3f')} | {_fmt(r['wall_time_per_step'], '.2f')} | {r['crashed']} "
+                   f"| {_fmt(r.get('median_error_mm'), '.0f')} | {_fmt(r.get('median_yaw_error_deg'), '.1f')} "
+                   f"| {_fmt(r.get('median_goal_push'), 'g')} |")
     out = "\n".join(out) + "\n"
     if any(r.get("tree_depth") is not None or r.get("us_per_sim") is not None for r in rows):
         out += "\n" + tree_markdown(rows)
