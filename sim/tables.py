@@ -387,9 +387,25 @@ def with_goal_pose(table: Table, goal_yaw: float = math.pi / 4, goal_radius: flo
                                goal_yaw=float(goal_yaw), yaw_tolerance=float(yaw_tolerance))
 
 
+# Precise placement (issue 45): the goal pose within 2 cm and 0.1 rad (5.7 degrees), the tolerance
+# of the pushing systems people use now (Push Anything: 2 cm and 0.1 rad).
+PRECISE_RADIUS = 0.02
+PRECISE_YAW_TOLERANCE = 0.1
+
+
+def with_precise_goal(table: Table) -> Table:
+    """``table`` with the `with_goal_pose` goal yaw within `PRECISE_YAW_TOLERANCE` and
+    `PRECISE_RADIUS`, named ``<name>_precise`` (the precise preset's tables, issue 45)."""
+    return with_goal_pose(table, goal_radius=PRECISE_RADIUS, yaw_tolerance=PRECISE_YAW_TOLERANCE,
+                          name=f"{table.name}_precise")
+
+
 TABLES = {"open": open_table, "strip": strip_table, "ring": ring_table,
           "open_pose": lambda: with_goal_pose(open_table()), "strip_pose": lambda: with_goal_pose(strip_table()),
-          "ring_pose": lambda: with_goal_pose(ring_table())}
+          "ring_pose": lambda: with_goal_pose(ring_table()),
+          "open_precise": lambda: with_precise_goal(open_table()),
+          "strip_precise": lambda: with_precise_goal(strip_table()),
+          "ring_precise": lambda: with_precise_goal(ring_table())}
 
 
 def get_table(name_or_path: str) -> Table:

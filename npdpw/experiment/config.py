@@ -222,11 +222,16 @@ class ExperimentConfig:
 # folders of issue 28 resume.
 # Worker processes a preset runs on by default (capped at the usable cores; 0: in this process).
 PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2, "lookahead": 2, "offset": 2, "pose": 2, "shapes": 2,
-                  "shapes_stress": 2}
+                  "shapes_centre": 2, "shapes_stress": 2, "precise": 2}
 FAMILY_CHECKPOINT = "checkpoints/box_family"
 # checkpoints/shapes4k (issue 36): the same family and models on twice the objects; the folders of
 # checkpoints/shapes (docs/shapes36_* before it) resume with ``--run checkpoints/shapes``.
-SHAPES_CHECKPOINT = "checkpoints/shapes4k"
+SHAPES_CENTRE_CHECKPOINT = "checkpoints/shapes4k"
+# checkpoints/shapes_precise (issue 45): the shape family's push of chosen length and contact point,
+# the action (angle, offset, length); the shapes preset's models since. Today's centre push is the
+# shapes_centre preset (checkpoints/shapes4k), where the shapes preset's folders from before resume.
+SHAPES_CHECKPOINT = "checkpoints/shapes_precise"
+PRECISE_TABLES = ("open_precise", "strip_precise", "ring_precise")
 SHAPES_STRESS_CHECKPOINT = "checkpoints/shapes_stress"
 OFFSET_CHECKPOINT = "checkpoints/offset"
 BEND_TABLE = "sim/tables_json/bend.json"
@@ -254,6 +259,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     "shapes": dict(tables=("open", "strip", "ring", BEND_TABLE), planners=("oracle", "npt", "pft30", "centred", "greedy"),
                    budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
                    checkpoint=SHAPES_CHECKPOINT, search={"preset": "lookahead", "npt_latent": "rollout_mean"}),
+    "shapes_centre": dict(tables=("open", "strip", "ring", BEND_TABLE),
+                          planners=("oracle", "npt", "pft30", "centred", "greedy"),
+                          budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
+                          checkpoint=SHAPES_CENTRE_CHECKPOINT, search={"preset": "lookahead", "npt_latent": "rollout_mean"}),
+    "precise": dict(tables=PRECISE_TABLES, planners=("oracle", "npt", "pft30", "centred", "greedy"),
+                    budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
+                    checkpoint=SHAPES_CHECKPOINT, search={"preset": "lookahead", "npt_latent": "rollout_mean"}),
     "shapes_stress": dict(tables=("open", "strip", "ring", BEND_TABLE),
                           planners=("oracle", "npt", "pft30", "centred", "greedy"), budgets=(1000,),
                           budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
@@ -264,7 +276,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 # How a preset's own checkpoint is made, for the error when it is not there yet.
 PRESET_TRAINING = {"family": f"python train.py --preset box_family --out {FAMILY_CHECKPOINT}",
                    "offset": f"python train.py --preset offset --out {OFFSET_CHECKPOINT}",
-                   "shapes": f"python train.py --preset shapes4k --out {SHAPES_CHECKPOINT}",
+                   "shapes": f"python train.py --preset shapes_precise --out {SHAPES_CHECKPOINT}",
+                   "precise": f"python train.py --preset shapes_precise --out {SHAPES_CHECKPOINT}",
+                   "shapes_centre": f"python train.py --preset shapes4k --out {SHAPES_CENTRE_CHECKPOINT}",
                    "shapes_stress": f"python train.py --preset shapes_stress --out {SHAPES_STRESS_CHECKPOINT}"}
 
 

@@ -29,7 +29,8 @@ LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": Fal
 
 
 def action_dim(config_doc: dict[str, Any]) -> int:
-    """The push action a folder's planners ran: 1 (world angle) or 2 (angle, contact offset);
+    """The push action a folder's planners ran: 1 (world angle), 2 (angle, contact offset) or 3
+    (angle, contact offset, length; issue 45);
     config.json's ``action_dim``, absent (1) in folders from before issue 20."""
     return int(config_doc.get("action_dim", 1))
 
@@ -104,7 +105,7 @@ class ResultsFolder:
         theirs_exp = {**LEGACY_EXPERIMENT, **theirs.get("experiment", {})}  # folders from before `search`, `fall_test`
         mine_exp = config_doc["experiment"]
         if action_dim(theirs) != action_dim(config_doc):
-            names = {1: "world angle", 2: "angle and contact offset"}
+            names = {1: "world angle", 2: "angle and contact offset", 3: "angle, contact offset and push length"}
             raise FolderError(f"{self.path} holds another experiment (action_dim, the push action: "
                               f"{action_dim(config_doc)} ({names.get(action_dim(config_doc), '?')}) here, {action_dim(theirs)} "
                               f"({names.get(action_dim(theirs), '?')}) in the folder); use another --out")
@@ -256,8 +257,11 @@ def config_document(config: ExperimentConfig, models=None) -> dict[str, Any]:
         "experiment": config.to_dict(),
         "checkpoint_fingerprint": checkpoint_fingerprint(config.checkpoint),
         # The push action the models read and the planners plan (compared on resume): 1 the world
-        # angle (the paper), 2 (angle, contact offset [m]) with offsets recorded per push.
+        # angle (the paper), 2 (angle, contact offset [m]) with offsets recorded per push, 3 (angle,
+        # offset, length [m]) with offsets and lengths recorded per push (issue 45).
         "action_dim": models.action_dim,
+        # The push lengths the planners sample in (3-D actions; compared on resume through the checkpoint).
+        **({"length_range": list(models.length_range)} if models.action_dim == 3 else {}),
         "sim": models_sim.to_dict(),
         "dpw": dpw.to_dict(),
         "rollout": rollout,

@@ -59,7 +59,8 @@ class World:
         self.cfg, self.engine = sim_cfg, engine
         self._engine = None  # the MuJoCo C engine (its native rollout threads), closed by `close`
         if engine == "mjx":
-            self._push = lambda *a, offsets=None: push.push_batch(sim_cfg, *a[:3], noise=a[3], offsets=offsets)
+            self._push = lambda *a, offsets=None, lengths=None: push.push_batch(sim_cfg, *a[:3], noise=a[3],
+                                                                                offsets=offsets, lengths=lengths)
         else:
             self._engine = push.CEngine(sim_cfg, nthread=1)
             self._push = self._engine.push
@@ -72,7 +73,7 @@ class World:
             self._push = None
 
     def push(self, key, pose: np.ndarray, angle: float, com: np.ndarray,
-             offset: float | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
+             offset: float | None = None, length: float | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
         """(true pose [3], observed pose [3], valid) after pushing the block at ``pose`` along ``angle``;
         ``com`` is the true COM [2] or, for an object family, the object row [7].
 
@@ -80,7 +81,8 @@ class World:
         old code path). A planner bounds it by the face's reach at the yaw it observed; the world
         clips it to the reach at the true yaw (`sim.push.offset_bound`; a shape's extent across the
         push, `sim.shapes.offset_range`), which only differs for a yaw error beyond the planner's
-        slack (`PushProblem.offset_fraction`). Not for the box family."""
+        slack (`PushProblem.offset_fraction`). Not for the box family. ``length`` [m]: the pusher's
+        travel of a 3-D action (issue 45; a shape only, `sim.push`), None: the default push."""
         from sim import push
 
         noise = push.sample_noise(self.cfg, key, 1)
@@ -100,7 +102,8 @@ class World:
             else:
                 hi = float(push.offset_bound(np.asarray(self.cfg.block.half, np.float64), rel))
                 lo = -hi
-            res = self._push(*args, offsets=np.asarray([np.clip(offset, lo, hi)], f))
+            extra = {} if length is None else {"lengths": np.asarray([length], f)}
+            res = self._push(*args, offsets=np.asarray([np.clip(offset, lo, hi)], f), **extra)
         return (np.asarray(res.pose[0], np.float64), np.asarray(res.observed[0], np.float64), bool(res.valid[0]))
 
 
@@ -130,7 +133,7 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
     Per step: the pose before and after (``poses`` [steps + 1, 3], the true pose), the observation
     (``observed``), the world push angle (``actions``), with 2-D actions (an agent whose
     ``action_dim`` is 2) the commanded contact offset [m] (``offsets``; angle-only records have no
-    such key, as before), Eq. 1 reward at the new pose, planning time
+    such key, as before), with 3-D actions also the pusher's travel [m] (``lengths``), Eq. 1 reward at the new pose, planning time
     (the planner's own clock), wall time of the step (planning, simulation and belief update),
     search simulations and what the search built (``tree``: `npdpw.search.TreeStats` as a dict per
     push; empty for greedy and random). Per trial: progress, fell, goal, tipped, steps; with a
@@ -168,16 +171,21 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
     state = agent.reset(k_reset, pose, truth)
     reset_s = time.perf_counter() - t0
     poses, observed, actions, rewards, plan_t, wall_t, sims = [_floats(pose)], [], [], [], [], [], []
-    offsets = []  # per push, the commanded contact offset [m] (2-D actions only)
-    two_d = getattr(agent, "action_dim", 1) == 2
+    offsets = []  # per push, the commanded contact offset [m] (2-D and 3-D actions only)
+    lengths = []  # per push, the pusher's travel [m] (3-D actions only)
+    dim = getattr(agent, "action_dim", 1)
+    two_d, three_d = dim >= 2, dim == 3
     trees = []  # per push, what the search built (`TreeStats`); empty for planners without search
     fell = goal = tipped = False
     for step in range(config.max_steps):
         t0 = time.perf_counter()
         d = agent.act(jax.random.fold_in(k_act, step), state)
         if two_d:
-            new_pose, obs, valid = world.push(jax.random.fold_in(k_world, step), pose, d.action, truth, offset=d.offset)
+            new_pose, obs, valid = world.push(jax.random.fold_in(k_world, step), pose, d.action, truth, offset=d.offset,
+                                              length=d.length if three_d else None)
             offsets.append(round(float(d.offset), 6))
+            if three_d:
+                lengths.append(round(float(d.length), 6))
         else:
             new_pose, obs, valid = world.push(jax.random.fold_in(k_world, step), pose, d.action, truth)
         actions.append(round(float(d.action), 6))
@@ -199,7 +207,9 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
         goal = not fell and bool(table.in_goal(xy, **yaw_goal))
         rewards.append(round(float(table.reward(xy, fallen=fell, **yaw_goal)), 4))
         if not (fell or goal) and step + 1 < config.max_steps:
-            if two_d:
+            if three_d:
+                state = agent.observe(jax.random.fold_in(k_obs, step), state, d.action, obs, d.offset, length=d.length)
+            elif two_d:
                 state = agent.observe(jax.random.fold_in(k_obs, step), state, d.action, obs, d.offset)
             else:
                 state = agent.observe(jax.random.fold_in(k_obs, step), state, d.action, obs)
@@ -213,11 +223,26 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
         "steps": len(actions),
         "progress": round(float(table.progress(np.asarray(pose[:2]))), 6), "fell": fell, "goal": goal,
         **({"yaw_error": round(float(yaw_error(pose[2], table.goal_yaw, sym)), 6)} if table.pose_goal else {}),
+        **final_errors(table, pose, sym, goal, len(actions)),
         "tipped": tipped, "final_pose": _floats(pose), "poses": poses, "observed": observed, "actions": actions,
-        **({"offsets": offsets} if two_d else {}),
+        **({"offsets": offsets} if two_d else {}), **({"lengths": lengths} if three_d else {}),
         "rewards": rewards, "plan_time": plan_t, "wall_time": wall_t, "simulations": sims, "tree": trees,
         "reset_s": round(reset_s, 4), "trial_s": round(time.perf_counter() - t_start, 4),
     }
+
+
+def final_errors(table, pose, symmetry: float, goal: bool, steps: int) -> dict[str, Any]:
+    """What a user reads to choose a tolerance (issue 45): the final position error
+    ``final_error_mm`` [mm] from the goal centre, with a pose goal the final yaw error
+    ``final_yaw_error_deg`` [deg] (modulo the block's ``symmetry``), and ``goal_push``, the push at
+    which the goal was first reached (1-based; None where it never was: a trial ends at the goal)."""
+    from sim.tables import yaw_error
+
+    out = {"final_error_mm": round(1000.0 * float(table.goal_distance(np.asarray(pose[:2], np.float64))), 3)}
+    if table.pose_goal:
+        out["final_yaw_error_deg"] = round(float(np.degrees(yaw_error(pose[2], table.goal_yaw, symmetry))), 3)
+    out["goal_push"] = steps if goal else None
+    return out
 
 
 def failed_record(spec: TrialSpec, config: ExperimentConfig, error: str, attempts: int) -> dict[str, Any]:

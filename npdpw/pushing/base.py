@@ -9,6 +9,7 @@ Each agent of the package (`npt`, `pft`, `baselines`, `cem`) implements `Agent`;
                                                            # (an object family: the object row [7])
   decision = agent.act(key, state)                         # Decision: action, offset, simulations, time
   state = agent.observe(key, state, decision.action, observed_pose, decision.offset)
+  # 3-D actions (issue 45): ..., decision.offset, length=decision.length)
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ class Agent(Protocol):
 
     @property
     def action_dim(self) -> int:
-        """1: a world push angle (the paper); 2: (world angle, contact offset [m]), issue 20."""
+        """1: a world push angle (the paper); 2: (world angle, contact offset [m]), issue 20; 3:
+        (world angle, contact offset [m], push length [m]), issue 45."""
 
     def reset(self, key: jax.Array | None, pose, true_com=None) -> Any:
         """The belief at the start pose [3] of a trial, before any push."""
@@ -42,9 +44,10 @@ class Agent(Protocol):
     def act(self, key: jax.Array, state: Any) -> "Decision":
         """Plan one push from ``state``."""
 
-    def observe(self, key: jax.Array, state: Any, action: float, pose, offset: float = 0.0) -> Any:
-        """The belief after the real push (world angle ``action``, commanded ``offset`` [m]) ended
-        at the observed pose [3]."""
+    def observe(self, key: jax.Array, state: Any, action: float, pose, offset: float = 0.0,
+                length: float | None = None) -> Any:
+        """The belief after the real push (world angle ``action``, commanded ``offset`` [m], the
+        pusher's travel ``length`` [m] with 3-D actions) ended at the observed pose [3]."""
 
 
 class Decision(NamedTuple):
@@ -55,12 +58,14 @@ class Decision(NamedTuple):
     elapsed: float  # planning wall-clock seconds
     plan: PlanResult | None = None  # the search's result (None for the baselines)
     offset: float = 0.0  # commanded contact offset [m] (`sim.push`); 0 for angle-only planners
+    length: float | None = None  # the pusher's travel [m] with 3-D actions (issue 45); None: the default push
 
 
 def to_decision(action, num_simulations: int, elapsed: float, plan: PlanResult | None = None) -> Decision:
-    """A `Decision` from a planned action [A] (world angle[, offset]) or a scalar angle."""
+    """A `Decision` from a planned action [A] (world angle[, offset[, length]]) or a scalar angle."""
     a = np.ravel(np.asarray(action))
-    return Decision(float(a[0]), num_simulations, elapsed, plan, float(a[1]) if a.shape[0] > 1 else 0.0)
+    return Decision(float(a[0]), num_simulations, elapsed, plan, float(a[1]) if a.shape[0] > 1 else 0.0,
+                    float(a[2]) if a.shape[0] > 2 else None)
 
 
 # The planners draw their randomness from XLA's RngBitGenerator ("unsafe_rbg") instead of the

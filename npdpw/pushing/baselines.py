@@ -58,9 +58,13 @@ class RandomAgent:
         else:
             bound = float(offset_bound(np.asarray(self.problem.com_range), a - float(pose[2])))
             off = self.problem.offset_fraction * bound * u
-        return Decision(a, 0, time.perf_counter() - t0, offset=off)
+        length = None
+        if self.problem.action_dim == 3:  # a length uniform in the models' range, drawn after the offset
+            lo, hi = self.problem.length_range
+            length = float(self._rng.uniform(lo, hi))
+        return Decision(a, 0, time.perf_counter() - t0, offset=off, length=length)
 
-    def observe(self, key, pose, action, new_pose, offset: float = 0.0):
+    def observe(self, key, pose, action, new_pose, offset: float = 0.0, length: float | None = None):
         return np.asarray(new_pose, np.float32)
 
 
@@ -91,8 +95,8 @@ class GreedyAgent:
         a = np.asarray(_greedy(self.problem, self.params, key, belief, self.candidates, self.samples))
         return to_decision(a, 0, time.perf_counter() - t0)
 
-    def observe(self, key, belief, action, pose, offset: float = 0.0) -> NPTBelief:
-        return npt_observe(self.params, belief, action, pose, self.max_history, offset)
+    def observe(self, key, belief, action, pose, offset: float = 0.0, length: float | None = None) -> NPTBelief:
+        return npt_observe(self.params, belief, action, pose, self.max_history, offset, length)
 
 
 @functools.partial(jax.jit, static_argnames=("problem", "candidates", "samples"))

@@ -12,9 +12,12 @@ Every iteration is one jitted, vmapped call over the population; a simulation is
 
 It is open loop: a sequence does not react to the outcomes of its own pushes (the tree does), and
 the belief is not updated along it. The agents keep their beliefs: `CEMAgent` wraps an NPT-DPW or
-PFT-DPW agent and replaces only its ``act``. It plans angle-only pushes: a base agent on
-contact-offset models (``action_dim`` 2, issue 20) is refused (the per-push distribution would
-need an offset dimension bounded by the face's reach at each simulated yaw).
+PFT-DPW agent and replaces only its ``act``. With the shape family's 2-D and 3-D actions
+(angle, offset[, length]; issues 20 and 45) each push of a sequence is the draws of
+`PushProblem.action_draws` (angle, u in [-1, 1], v in [0, 1]), turned into an action at the yaw
+the sequence reached (`PushProblem.actions_from_draws`: the offset in the footprint's extent
+across the push there, the length in the models' range): the angle's distribution is circular as
+above, u's and v's Gaussian, clipped to their ranges. A box's contact-offset models are refused.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import numpy as np
 
 from npdpw.models import pnp as pnp_lib
 from npdpw.pushing.base import Decision, planner_key
-from npdpw.pushing.model_inputs import model_rows, split_params, sup_predict
+from npdpw.pushing.model_inputs import model_rows, relative_actions, shape_outline, split_params, sup_predict
 from npdpw.pushing.npt import NPTAgent
 from npdpw.pushing.problem import TWO_PI
 from npdpw.search import particles as pf
@@ -65,8 +68,9 @@ class CEMConfig:
 def _returns(problem, predict, key, pose, hidden, angles):
     """Discounted Eq. 1 return of push sequences plus gamma^pushes leaf value where one stops on
     the table: ``hidden`` [N, ...] one draw of the block per sequence, ``angles`` [N, H] world
-    angles, ``predict(hidden_i, pose [3], angle []) -> Gaussian([3], [3])``. Returns [N]."""
-    n, h = angles.shape
+    angles (or [N, H, A] action draws), ``predict(hidden_i, pose [3], angle [] or draws [A]) ->
+    Gaussian([3], [3])``. Returns [N]."""
+    n, h = angles.shape[:2]
 
     def one(key, hid, seq):
         def body(carry, xs):
@@ -96,14 +100,42 @@ def _refit(angles, returns, elites: int, min_std: float):
     return jnp.arctan2(s, c) % TWO_PI, jnp.clip(jnp.sqrt(-2.0 * jnp.log(r)), min_std, math.pi)
 
 
+def _refit_draws(draws, returns, elites: int, min_std: float):
+    """`_refit` of action draws [N, H, A] (angle, u[, v]): the angle's circular mean and spread,
+    u's and v's mean and sd (floored at ``min_std`` / pi of their ranges' scale) -> ([H, A], [H, A])."""
+    m0, s0 = _refit(draws[..., 0], returns, elites, min_std)
+    e = draws[jnp.argsort(-returns)[:elites], :, 1:]
+    m, sd = jnp.mean(e, 0), jnp.maximum(jnp.std(e, 0), min_std / math.pi)
+    return jnp.concatenate([m0[:, None], m], 1), jnp.concatenate([s0[:, None], sd], 1)
+
+
+def _sample_draws(problem, key, n: int, h: int, mean, std, first: bool):
+    """[N, H, A] action draws (`PushProblem.action_draws`): uniform when ``first``, else from
+    N(mean, std) per push and component ([H, A]), the angle wrapped, u clipped to [-1, 1], v to [0, 1]."""
+    if first:
+        return jnp.stack(problem.action_draws(key, (n, h)), axis=-1)
+    x = mean + std * jax.random.normal(key, (n, h, mean.shape[-1]), jnp.float32)
+    parts = [x[..., 0] % TWO_PI, jnp.clip(x[..., 1], -1.0, 1.0)] + ([jnp.clip(x[..., 2], 0.0, 1.0)]
+                                                                    if mean.shape[-1] == 3 else [])
+    return jnp.stack(parts, axis=-1)
+
+
+def draws_action(problem, draws, yaw, outline):
+    """The world action [A] of one push's draws [A] at block yaw ``yaw`` (`PushProblem.actions_from_draws`)."""
+    return problem.actions_from_draws(*(draws[i] for i in range(draws.shape[-1])), yaw=yaw, outline=outline)
+
+
 @functools.partial(jax.jit, static_argnames=("problem", "kind", "config", "first"))
 def cem_iteration(problem, kind: str, config: CEMConfig, params, key, belief, mean, std, first: bool):
     """One CEM round: sample ``population`` sequences (uniform angles when ``first``, else
     N(mean, std) per push), draw the block once per sequence from ``belief`` (``kind`` "npt": an
     `NPTBelief`, z ~ q(z | h); "pft": a `ParticleBelief`, a particle by weight), score them
-    (`_returns`) and refit. mean, std: [H]. Returns (mean [H], std [H], best return [])."""
+    (`_returns`) and refit. mean, std: [H] ([H, A] over the draws of 2-D and 3-D actions,
+    `_sample_draws`). Returns (mean, std, best return [])."""
     k_a, k_h, k_r = jax.random.split(key, 3)
     n, h = config.population, config.horizon
+    if problem.action_dim > 1:
+        return _cem_iteration_draws(problem, kind, config, params, k_a, k_h, k_r, belief, mean, std, first)
     if first:
         angles = jax.random.uniform(k_a, (n, h), jnp.float32, 0.0, TWO_PI)
     else:
@@ -129,6 +161,33 @@ def cem_iteration(problem, kind: str, config: CEMConfig, params, key, belief, me
     return new_mean, new_std, jnp.max(ret)
 
 
+def _cem_iteration_draws(problem, kind, config, params, k_a, k_h, k_r, belief, mean, std, first):
+    """`cem_iteration` over action draws [N, H, A] (2-D and 3-D actions)."""
+    n, h = config.population, config.horizon
+    draws = _sample_draws(problem, k_a, n, h, mean, std, first)
+    net, x = split_params(params)
+    outline = shape_outline(params)
+    if kind == "npt":
+        hidden = belief.z_mean + belief.z_std * jax.random.normal(k_h, (n, belief.z_mean.shape[0]))
+
+        def predict(z, pose, d):
+            rel = relative_actions(draws_action(problem, d, pose[2], outline)[None], pose[2])
+            g = pnp_lib.decode(net, z[None], rel, model_rows(x, 1))
+            return pnp_lib.Gaussian(g.mean[0], g.std[0])
+        pose = belief.pose
+    else:
+        states = pf.sample(k_h, belief, n)
+        hidden = states[:, 3:]
+
+        def predict(hid, pose, d):
+            g = sup_predict(params, hid, relative_actions(draws_action(problem, d, pose[2], outline)[None], pose[2]))
+            return pnp_lib.Gaussian(g.mean[0], g.std[0])
+        pose = states[0, :3]
+    ret = _returns(problem, predict, k_r, pose, hidden, draws)
+    new_mean, new_std = _refit_draws(draws, ret, config.elites, config.min_std)
+    return new_mean, new_std, jnp.max(ret)
+
+
 class CEMAgent:
     """An NPT-DPW or PFT-DPW agent (its belief, ``reset`` and ``observe``) that plans by CEM over
     push sequences instead of the tree. Names: ``<base>cem`` (``nptcem``, ``oraclecem``,
@@ -138,8 +197,8 @@ class CEMAgent:
     def __init__(self, base, config: CEMConfig = CEMConfig()):
         if not isinstance(config, CEMConfig):
             raise TypeError(f"config must be a CEMConfig, got {type(config).__name__}")
-        if base.problem.action_dim != 1:
-            raise ValueError(f"planner {base.name}cem: CEM plans angle-only pushes, but these models read "
+        if base.problem.action_dim != 1 and base.sim.shapes is None:
+            raise ValueError(f"planner {base.name}cem: CEM plans angle-only pushes of a box, but these models read "
                              "(angle, offset) actions (action_dim 2); use the tree planners")
         self.base, self.cem = base, config
         base.precompile = False  # the base lends its belief; its tree search never runs
@@ -164,15 +223,16 @@ class CEMAgent:
 
     @property
     def action_dim(self) -> int:
-        return 1
+        return self.problem.action_dim
 
-    def observe(self, key, belief, action, pose, offset: float = 0.0):
-        return self.base.observe(key, belief, action, pose, offset)
+    def observe(self, key, belief, action, pose, offset: float = 0.0, length: float | None = None):
+        return self.base.observe(key, belief, action, pose, offset, **({} if length is None else {"length": length}))
 
     def _iterate(self, key, belief, first, mean=None, std=None):
-        h = self.cem.horizon
-        mean = jnp.zeros((h,), jnp.float32) if mean is None else mean
-        std = jnp.full((h,), math.pi, jnp.float32) if std is None else std
+        h, a = self.cem.horizon, self.problem.action_dim
+        shape = (h,) if a == 1 else (h, a)
+        mean = jnp.zeros(shape, jnp.float32) if mean is None else mean
+        std = jnp.full(shape, math.pi, jnp.float32) if std is None else std
         return cem_iteration(self.problem, self.kind, self.cem, self.base.params, key, belief, mean, std, first)
 
     def act(self, key, belief):
@@ -186,4 +246,9 @@ class CEMAgent:
             mean, std, _ = self._iterate(jax.random.fold_in(key, i), belief, i == 0, mean, std)
             mean = jax.block_until_ready(mean)
             i += 1
-        return Decision(float(np.asarray(mean)[0]), i * self.cem.population, time.perf_counter() - t0)
+        if self.problem.action_dim == 1:
+            return Decision(float(np.asarray(mean)[0]), i * self.cem.population, time.perf_counter() - t0)
+        yaw = belief.pose[2] if self.kind == "npt" else belief.particles[0, 2]
+        act = np.asarray(draws_action(self.problem, mean[0], yaw, shape_outline(self.base.params)), np.float64)
+        return Decision(float(act[0]), i * self.cem.population, time.perf_counter() - t0, offset=float(act[1]),
+                        length=float(act[2]) if act.shape[0] > 2 else None)

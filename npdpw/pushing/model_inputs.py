@@ -77,10 +77,12 @@ def conditioned(net, properties):
 
 
 def relative_actions(actions: jax.Array, yaw: jax.Array) -> jax.Array:
-    """What the models read of world actions [..., 2] (angle, offset) at yaws [...]: (relative
-    angle ``angle_wrap(angle - yaw)``, offset) [..., 2]. (Angle-only actions keep their own,
-    older expression at each call site, so their computation is unchanged.)"""
-    return jnp.stack([angle_wrap(actions[..., 0] - yaw), actions[..., 1]], axis=-1)
+    """What the models read of world actions [..., A] (angle, offset[, length]) at yaws [...]:
+    (relative angle ``angle_wrap(angle - yaw)``, offset[, length]) [..., A]. (Angle-only actions
+    keep their own, older expression at each call site, so their computation is unchanged.)"""
+    if actions.shape[-1] == 2:
+        return jnp.stack([angle_wrap(actions[..., 0] - yaw), actions[..., 1]], axis=-1)
+    return jnp.concatenate([angle_wrap(actions[..., 0] - yaw)[..., None], actions[..., 1:]], axis=-1)
 
 
 def model_action_dim(model) -> int:
@@ -88,9 +90,27 @@ def model_action_dim(model) -> int:
     return split_params(model)[0].config.action_dim
 
 
+def length_arg(action_dim: int, length, length_range: tuple[float, float] | None = None) -> float | None:
+    """The push length [m] an observed push passes on: None below 3-D actions (ValueError if one is
+    given: such a model cannot read it), a float for 3-D ones (ValueError if missing, or outside
+    ``length_range``, the lengths the models were trained on)."""
+    if action_dim < 3:
+        if length is not None:
+            raise ValueError(f"a planner whose models read no push length (action_dim {action_dim}) was given a push "
+                             f"of length {float(length):g} m (train them with train.py --preset shapes_precise)")
+        return None
+    if length is None:
+        raise ValueError("a planner with 3-D actions (angle, offset, length) needs each observed push's length")
+    length = float(length)
+    if length_range is not None and not (length_range[0] - 1e-6 <= length <= length_range[1] + 1e-6):
+        raise ValueError(f"push length {length:g} m is outside the lengths the models were trained on "
+                         f"[{length_range[0]:g}, {length_range[1]:g}] m")
+    return length
+
+
 def offset_arg(action_dim: int, offset) -> float | None:
     """The offset an observed push passes on: None for angle-only actions (ValueError if it is not
-    0: an angle-only model cannot read it), a float for 2-D ones."""
+    0: an angle-only model cannot read it), a float for 2-D and 3-D ones."""
     if action_dim == 1:
         if offset is not None and float(offset) != 0.0:
             raise ValueError(f"an angle-only planner (action_dim 1) was given a push with offset {float(offset):g} m; "

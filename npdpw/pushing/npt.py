@@ -24,7 +24,8 @@ import numpy as np
 from npdpw.models import distilled
 from npdpw.models import pnp as pnp_lib
 from npdpw.pushing.base import Decision, planner_key, to_decision
-from npdpw.pushing.model_inputs import conditioned, model_action_dim, model_rows, object_properties, offset_arg, relative_actions, shape_outline, split_params
+from npdpw.pushing.model_inputs import (conditioned, length_arg, model_action_dim, model_rows, object_properties, offset_arg,
+                                        relative_actions, shape_outline, split_params)
 from npdpw.pushing.presets import planner_config
 from npdpw.pushing.problem import PushProblem
 from npdpw.search import DPWConfig, DPWPlanner
@@ -213,24 +214,28 @@ class NPTAgent:
         res = self.planner.plan(self.params, planner_key(key), self.tree_belief(belief))
         return to_decision(res.action, res.num_simulations, res.elapsed, res)
 
-    def observe(self, key, belief: NPTBelief, action: float, pose, offset: float = 0.0) -> NPTBelief:
+    def observe(self, key, belief: NPTBelief, action: float, pose, offset: float = 0.0,
+                length: float | None = None) -> NPTBelief:
         """Add the real push (if fewer than ``max_history`` are kept) and move to the observed pose."""
-        return npt_observe(self.params, belief, action, pose, self.max_history, offset)
+        return npt_observe(self.params, belief, action, pose, self.max_history, offset, length)
 
 
-def npt_observe(pnp, belief: NPTBelief, action: float, pose, max_history: int, offset: float | None = None) -> NPTBelief:
+def npt_observe(pnp, belief: NPTBelief, action: float, pose, max_history: int, offset: float | None = None,
+                length: float | None = None) -> NPTBelief:
     """The history belief after a real push: kept if fewer than ``max_history`` are, then re-encoded.
-    ``offset`` [m]: the push's commanded offset, read by a PNP with ``action_dim`` 2 (None: 0);
-    an angle-only PNP refuses a non-zero one."""
-    off = offset_arg(model_action_dim(pnp), offset)
+    ``offset`` [m]: the push's commanded offset, read by a PNP with ``action_dim`` 2 or 3 (None: 0);
+    an angle-only PNP refuses a non-zero one. ``length`` [m]: the pusher's travel, read (and
+    needed) by a PNP with ``action_dim`` 3 alone."""
+    dim = model_action_dim(pnp)
+    off, ln = offset_arg(dim, offset), length_arg(dim, length, split_params(pnp)[0].config.stats.length_range)
     return _npt_observe(pnp, belief, jnp.float32(action), jnp.asarray(pose, jnp.float32), max_history,
-                        None if off is None else jnp.float32(off))
+                        None if off is None else jnp.float32(off), None if ln is None else jnp.float32(ln))
 
 
 @functools.partial(jax.jit, static_argnames="max_history")
-def _npt_observe(pnp, belief: NPTBelief, action, pose, max_history: int, offset=None) -> NPTBelief:
+def _npt_observe(pnp, belief: NPTBelief, action, pose, max_history: int, offset=None, length=None) -> NPTBelief:
     rel = angle_wrap(action - belief.pose[2])
-    act = rel[None] if offset is None else jnp.stack([rel, offset])
+    act = rel[None] if offset is None else jnp.stack([rel, offset] + ([] if length is None else [length]))
     row = jnp.concatenate([act, block_frame_outcome(belief.pose, pose)])
     keep = jnp.sum(belief.mask) < max_history
     history, mask = _append(belief.history, belief.mask, row)

@@ -25,7 +25,8 @@ import numpy as np
 from npdpw.models import pnp as pnp_lib
 from npdpw.models import supervised as sup_lib
 from npdpw.pushing.base import Decision, planner_key, to_decision
-from npdpw.pushing.model_inputs import conditioned, object_properties, offset_arg, relative_actions, shape_outline, sup_predict
+from npdpw.pushing.model_inputs import (conditioned, length_arg, object_properties, offset_arg, relative_actions,
+                                        shape_outline, sup_predict)
 from npdpw.pushing.presets import planner_config
 from npdpw.pushing.problem import PushProblem
 from npdpw.search import DPWConfig, DPWPlanner, ParticleBeliefModel, ParticleFilterConfig, ParticleModel
@@ -154,7 +155,8 @@ def pft_observation_model(problem: PushProblem, obs_xy_std: float, obs_yaw_std: 
                 return sup_predict(sup, s[3:], r[None])
         else:
             def predict(r):
-                return sup_predict(sup, s[3:], jnp.stack([r, a[1]])[None])
+                act = jnp.stack([r, a[1]]) if problem.action_dim == 2 else jnp.concatenate([r[None], a[1:]])
+                return sup_predict(sup, s[3:], act[None])
         # one prediction and its derivative in the relative angle (only the mean's is used)
         pred, dpred = jax.jvp(predict, (rel,), (jnp.ones_like(rel),))
         mean, std = pred.mean[0], pred.std[0]
@@ -280,11 +282,14 @@ class PFTAgent:
         res = self.planner.plan(self.params, planner_key(key), belief)
         return to_decision(res.action, res.num_simulations, res.elapsed, res)
 
-    def observe(self, key, belief: pf.ParticleBelief, action: float, pose, offset: float = 0.0) -> pf.ParticleBelief:
+    def observe(self, key, belief: pf.ParticleBelief, action: float, pose, offset: float = 0.0,
+                length: float | None = None) -> pf.ParticleBelief:
         """The filter update on the real push (world angle ``action``, commanded ``offset`` [m] with
-        2-D actions): every particle moves to the observed pose, reweighted."""
+        2-D and 3-D actions, ``length`` [m] with 3-D ones): every particle moves to the observed
+        pose, reweighted."""
         off = offset_arg(self.problem.action_dim, offset)
-        a = [action] if off is None else [action, off]
+        ln = length_arg(self.problem.action_dim, length, self.problem.length_range)
+        a = [action] if off is None else [action, off] + ([] if ln is None else [ln])
         new = pf.update(self.params, key, belief, jnp.asarray(a, jnp.float32), jnp.asarray(pose, jnp.float32),
                         model=self.observation_model, config=self.filter_config)
         return self._ready(new)

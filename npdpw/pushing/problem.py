@@ -95,7 +95,11 @@ class PushProblem:
         within the face at the true one (a yaw error under about 0.14 rad for a square block).
         Unused with 1-D actions.
       action_dim: 1: an action is a world angle [1] (the paper); 2: (world angle, offset [m])
-        [2]. `make_agent` sets it from the models (`Models.action_dim`).
+        [2]; 3: (world angle, offset [m], length [m]) [3], a push of chosen length (issue 45).
+        `make_agent` sets it from the models (`Models.action_dim`).
+      length_range: (lo, hi) [m]: with 3-D actions a sampled push length is uniform in it (the
+        range the models were trained on, `npdpw.models.pnp.FeatureStats.length_range`; `make_agent`
+        sets it). None with 1-D and 2-D actions.
       fall_at_com: the particle planners (PFT-DPW, the oracle) judge a simulated fall by the
         particle's COM leaving the table, as the world does (`ExperimentConfig.fall_test` "com"),
         instead of the block's centre. The PNP planners cannot see the COM and keep the centre's
@@ -165,6 +169,7 @@ class PushProblem:
     rollout_net: Any = None
     rollout_draws: str = "per_push"
     npt_history: int = 0
+    length_range: tuple[float, float] | None = None
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
@@ -175,6 +180,14 @@ class PushProblem:
                            self.fall_margin, self.rollout_model, self.rollout_draws, self.npt_history)
         if self.action_dim not in ACTION_DIMS:
             raise ValueError(f"PushProblem.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
+        if (self.action_dim == 3) != (self.length_range is not None):
+            raise ValueError(f"PushProblem.length_range (lo, hi) [m] goes with 3-D actions (angle, offset, length) "
+                             f"only, got {self.length_range!r} with action_dim {self.action_dim}")
+        if self.length_range is not None:
+            lo, hi = (float(v) for v in self.length_range)
+            if not (0.0 < lo <= hi):
+                raise ValueError(f"PushProblem.length_range must be 0 < lo <= hi [m], got {self.length_range!r}")
+            object.__setattr__(self, "length_range", (lo, hi))
         object.__setattr__(self, "leaf_speed", float(self.leaf_speed))
         object.__setattr__(self, "offset_fraction", float(self.offset_fraction))
         if not (0.0 < self.discount <= 1.0):
@@ -296,23 +309,31 @@ class PushProblem:
         """
         if self.action_dim == 1:
             return self.random_angles(key, (*shape, 1))
-        angles, u = self.action_draws(key, shape)
-        return self.actions_from_draws(angles, u, yaw, outline)
+        return self.actions_from_draws(*self.action_draws(key, shape), yaw=yaw, outline=outline)
 
-    def action_draws(self, key: jax.Array, shape: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
-        """The random numbers of 2-D `random_actions`: (angles uniform in [0, 2 pi), u uniform in
-        [-1, 1]), each [*shape], from two keys split from ``key``."""
+    def action_draws(self, key: jax.Array, shape: tuple[int, ...]) -> tuple[jax.Array, ...]:
+        """The random numbers of 2-D and 3-D `random_actions`: (angles uniform in [0, 2 pi), u
+        uniform in [-1, 1]), each [*shape], from two keys split from ``key``; with 3-D actions also
+        v uniform in [0, 1) (the length's) from a third key split from the second."""
         k_a, k_o = jax.random.split(key)
-        return self.random_angles(k_a, shape), jax.random.uniform(k_o, shape, jnp.float32, -1.0, 1.0)
+        draws = (self.random_angles(k_a, shape), jax.random.uniform(k_o, shape, jnp.float32, -1.0, 1.0))
+        if self.action_dim == 3:
+            draws += (jax.random.uniform(jax.random.fold_in(k_o, 1), shape, jnp.float32),)
+        return draws
 
-    def actions_from_draws(self, angles: jax.Array, u: jax.Array, yaw: jax.Array, outline=None) -> jax.Array:
-        """2-D world actions [*shape, 2] from `action_draws` at yaw ``yaw`` (`random_actions`)."""
+    def actions_from_draws(self, angles: jax.Array, u: jax.Array, v: jax.Array | None = None, *, yaw: jax.Array,
+                           outline=None) -> jax.Array:
+        """2-D or 3-D world actions [*shape, A] from `action_draws` at yaw ``yaw`` (`random_actions`):
+        the offset from u, the length uniform in ``length_range`` from v (3-D)."""
         if outline is not None:
             lo, hi = offset_range(outline, angles - yaw)
             offsets = 0.5 * (lo + hi) + self.offset_fraction * u * 0.5 * (hi - lo)
         else:
             offsets = self.offset_fraction * u * self.offset_bound(angles - yaw)  # the bound has period pi: no wrap
-        return jnp.stack([angles, offsets], axis=-1)
+        if self.action_dim == 2:
+            return jnp.stack([angles, offsets], axis=-1)
+        lo, hi = self.length_range
+        return jnp.stack([angles, offsets, lo + v * (hi - lo)], axis=-1)
 
     def leaf(self, pose: jax.Array, hidden: jax.Array | None = None) -> jax.Array:
         """Cost-to-go heuristic V(pose) at poses [..., 3] -> [...] (0 with ``leaf_value`` "none").
@@ -395,7 +416,7 @@ class PushProblem:
             this push's share of the draws made before the scan, or drawn from its own key."""
             if batched:
                 draws, noise, i = xs
-                acts = draws if self.action_dim == 1 else self.actions_from_draws(draws[0], draws[1], yaw, outline)
+                acts = draws if self.action_dim == 1 else self.actions_from_draws(*draws, yaw=yaw, outline=outline)
                 return acts, noise, i
             key, i = xs
             k_a, k_o = jax.random.split(key)
@@ -428,8 +449,7 @@ class PushProblem:
             if self.action_dim == 1:
                 draws = self.random_angles(k_a, (n, k))
             else:
-                angles, u = self.action_draws(k_a, (n, k))
-                draws = jnp.stack([angles, u], axis=1)  # [n, 2, k]
+                draws = jnp.stack(self.action_draws(k_a, (n, k)), axis=1)  # [n, A, k]
             xs = (draws, jax.random.normal(k_o, (n, 3), jnp.float32), jnp.arange(n))
         else:
             xs = (jax.random.split(key, n), jnp.arange(n))

@@ -53,13 +53,24 @@ class Models(NamedTuple):
 
     @property
     def action_dim(self) -> int:
-        """The push action the models read: 1 (angle) or 2 (angle, offset; issue 20). ValueError
+        """The push action the models read: 1 (angle), 2 (angle, offset; issue 20) or 3 (angle,
+        offset, length; issue 45). ValueError
         when the PNP and the supervised model read different ones."""
         dims = sorted({m.config.action_dim for m in (self.pnp, self.sup) if m is not None})
         if len(dims) > 1:
             raise ValueError(f"the run's PNP and supervised models read different push actions (action_dim "
                              f"{self.pnp.config.action_dim} and {self.sup.config.action_dim}); train both on one dataset")
         return dims[0] if dims else 1
+
+    @property
+    def length_range(self) -> tuple[float, float] | None:
+        """(lo, hi) [m]: the push lengths the models were trained on (3-D actions, issue 45), None
+        for the others. ValueError when the PNP and the supervised model were trained on others."""
+        ranges = sorted({m.config.stats.length_range for m in (self.pnp, self.sup) if m is not None}, key=str)
+        if len(ranges) > 1:
+            raise ValueError(f"the run's PNP and supervised models were trained on different push lengths "
+                             f"({ranges[0]} and {ranges[1]}); train both on one dataset")
+        return ranges[0] if ranges else None
 
     def planner_pnp(self, problem: "PushProblem") -> pnp_lib.PNPInference | None:
         """The PNP a planner on ``problem`` uses: with the decoder sd factor where
@@ -213,8 +224,11 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                              f"{why}; train it with python train.py --preset rollout_decoder [--overwrite]")
     elif rollout["rollout_model"] == "distilled":
         rollout["rollout_model"] = "model"  # no PNP rollout to replace: the particle planners and baselines
+    if action_dim == 3 and models.sim.shapes is None:
+        raise ValueError(f"planner {name!r}: pushes of chosen length (action_dim 3) are for the shape family only")
+    lengths = {} if action_dim < 3 else {"length_range": models.length_range}
     problem = PushProblem(table, models.sim.com_range, discount=dpw.discount, action_dim=action_dim,
-                          **rollout, **shapes)
+                          **rollout, **shapes, **lengths)
 
     def need(model, what):
         if model is None:
