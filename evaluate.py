@@ -244,7 +244,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "expansion; preset=lookahead_fast is the lookahead with those three; npt_history=8: NPT-DPW's tree "
                         "beliefs hold 8 history slots while a trial's real pushes and the tree's depth fit (default 0: "
                         "all); preset=lookahead_fast2 is lookahead_fast with prepare_at=3 rollout_candidates=4 "
-                        "npt_history=8, the lookahead experiment's; values are "
+                        "npt_history=8, the lookahead experiment's; aimed_fraction (with the shape models' action "
+                        "(angle, offset, length)): the share of sampled pushes aimed at the goal, their angle about the "
+                        "way there and their length about the distance left (0 samples all uniform); values are "
                         "JSON: numbers, true/false, null, or text; repeated --search options add up)")
     p.add_argument("--fall-test", choices=FALL_TESTS,
                    help="when the block fell off: com (default: its centre of mass left the table, so it tips over "

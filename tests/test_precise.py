@@ -146,6 +146,31 @@ def test_the_widening_samples_lengths_uniform_over_the_models_range(models):
     np.testing.assert_allclose(np.quantile(ln, [0.25, 0.75]), [0.045, 0.115], atol=0.006)
 
 
+def test_aimed_actions_head_the_way_to_the_goal_and_their_length_is_the_distance_left():
+    """aimed_fraction f: that share of the sampled actions heads down the geodesic distance (on the
+    ring, tangent to the inner hole: asin(0.55 / 0.9) = 37.7 degrees up from the start), its length
+    the distance left times U(0.6, 1.4) clipped to the range; f = 0 is the uniform draw, bit for bit."""
+    ring = get_table("ring_precise")
+    p = pushing.PushProblem(ring, action_dim=3, length_range=LENGTHS, aimed_fraction=0.5)
+    heading, dist = p.aim(jnp.asarray(ring.start[:2], jnp.float32))
+    assert float(heading) == pytest.approx(math.asin(0.55 / 0.9), abs=0.05) and float(dist) > 1.0
+    near = jnp.asarray([ring.goal[0] - 0.05, ring.goal[1]], jnp.float32)
+    heading, dist = p.aim(near)
+    assert float(heading) == pytest.approx(0.0, abs=1e-5) and float(dist) == pytest.approx(0.05, abs=1e-5)
+    acts = np.asarray(p.random_actions(jax.random.key(1), jnp.float32(0.0), (4000,), xy=near))
+    off_course = np.abs((acts[:, 0] + math.pi) % (2 * math.pi) - math.pi)  # |angle - heading 0|
+    aimed = (off_course < 1.0) & (acts[:, 2] <= 0.07 + 1e-6)  # aimed: the way there, at most 1.4 x 5 cm
+    # half aimed (about 0.5 x 0.996 within 1 rad) plus the uniform draws that land there by chance
+    assert 0.5 <= aimed.mean() <= 0.5 + 0.5 * (2 / (2 * math.pi)) * (0.06 / 0.14) + 0.03
+    assert np.all((acts[:, 2] >= LENGTHS[0]) & (acts[:, 2] <= LENGTHS[1]))
+    plain = pushing.PushProblem(ring, action_dim=3, length_range=LENGTHS)
+    key = jax.random.key(2)
+    np.testing.assert_array_equal(plain.random_actions(key, jnp.float32(0.3), (64,), xy=near),
+                                  plain.random_actions(key, jnp.float32(0.3), (64,)))
+    with pytest.raises(ValueError, match="aimed_fraction must be a number in"):
+        pushing.PushProblem(ring, action_dim=3, length_range=LENGTHS, aimed_fraction=1.5)
+
+
 def test_a_length_outside_the_models_range_or_for_a_model_without_one_is_refused(models, obj):
     table = get_table("strip_precise")
     for name in ("npt", "pft10"):
@@ -223,8 +248,10 @@ def test_the_precise_tables_and_preset():
     assert precise.goal == base.goal and precise.start == base.start
     assert ex.preset("precise").checkpoint == ex.preset("shapes").checkpoint == "checkpoints/shapes_precise"
     assert ex.preset("shapes_centre").checkpoint == "checkpoints/shapes4k"
-    assert {k: v for k, v in ex.PRESETS["shapes_centre"].items() if k != "checkpoint"} == {
-        k: v for k, v in ex.PRESETS["shapes"].items() if k != "checkpoint"}
+    centre, new = ex.PRESETS["shapes_centre"], ex.PRESETS["shapes"]
+    assert {k: v for k, v in centre.items() if k not in ("checkpoint", "search")} == {
+        k: v for k, v in new.items() if k not in ("checkpoint", "search")}
+    assert new["search"] == {**centre["search"], "aimed_fraction": 0.5} == ex.PRESETS["precise"]["search"]
 
 
 def test_a_folder_of_another_action_is_refused(tmp_path, precise_run):

@@ -232,6 +232,10 @@ SHAPES_CENTRE_CHECKPOINT = "checkpoints/shapes4k"
 # shapes_centre preset (checkpoints/shapes4k), where the shapes preset's folders from before resume.
 SHAPES_CHECKPOINT = "checkpoints/shapes_precise"
 PRECISE_TABLES = ("open_precise", "strip_precise", "ring_precise")
+# The shapes and precise presets' search (issue 45): the shapes preset's, with half the sampled
+# pushes aimed at the goal (aimed_fraction 0.5; tuned on seed 1: with all of them uniform the
+# oracle reached 14 of 32 precise goals on open and strip, aimed 30 of 32, docs/precise.md).
+PRECISE_SEARCH = {"preset": "lookahead", "npt_latent": "rollout_mean", "aimed_fraction": 0.5}
 SHAPES_STRESS_CHECKPOINT = "checkpoints/shapes_stress"
 OFFSET_CHECKPOINT = "checkpoints/offset"
 BEND_TABLE = "sim/tables_json/bend.json"
@@ -258,14 +262,14 @@ PRESETS: dict[str, dict[str, Any]] = {
                  search={"preset": "lookahead"}),
     "shapes": dict(tables=("open", "strip", "ring", BEND_TABLE), planners=("oracle", "npt", "pft30", "centred", "greedy"),
                    budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
-                   checkpoint=SHAPES_CHECKPOINT, search={"preset": "lookahead", "npt_latent": "rollout_mean"}),
+                   checkpoint=SHAPES_CHECKPOINT, search=PRECISE_SEARCH),
     "shapes_centre": dict(tables=("open", "strip", "ring", BEND_TABLE),
                           planners=("oracle", "npt", "pft30", "centred", "greedy"),
                           budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
                           checkpoint=SHAPES_CENTRE_CHECKPOINT, search={"preset": "lookahead", "npt_latent": "rollout_mean"}),
     "precise": dict(tables=PRECISE_TABLES, planners=("oracle", "npt", "pft30", "centred", "greedy"),
                     budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
-                    checkpoint=SHAPES_CHECKPOINT, search={"preset": "lookahead", "npt_latent": "rollout_mean"}),
+                    checkpoint=SHAPES_CHECKPOINT, search=PRECISE_SEARCH),
     "shapes_stress": dict(tables=("open", "strip", "ring", BEND_TABLE),
                           planners=("oracle", "npt", "pft30", "centred", "greedy"), budgets=(1000,),
                           budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",

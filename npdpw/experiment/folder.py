@@ -25,7 +25,7 @@ LEGACY_DPW = {"prepare_at": 1}
 LEGACY_ROLLOUT = {"leaf_value": "none", "leaf_speed": 0.1, "observed_start": False, "decoder_calibration": False,
                   "offset_fraction": 0.8, "fall_at_com": False, "resample_particles": False, "npt_latent": "sample",
                   "fall_margin": 0.0, "rollout_model": "model",
-                  "rollout_draws": "per_push", "npt_history": 0}
+                  "rollout_draws": "per_push", "npt_history": 0, "aimed_fraction": 0.0}
 
 
 def action_dim(config_doc: dict[str, Any]) -> int:

@@ -107,7 +107,7 @@ def _greedy(problem: PushProblem, pnp, key, belief: NPTBelief, candidates: int, 
         angles = problem.random_angles(k_a, (candidates,))
         rel = angle_wrap(angles - belief.pose[2])[None, :, None]
     else:
-        angles = problem.random_actions(k_a, belief.pose[2], (candidates,), shape_outline(pnp))  # [K, 2] actions
+        angles = problem.random_actions(k_a, belief.pose[2], (candidates,), shape_outline(pnp), xy=belief.pose[:2])  # [K, A]
         rel = relative_actions(angles, belief.pose[2])[None]
     z = belief.z_mean + belief.z_std * jax.random.normal(k_z, (samples, belief.z_mean.shape[0]))
     net, x = split_params(pnp)

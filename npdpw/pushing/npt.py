@@ -123,7 +123,8 @@ class NPTBeliefModel:
     def sample_actions(self, pnp, key, belief: NPTBelief, num: int):
         """[B, num, A] actions: world angles uniform in [0, 2 pi) (the paper's action sampling), with
         offsets uniform in the face's reach at each belief's yaw for A = 2 (`PushProblem.random_actions`)."""
-        return self.problem.random_actions(key, belief.pose[:, 2:3], (belief.pose.shape[0], num), shape_outline(pnp))
+        return self.problem.random_actions(key, belief.pose[:, 2:3], (belief.pose.shape[0], num), shape_outline(pnp),
+                                           xy=belief.pose[:, None, :2])
 
     def _rollout(self, pnp, key, z, pose, steps):
         """Rollout of ``steps`` pushes from one pose [3] with latent z [Z] (the sample that

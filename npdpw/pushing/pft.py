@@ -90,16 +90,16 @@ def _pft_model(problem: PushProblem) -> ParticleModel:
         return problem.terminal(s[:3], support(s))
 
     def sample_action(sup, key, belief):
-        return problem.random_actions(key, belief.particles[0, 2], (), shape_outline(sup))
+        return problem.random_actions(key, belief.particles[0, 2], (), shape_outline(sup), xy=belief.particles[0, :2])
 
     def rollout_action(sup, key, s):
         if problem.rollout_policy == "random" or problem.rollout_candidates == 1:
-            return problem.random_actions(key, s[2], (), shape_outline(sup))
+            return problem.random_actions(key, s[2], (), shape_outline(sup), xy=s[:2])
         if problem.action_dim == 1:
             angles = problem.random_angles(key, (problem.rollout_candidates,))
             mean = sup_predict(sup, s[3:], angle_wrap(angles - s[2])).mean
             return angles[jnp.argmax(ahead_score(s, mean))][None]
-        actions = problem.random_actions(key, s[2], (problem.rollout_candidates,), shape_outline(sup))  # [K, 2]
+        actions = problem.random_actions(key, s[2], (problem.rollout_candidates,), shape_outline(sup), xy=s[:2])  # [K, A]
         mean = sup_predict(sup, s[3:], relative_actions(actions, s[2])).mean
         return actions[jnp.argmax(ahead_score(s, mean))]
 

@@ -32,7 +32,8 @@ ALG1_DPW = DPWConfig(
 ALG1_ROLLOUT = dict(rollout_depth=3, rollout_policy="greedy", rollout_candidates=8, rollout_extra=0,
                     leaf_value="none", leaf_speed=0.1, observed_start=True, decoder_calibration=True,
                     offset_fraction=0.8, fall_at_com=False, resample_particles=False, npt_latent="sample",
-                    fall_margin=0.0, rollout_model="model", rollout_draws="per_push", npt_history=0)
+                    fall_margin=0.0, rollout_model="model", rollout_draws="per_push", npt_history=0,
+                    aimed_fraction=0.0)
 # observed_start (issue 18): both presets widen PFT-DPW's closed-loop likelihood by the start
 # pose's observation noise; sweeps before issue 18 ran without (``--search observed_start=false``).
 # decoder_calibration (issue 18): both presets widen the PNP decoder's sd by the checkpoint's

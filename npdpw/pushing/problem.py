@@ -140,6 +140,11 @@ class PushProblem:
         then reads that many slots, not 15, in a trial's first pushes (lookahead_fast2: 8; issue 37). Not bit for bit: at 3-8
         nodes a call the encoder's matmuls round differently over 8 slots than over 15 (q's last
         bits). Read by `NPTAgent` alone.
+      aimed_fraction: with 3-D actions (issue 45), the share of sampled actions aimed at the goal
+        (`aimed_actions`: the angle about the way to the goal, the length about the distance left);
+        the rest uniform. 0 (every preset but shapes and precise): all uniform. Read where the
+        sampler knows the pose (the widening, PFT-DPW's and the per-push rollouts, greedy); CEM's
+        and the batched rollout's draws stay uniform.
       leaf_turn: with a pose goal (`Table.goal_yaw`), the turn per push [rad] the leaf heuristic
         assumes for the yaw error (> 0). Not a search preset's field: tables without a goal yaw
         never read it.
@@ -170,6 +175,7 @@ class PushProblem:
     rollout_draws: str = "per_push"
     npt_history: int = 0
     length_range: tuple[float, float] | None = None
+    aimed_fraction: float = 0.0
 
     def __post_init__(self):
         if not isinstance(self.table, Table):
@@ -177,7 +183,8 @@ class PushProblem:
         self.check_rollout(self.rollout_depth, self.rollout_policy, self.rollout_candidates, self.rollout_extra,
                            self.leaf_value, self.leaf_speed, self.observed_start, self.decoder_calibration,
                            self.offset_fraction, self.fall_at_com, self.resample_particles, self.npt_latent,
-                           self.fall_margin, self.rollout_model, self.rollout_draws, self.npt_history)
+                           self.fall_margin, self.rollout_model, self.rollout_draws, self.npt_history,
+                           self.aimed_fraction)
         if self.action_dim not in ACTION_DIMS:
             raise ValueError(f"PushProblem.action_dim must be one of {ACTION_DIMS}, got {self.action_dim!r}")
         if (self.action_dim == 3) != (self.length_range is not None):
@@ -217,7 +224,8 @@ class PushProblem:
     def check_rollout(rollout_depth, rollout_policy, rollout_candidates, rollout_extra, leaf_value="none",
                       leaf_speed=0.1, observed_start=False, decoder_calibration=False, offset_fraction=0.8,
                       fall_at_com=False, resample_particles=False, npt_latent="sample",
-                      fall_margin=0.0, rollout_model="model", rollout_draws="per_push", npt_history=0) -> None:
+                      fall_margin=0.0, rollout_model="model", rollout_draws="per_push", npt_history=0,
+                      aimed_fraction=0.0) -> None:
         """ValueError naming the first bad rollout field (the rollout keywords of `make_agent`)."""
         if not (isinstance(rollout_depth, int) and rollout_depth >= 0):
             raise ValueError(f"PushProblem.rollout_depth must be an int >= 0, got {rollout_depth!r}")
@@ -244,6 +252,10 @@ class PushProblem:
             raise ValueError(f"PushProblem.npt_latent must be one of {NPT_LATENTS}, got {npt_latent!r}")
         if rollout_draws not in ROLLOUT_DRAWS:
             raise ValueError(f"PushProblem.rollout_draws must be one of {ROLLOUT_DRAWS}, got {rollout_draws!r}")
+        if not (isinstance(aimed_fraction, (int, float)) and not isinstance(aimed_fraction, bool)
+                and 0.0 <= aimed_fraction <= 1.0):
+            raise ValueError(f"PushProblem.aimed_fraction must be a number in [0, 1] (the share of sampled actions "
+                             f"aimed at the goal), got {aimed_fraction!r}")
         if isinstance(npt_history, bool) or not isinstance(npt_history, int) or npt_history < 0:
             raise ValueError(f"PushProblem.npt_history must be an int >= 0 (history slots; 0: all), got {npt_history!r}")
         if rollout_model not in ROLLOUT_MODELS:
@@ -297,7 +309,8 @@ class PushProblem:
         of the block's half extents ``com_range``."""
         return offset_bound(jnp.asarray(self.com_range, jnp.float32), rel)
 
-    def random_actions(self, key: jax.Array, yaw: jax.Array, shape: tuple[int, ...], outline=None) -> jax.Array:
+    def random_actions(self, key: jax.Array, yaw: jax.Array, shape: tuple[int, ...], outline=None,
+                       xy: jax.Array | None = None) -> jax.Array:
         """World actions [*shape, A] for a block at yaw ``yaw`` (broadcast against ``shape``).
 
         A = 1: ``random_angles(key, (*shape, 1))``, the paper's draw, bit for bit. A = 2: (angle
@@ -305,11 +318,45 @@ class PushProblem:
         ``offset_fraction``, angle and offset from two keys split from ``key``. ``outline``: a
         shape's observable properties [18] (`sim.shapes`, `npdpw.pushing.model_inputs.shape_outline`): the offset is then
         uniform in f times the footprint's extent [lo, hi] across the push about its middle
-        (`offset_range`), which for a box is the same draw.
+        (`offset_range`), which for a box is the same draw. ``xy`` [..., 2] (broadcast against
+        ``shape``): the block's position, where ``aimed_fraction`` of 3-D actions are `aimed_actions`
+        instead (None: all uniform).
         """
         if self.action_dim == 1:
             return self.random_angles(key, (*shape, 1))
-        return self.actions_from_draws(*self.action_draws(key, shape), yaw=yaw, outline=outline)
+        uniform = self.actions_from_draws(*self.action_draws(key, shape), yaw=yaw, outline=outline)
+        if self.action_dim < 3 or self.aimed_fraction == 0.0 or xy is None:
+            return uniform
+        k_pick, k_aim = jax.random.split(jax.random.fold_in(key, 7))
+        pick = jax.random.uniform(k_pick, shape) < self.aimed_fraction
+        return jnp.where(pick[..., None], self.aimed_actions(k_aim, xy, yaw, shape, outline), uniform)
+
+    def aim(self, xy: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(heading [...] of the way to the goal from positions xy [..., 2], the distance left [...]):
+        down the geodesic distance's slope (central differences, 1 cm), straight at the goal within
+        10 cm of it, where the 1 cm grid's slope is coarse."""
+        h = 0.01
+        gx = self.table.geodesic_distance(xy + jnp.array([h, 0.0])) - self.table.geodesic_distance(xy - jnp.array([h, 0.0]))
+        gy = self.table.geodesic_distance(xy + jnp.array([0.0, h])) - self.table.geodesic_distance(xy - jnp.array([0.0, h]))
+        to_goal = jnp.asarray(self.table.goal, jnp.float32) - xy
+        d = jnp.sqrt(jnp.sum(to_goal * to_goal, axis=-1))
+        near = d < 0.1
+        heading = jnp.where(near, jnp.arctan2(to_goal[..., 1], to_goal[..., 0]), jnp.arctan2(-gy, -gx))
+        return heading, jnp.where(near, d, self.table.geodesic_distance(xy))
+
+    def aimed_actions(self, key: jax.Array, xy: jax.Array, yaw: jax.Array, shape: tuple[int, ...], outline=None
+                      ) -> jax.Array:
+        """3-D world actions [*shape, 3] aimed at the goal from positions xy [..., 2] at yaws [...]:
+        the angle the way to the goal (`aim`) plus N(0, 0.35 rad), the offset as the uniform draw's
+        (the line through a COM off the centroid must be in reach), the length the distance left
+        times U(0.6, 1.4), clipped to ``length_range``."""
+        k_a, k_u, k_l = jax.random.split(key, 3)
+        heading, dist = self.aim(xy)
+        angles = (heading + 0.35 * jax.random.normal(k_a, shape, jnp.float32)) % TWO_PI
+        u = jax.random.uniform(k_u, shape, jnp.float32, -1.0, 1.0)
+        lo, hi = self.length_range
+        length = jnp.clip(dist * jax.random.uniform(k_l, shape, jnp.float32, 0.6, 1.4), lo, hi)
+        return self.actions_from_draws(angles, u, (length - lo) / (hi - lo), yaw=yaw, outline=outline)
 
     def action_draws(self, key: jax.Array, shape: tuple[int, ...]) -> tuple[jax.Array, ...]:
         """The random numbers of 2-D and 3-D `random_actions`: (angles uniform in [0, 2 pi), u
@@ -411,7 +458,7 @@ class PushProblem:
 
         batched = self.rollout_draws == "batched"
 
-        def push_draws(xs, yaw):
+        def push_draws(xs, yaw, xy):
             """(candidate actions, outcome noise [3], push index) of one push at block yaw ``yaw``:
             this push's share of the draws made before the scan, or drawn from its own key."""
             if batched:
@@ -421,12 +468,12 @@ class PushProblem:
             key, i = xs
             k_a, k_o = jax.random.split(key)
             acts = (self.random_angles(k_a, (k,)) if self.action_dim == 1
-                    else self.random_actions(k_a, yaw, (k,), outline))
+                    else self.random_actions(k_a, yaw, (k,), outline, xy=xy))
             return acts, jax.random.normal(k_o, (pnp_lib.OUTCOME_DIM,), jnp.float32), i
 
         def body(carry, xs):
             pose, ret, disc, live = carry
-            acts, noise, i = push_draws(xs, pose[2])
+            acts, noise, i = push_draws(xs, pose[2], pose[:2])
             active = live if steps is None else live & (i < steps)
             g = predict(pose, acts)
             if k > 1:  # one-hot select (cheaper than a gather under vmap on CPU)

@@ -166,7 +166,8 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                leaf_speed: float = _UNSET, observed_start: bool = _UNSET, decoder_calibration: bool = _UNSET,
                fall_at_com: bool = _UNSET, resample_particles: bool = _UNSET,
                offset_fraction: float = _UNSET, npt_latent: str = _UNSET, fall_margin: float = _UNSET,
-               rollout_model: str = _UNSET, rollout_draws: str = _UNSET, npt_history: int = _UNSET, max_history: int = 10,
+               rollout_model: str = _UNSET, rollout_draws: str = _UNSET, npt_history: int = _UNSET,
+               aimed_fraction: float = _UNSET, max_history: int = 10,
                filter_config: ParticleFilterConfig = ParticleFilterConfig()):
     """An agent by name: ``npt``, ``pft<N>`` (N particles; ``pft<N>rs`` with resampling),
     ``oracle``, ``centred`` (the oracle's search with its one particle at COM (0, 0): a planner
@@ -191,7 +192,8 @@ def make_agent(name: str, table: Table, models: Models, budget: float | None = N
                                    fall_at_com=fall_at_com, resample_particles=resample_particles,
                                    offset_fraction=offset_fraction, npt_latent=npt_latent,
                                    fall_margin=fall_margin, rollout_model=rollout_model,
-                                   rollout_draws=rollout_draws, npt_history=npt_history).items()
+                                   rollout_draws=rollout_draws, npt_history=npt_history,
+                                   aimed_fraction=aimed_fraction).items()
              if v is not _UNSET}
     base = base_name(name)
     if base is not None and given.get("leaf_value") == "learned":
