@@ -66,8 +66,8 @@ class ContextEvalConfig:
 class EvalData(NamedTuple):
     """N objects, C context pushes and M target pushes each (raw units)."""
 
-    history: jax.Array  # [N, C, 4] context pool rows (angle, dx, dy, dyaw); [N, C, 5] with offsets
-    actions: jax.Array  # [N, M, 1] target push angles; [N, M, 2] (angle, offset) with offsets
+    history: jax.Array  # [N, C, 4] context pool rows (angle, dx, dy, dyaw); [N, C, 5] with offsets, [N, C, 6] and lengths
+    actions: jax.Array  # [N, M, 1] target push angles; [N, M, 2] (angle, offset) with offsets; [N, M, 3] and lengths
     outcomes: jax.Array  # [N, M, 3] target outcomes
     target_mask: jax.Array  # [N, M] bool
     properties: jax.Array  # [N, P]
@@ -80,7 +80,8 @@ def prepare(ds, objects: np.ndarray, max_context: int, seed: int, max_objects: i
 
     Objects with fewer than max_context + 1 valid pushes are left out. A dataset with contact
     offsets (`PushDataset.has_offsets`, issue 20) gives rows and actions with the offset after the
-    angle, for models with ``action_dim`` 2.
+    angle, for models with ``action_dim`` 2; one with lengths too (issue 45) the length after the
+    offset, for ``action_dim`` 3.
     """
     rng = np.random.default_rng([seed, 0xC0])
     rows, masks, keep = [], [], []
@@ -104,6 +105,8 @@ def prepare(ds, objects: np.ndarray, max_context: int, seed: int, max_objects: i
     angles = np.take_along_axis(ds.angles[keep], order, 1)[..., None]  # [N, K, 1]
     if getattr(ds, "has_offsets", False):  # (angle, offset)
         angles = np.concatenate([angles, np.take_along_axis(ds.offsets[keep], order, 1)[..., None]], -1)
+    if getattr(ds, "has_lengths", False):  # (angle, offset, length), issue 45
+        angles = np.concatenate([angles, np.take_along_axis(ds.lengths[keep], order, 1)[..., None]], -1)
     outcomes = np.take_along_axis(ds.outcomes[keep], order[..., None], 1)
     c = max_context
     f = lambda a: jnp.asarray(a, jnp.float32)

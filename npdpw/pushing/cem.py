@@ -134,18 +134,28 @@ def cem_iteration(problem, kind: str, config: CEMConfig, params, key, belief, me
     `_sample_draws`). Returns (mean, std, best return [])."""
     k_a, k_h, k_r = jax.random.split(key, 3)
     n, h = config.population, config.horizon
-    if problem.action_dim > 1:
-        return _cem_iteration_draws(problem, kind, config, params, k_a, k_h, k_r, belief, mean, std, first)
-    if first:
-        angles = jax.random.uniform(k_a, (n, h), jnp.float32, 0.0, TWO_PI)
-    else:
-        angles = (mean + std * jax.random.normal(k_a, (n, h), jnp.float32)) % TWO_PI
+    if problem.action_dim == 1:
+        if first:
+            seqs = jax.random.uniform(k_a, (n, h), jnp.float32, 0.0, TWO_PI)
+        else:
+            seqs = (mean + std * jax.random.normal(k_a, (n, h), jnp.float32)) % TWO_PI
+
+        def model_action(a, pose):  # the relative angle []
+            return angle_wrap(a - pose[2])
+        refit = _refit
+    else:  # action draws [N, H, A], each push's action made at the yaw its sequence reached
+        seqs = _sample_draws(problem, k_a, n, h, mean, std, first)
+        outline = shape_outline(params)
+
+        def model_action(d, pose):  # (relative angle, offset[, length]) [A]
+            return relative_actions(draws_action(problem, d, pose[2], outline)[None], pose[2])[0]
+        refit = _refit_draws
     net, x = split_params(params)
     if kind == "npt":
         hidden = belief.z_mean + belief.z_std * jax.random.normal(k_h, (n, belief.z_mean.shape[0]))
 
         def predict(z, pose, a):
-            g = pnp_lib.decode(net, z[None], angle_wrap(a - pose[2])[None, None], model_rows(x, 1))
+            g = pnp_lib.decode(net, z[None], jnp.reshape(model_action(a, pose), (1, -1)), model_rows(x, 1))
             return pnp_lib.Gaussian(g.mean[0], g.std[0])
         pose = belief.pose
     else:
@@ -153,38 +163,11 @@ def cem_iteration(problem, kind: str, config: CEMConfig, params, key, belief, me
         hidden = states[:, 3:]
 
         def predict(hid, pose, a):
-            g = sup_predict(params, hid, angle_wrap(a - pose[2])[None])
+            g = sup_predict(params, hid, model_action(a, pose)[None])
             return pnp_lib.Gaussian(g.mean[0], g.std[0])
         pose = states[0, :3]  # every particle is at the observed pose
-    ret = _returns(problem, predict, k_r, pose, hidden, angles)
-    new_mean, new_std = _refit(angles, ret, config.elites, config.min_std)
-    return new_mean, new_std, jnp.max(ret)
-
-
-def _cem_iteration_draws(problem, kind, config, params, k_a, k_h, k_r, belief, mean, std, first):
-    """`cem_iteration` over action draws [N, H, A] (2-D and 3-D actions)."""
-    n, h = config.population, config.horizon
-    draws = _sample_draws(problem, k_a, n, h, mean, std, first)
-    net, x = split_params(params)
-    outline = shape_outline(params)
-    if kind == "npt":
-        hidden = belief.z_mean + belief.z_std * jax.random.normal(k_h, (n, belief.z_mean.shape[0]))
-
-        def predict(z, pose, d):
-            rel = relative_actions(draws_action(problem, d, pose[2], outline)[None], pose[2])
-            g = pnp_lib.decode(net, z[None], rel, model_rows(x, 1))
-            return pnp_lib.Gaussian(g.mean[0], g.std[0])
-        pose = belief.pose
-    else:
-        states = pf.sample(k_h, belief, n)
-        hidden = states[:, 3:]
-
-        def predict(hid, pose, d):
-            g = sup_predict(params, hid, relative_actions(draws_action(problem, d, pose[2], outline)[None], pose[2]))
-            return pnp_lib.Gaussian(g.mean[0], g.std[0])
-        pose = states[0, :3]
-    ret = _returns(problem, predict, k_r, pose, hidden, draws)
-    new_mean, new_std = _refit_draws(draws, ret, config.elites, config.min_std)
+    ret = _returns(problem, predict, k_r, pose, hidden, seqs)
+    new_mean, new_std = refit(seqs, ret, config.elites, config.min_std)
     return new_mean, new_std, jnp.max(ret)
 
 
