@@ -45,8 +45,15 @@ def test_the_pages_have_folder_commands():
 
 @pytest.fixture(scope="module")
 def check():
+    import functools
+
     import evaluate
-    from npdpw import experiment
+    from npdpw import experiment, pushing
+
+    # every command of a checkpoint reads the same models: load each run once (read-only)
+    load = functools.lru_cache(maxsize=None)(pushing.load_models)
+    patch = pytest.MonkeyPatch()
+    patch.setattr(pushing, "load_models", load)
 
     def run(cmd: str):
         args = evaluate.build_parser("run").parse_args(["run", *shlex.split(cmd)])
@@ -64,6 +71,7 @@ def check():
     os.chdir(ROOT)
     yield run
     os.chdir(cwd)
+    patch.undo()
 
 
 @pytest.mark.parametrize("page,cmd", COMMANDS, ids=[f"{p}:{c.split('--out ')[-1].split()[0]}" for p, c in COMMANDS])

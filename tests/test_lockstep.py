@@ -50,7 +50,10 @@ def test_lockstep_trials_push_the_committed_pushes_bit_for_bit(monkeypatch):
         old = committed[(*TRIALS[i][:2], 0.5, TRIALS[i][2])]
         assert rec["actions"] == old["actions"] and rec["poses"] == old["poses"], TRIALS[i]
         assert rec["simulations"] == old["simulations"] and rec["tree"] == old["tree"]
-        assert {k: v for k, v in rec.items() if k not in CLOCKS} == {k: v for k, v in old.items() if k not in CLOCKS}
+        new = {"final_error_mm", "goal_push"}  # issue 45's final errors, which the committed records predate
+        assert {k: v for k, v in rec.items() if k not in CLOCKS + tuple(new)} == {
+            k: v for k, v in old.items() if k not in CLOCKS}
+        assert set(rec) - set(old) == new and rec["goal_push"] == (rec["steps"] if rec["goal"] else None)
 
 
 def _affine(params, x, k):

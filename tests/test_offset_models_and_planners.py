@@ -389,6 +389,8 @@ def test_angle_only_planners_push_the_committed_angles_bit_for_bit(monkeypatch):
             r = ctx.run(ex.TrialSpec(t, p, 0.5, i))
             old = committed[(t, p, 0.5, i)]
             assert r["actions"] == old["actions"] and r["poses"] == old["poses"], (t, p, i)
-            assert set(r) == set(old) and "offsets" not in r  # the same keys as before offsets existed
+            # the same keys as before offsets existed, and issue 45's final errors
+            assert set(r) == set(old) | {"final_error_mm", "goal_push"} and "offsets" not in r
+            assert r["goal_push"] == (r["steps"] if r["goal"] else None)
     finally:
         ctx.close()

@@ -175,6 +175,7 @@ def test_a_length_outside_the_models_range_or_for_a_model_without_one_is_refused
     table = get_table("strip_precise")
     for name in ("npt", "pft10"):
         agent = pushing.make_agent(name, table, models)
+        agent.precompile = False  # the belief update alone: no search to compile
         belief = agent.reset(jax.random.key(0), np.array(table.start), obj)
         with pytest.raises(ValueError, match=r"push length 0.2 m is outside the lengths the models were trained on \[0.01, 0.15\]"):
             agent.observe(None, belief, 0.0, np.array(table.start), 0.0, length=0.2)
@@ -182,6 +183,7 @@ def test_a_length_outside_the_models_range_or_for_a_model_without_one_is_refused
             agent.observe(None, belief, 0.0, np.array(table.start), 0.0)
     centre = pushing.load_models("checkpoints/shapes4k")
     agent = pushing.make_agent("npt", table, centre)
+    agent.precompile = False
     belief = agent.reset(jax.random.key(0), np.array(table.start), obj)
     with pytest.raises(ValueError, match=r"read no push length \(action_dim 1\)"):
         agent.observe(None, belief, 0.0, np.array(table.start), 0.0, length=0.05)

@@ -140,12 +140,21 @@ def test_block_frame_outcome_independent_of_world_pose(mjx_results):
     assert_outcome_close(mjx_results["com_left_moved"][0], mjx_results["com_left"][0])
 
 
+# A push alone and the same push in a batch slot round differently in float32; on the AMD EPYC
+# machine of 2026-12-25 the turning push "com_left_moved" (36 degrees, 130 mm) came out 1.5 mm and
+# 0.8 degrees apart (before issue 45's change too: at 8a649de, the same figures). A batching bug
+# (another slot's COM or pose) moves a push by centimetres.
+BATCH_XY_TOL, BATCH_YAW_TOL = 3e-3, 1.5 * DEG
+
+
 def test_vmapped_equals_looped(cfg, cases, mjx_results):
-    """The batched push equals pushes simulated one at a time."""
+    """The batched push equals pushes simulated one at a time, to float32's rounding."""
     for name in ["agree_0", "com_left_moved"]:
         poses, angles, coms = _inputs(cases, [name])
         res = sim_push.push_batch(cfg, poses, angles, coms)
-        assert_outcome_close(np.asarray(res.pose[0]), mjx_results[name][2])
+        a, b = np.asarray(res.pose[0]), mjx_results[name][2]
+        np.testing.assert_allclose(a[:2], b[:2], atol=BATCH_XY_TOL)
+        np.testing.assert_allclose(a[2], b[2], atol=BATCH_YAW_TOL)
 
 
 def test_a_trial_runs_in_the_mjx_world():
