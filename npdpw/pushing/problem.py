@@ -356,7 +356,8 @@ class PushProblem:
         u = jax.random.uniform(k_u, shape, jnp.float32, -1.0, 1.0)
         lo, hi = self.length_range
         length = jnp.clip(dist * jax.random.uniform(k_l, shape, jnp.float32, 0.6, 1.4), lo, hi)
-        return self.actions_from_draws(angles, u, (length - lo) / (hi - lo), yaw=yaw, outline=outline)
+        v = (length - lo) / max(hi - lo, 1e-9)  # a one-length range: every v gives that length
+        return self.actions_from_draws(angles, u, v, yaw=yaw, outline=outline)
 
     def action_draws(self, key: jax.Array, shape: tuple[int, ...]) -> tuple[jax.Array, ...]:
         """The random numbers of 2-D and 3-D `random_actions`: (angles uniform in [0, 2 pi), u
