@@ -61,7 +61,9 @@ def trial_errors(record: dict[str, Any], table=None) -> tuple[float | None, floa
     trial ends there)."""
     err = record.get("final_error_mm")
     if err is None and table is not None and record.get("final_pose") is not None:
-        err = round(1000.0 * float(table.goal_distance(np.asarray(record["final_pose"][:2], np.float64))), 3)
+        from npdpw.experiment.trial import final_error_mm
+
+        err = final_error_mm(table, record["final_pose"])
     yaw = record.get("final_yaw_error_deg")
     if yaw is None and record.get("yaw_error") is not None:
         yaw = round(math.degrees(float(record["yaw_error"])), 3)

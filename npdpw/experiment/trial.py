@@ -207,10 +207,9 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
         goal = not fell and bool(table.in_goal(xy, **yaw_goal))
         rewards.append(round(float(table.reward(xy, fallen=fell, **yaw_goal)), 4))
         if not (fell or goal) and step + 1 < config.max_steps:
-            if three_d:
-                state = agent.observe(jax.random.fold_in(k_obs, step), state, d.action, obs, d.offset, length=d.length)
-            elif two_d:
-                state = agent.observe(jax.random.fold_in(k_obs, step), state, d.action, obs, d.offset)
+            if two_d:
+                state = agent.observe(jax.random.fold_in(k_obs, step), state, d.action, obs, d.offset,
+                                      **({"length": d.length} if three_d else {}))
             else:
                 state = agent.observe(jax.random.fold_in(k_obs, step), state, d.action, obs)
         wall_t.append(round(time.perf_counter() - t0, 6))
@@ -231,6 +230,11 @@ def run_trial(spec: TrialSpec, agent, world: World, table, config: ExperimentCon
     }
 
 
+def final_error_mm(table, pose) -> float:
+    """The distance [mm, rounded to 1 um] of a final pose's [3] centre from ``table``'s goal centre."""
+    return round(1000.0 * float(table.goal_distance(np.asarray(pose[:2], np.float64))), 3)
+
+
 def final_errors(table, pose, symmetry: float, goal: bool, steps: int) -> dict[str, Any]:
     """What a user reads to choose a tolerance (issue 45): the final position error
     ``final_error_mm`` [mm] from the goal centre, with a pose goal the final yaw error
@@ -238,7 +242,7 @@ def final_errors(table, pose, symmetry: float, goal: bool, steps: int) -> dict[s
     which the goal was first reached (1-based; None where it never was: a trial ends at the goal)."""
     from sim.tables import yaw_error
 
-    out = {"final_error_mm": round(1000.0 * float(table.goal_distance(np.asarray(pose[:2], np.float64))), 3)}
+    out = {"final_error_mm": final_error_mm(table, pose)}
     if table.pose_goal:
         out["final_yaw_error_deg"] = round(float(np.degrees(yaw_error(pose[2], table.goal_yaw, symmetry))), 3)
     out["goal_push"] = steps if goal else None
