@@ -265,3 +265,16 @@ def test_a_folder_of_another_action_is_refused(tmp_path, precise_run):
     with pytest.raises(ex.FolderError, match=re.escape("action_dim, the push action: 2 (angle and contact offset) "
                                                        "here, 3 (angle, contact offset and push length) in the folder")):
         ex.run_sweep(other, str(out), workers=0, progress=False)
+
+
+def test_throughput_plans_for_the_runs_own_object(models):
+    """Issue 46: `evaluate.py throughput --run RUN` of a shape run plans for trial 0's object drawn
+    from the run's family (it refused before: a family's agents need the object row)."""
+    from npdpw.analysis import throughput
+
+    np.testing.assert_allclose(throughput.start_object(models, "open", 3), ex.trial_object(3, "open", 0, models.sim), rtol=1e-6)
+    assert throughput.start_object(pushing.load_models("checkpoints/default"), "open").tolist() == [0.0, 0.0]
+    # what an agent's reset reads from it: the shape's outline and height (the full CLI: test_pushing.py)
+    from npdpw.pushing.model_inputs import object_properties
+
+    assert object_properties(models.sim, throughput.start_object(models, "open")).shape == (18,)

@@ -81,19 +81,31 @@ def measure(make, budgets, plans: int, seed: int = 0, progress=None) -> list[dic
 _MATMUL_RATES: dict = {}  # this process's measured matmul rate per (M, K, N), shared by every cell
 
 
+def start_object(models, table: str, seed: int = 0) -> np.ndarray:
+    """What the plans are made for: the COM at the centre [2] for a single block; for an object
+    family or the shape family (a run of `checkpoints/box_family`, `checkpoints/shapes*`), the
+    object row of trial 0 on ``table`` drawn from the run's family with ``seed`` (as
+    `npdpw.experiment.trial.trial_object` draws a trial's)."""
+    if models.sim.family is None and models.sim.shapes is None:
+        return np.zeros(2, np.float32)
+    from npdpw.experiment.trial import trial_object
+
+    return np.asarray(trial_object(seed, table, 0, models.sim), np.float32)
+
+
 def start_agent(name: str, models, search: str | dict = "lookahead", table: str = "open", budget: float = 1.0):
     """(agent, belief): planner ``name`` with the search preset ``search`` (or settings: a dict
     as `npdpw.pushing.search_settings` reads, ``{"preset": ..., key: value}``), compiled, at
-    ``table``'s start pose with an empty history and the COM at the centre (what the throughput
-    table plans from, and the benchmarks' model calls are made at). ``models``:
-    `npdpw.pushing.load_models`."""
+    ``table``'s start pose with an empty history and the COM at the centre, or the run's family's
+    object of `start_object` (what the throughput table plans from, and the benchmarks' model
+    calls are made at). ``models``: `npdpw.pushing.load_models`."""
     from npdpw import pushing
     from sim.tables import get_table
 
     t = get_table(table)
     dpw, rollout = pushing.search_settings({"preset": search} if isinstance(search, str) else search)
     agent = pushing.make_agent(name, t, models, budget=budget, dpw=dpw, **rollout)
-    return agent, agent.reset(jax.random.key(0), np.asarray(t.start, np.float32), np.zeros(2, np.float32))
+    return agent, agent.reset(jax.random.key(0), np.asarray(t.start, np.float32), start_object(models, table))
 
 
 def model_cost(agent, belief, batch: int, rates: dict | None = None) -> dict[str, float]:
@@ -224,7 +236,7 @@ def run(args: argparse.Namespace) -> int:
     batches = args.batch or sorted({1, base_dpw.batch_size})
     key = jax.random.key(args.seed)
     pose = np.asarray(table.start, np.float32)
-    true_com = np.zeros(2, np.float32)
+    true_com = start_object(models, args.table, args.seed)
     rows = []
     total = len(args.planners) * len(batches) * (1 if args.profile else len(args.budgets) * args.plans)
     bar = tqdm(total=total, desc="throughput", unit="plan", mininterval=1.0)
