@@ -1,7 +1,10 @@
-"""Shared test setup: JAX's persistent compilation cache and one compiled MJX push per session.
+"""Shared test setup: JAX's persistent compilation cache and a noise-free simulator config.
 
-MJX push scans take tens of seconds to compile on the 2-core CI machine, so tests share compiled
-functions through session fixtures and keep batch shapes fixed.
+MJX push scans take tens of seconds to compile on the 2-core CI machine. `sim.push.make_push_fn`
+caches its jitted push per simulator config in a process (an xdist worker runs whole files), so
+tests share a compile by pushing with the same config and batch shape (a module fixture pushes a
+file's cases as one batch, as tests/test_sim_physics.py does); the persistent cache keeps
+compiles between runs. There is no session fixture of a compiled push.
 """
 
 import os

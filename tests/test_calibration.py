@@ -125,9 +125,10 @@ def test_fit_std_scale_recovers_the_decoders_overconfidence(factor):
 
 def test_the_decoder_calibration_scales_the_sd_the_pnp_planners_sample_from(tmp_path):
     """``decoder_calibration`` (the presets' default) gives NPT-DPW and greedy the checkpoint's sd
-    factor, exactly on the decoder's sd and nowhere else; false, PFT-DPW and the oracle keep the
-    model as trained. The calibration file round-trips, refuses to be overwritten, and bad values
-    are refused by name."""
+    factor, exactly on the decoder's sd and nowhere else; with it false NPT-DPW keeps the decoder
+    as trained, and with it true PFT-DPW and the oracle plan with the supervised model as loaded
+    (the factor is the PNP's). The calibration file round-trips, refuses to be overwritten, and
+    bad values are refused by name."""
     import shutil
 
     import jax.numpy as jnp
@@ -145,6 +146,10 @@ def test_the_decoder_calibration_scales_the_sd_the_pnp_planners_sample_from(tmp_
     assert pushing.make_agent("greedy", table, models).pnp.std_scale == models.pnp_std_scale
     assert pushing.make_agent("npt", table, models, dpw=dpw, decoder_calibration=False).pnp.std_scale is None
     assert pushing.make_agent("npt", table, models, dpw=dpw, search="alg1").problem.decoder_calibration
+    for name in ("pft10", "oracle"):
+        agent = pushing.make_agent(name, table, models, dpw=dpw)
+        assert agent.problem.decoder_calibration and agent.sup is models.sup and agent.params is models.sup
+        assert not hasattr(agent, "pnp")
 
     z = jnp.zeros((2, 3, models.pnp.config.latent_dim)).at[1].set(0.7)
     actions = jnp.asarray([[[0.3], [2.0]], [[-1.0], [4.0]]])

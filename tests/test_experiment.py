@@ -687,12 +687,6 @@ def test_throughput_subcommand_without_its_module(monkeypatch, capsys):
     assert "throughput" in capsys.readouterr().err
 
 
-def test_help_everywhere(capsys):
-    for argv in (["--help"], ["run", "--help"], ["report", "--help"], ["context", "--help"]):
-        assert main_code(argv) == 0
-    assert "--workers" in capsys.readouterr().out
-
-
 # ---------------------------------------------------------------------------------------------- report
 
 

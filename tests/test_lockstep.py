@@ -2,14 +2,14 @@
 jitted ``lax.map`` per signature, each member's result the call made alone bit for bit.
 
 The end-to-end check replays committed trials (docs/paper_equiv_cal_seed0, the paper preset at
-paper budget 0.5 s in the MuJoCo C world, as tests/test_offset_models_and_planners.py does one at a time)
-four at a time in lockstep, NPT-DPW and PFT-DPW(10) side by side: every push must be the
-committed one. The group is also tested on its own: shapes that differ, parameters shared or per
-member, a failing call, members that leave.
+paper budget 0.5 s in the MuJoCo C world) one at a time and four at a time in lockstep, NPT-DPW and
+PFT-DPW(10) side by side: every push must be the committed one. The group is also tested on its
+own: shapes that differ, parameters shared or per member, a failing call, members that leave.
 """
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import threading
@@ -30,21 +30,42 @@ TRIALS = [("strip", "pft10", 0), ("strip", "npt", 5), ("strip", "npt", 1), ("str
 CLOCKS = ("plan_time", "wall_time", "reset_s", "trial_s")
 
 
-def test_lockstep_trials_push_the_committed_pushes_bit_for_bit(monkeypatch):
-    monkeypatch.setattr(pushing, "use_sync_dispatch", lambda: None)  # no process-wide JAX setting
+@pytest.fixture(scope="module")
+def committed_sweep():
+    """(committed records by key, the committed sweep's config as a dict) with this process's
+    `TrialContext` of it made once (`npdpw.experiment.trial._context`): both replays below run its
+    models, world and compiled searches, the lockstep one through `execute_lockstep`'s own lookup."""
     with open(os.path.join(COMMITTED, "results.jsonl")) as f:
         committed = {ex.record_key(r): r for r in map(json.loads, f)}
     with open(os.path.join(COMMITTED, "config.json")) as f:
         cfg = ex.ExperimentConfig.from_dict(json.load(f)["experiment"])
     cfg = cfg.replace(tables=("strip",), planners=("npt", "pft10"), budgets=(0.5,))
-    specs = [ex.TrialSpec(t, p, 0.5, i).to_dict() for t, p, i in TRIALS]
-    try:
-        out = list(ex.execute_lockstep(specs, cfg.to_dict(), width=4))
-    finally:
-        for ctx in ex.trial._CONTEXTS.values():
-            ctx.close()
-        ex.trial._CONTEXTS.clear()
-    assert sorted(i for i, _, _ in out) == [0, 1, 2, 3]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pushing, "use_sync_dispatch", lambda: None)  # no process-wide JAX setting
+        try:
+            ex.trial._context(cfg.to_dict())
+            yield committed, cfg.to_dict()
+        finally:
+            for ctx in ex.trial._CONTEXTS.values():
+                ctx.close()
+            ex.trial._CONTEXTS.clear()
+
+
+@pytest.mark.parametrize("mode", ["sequential", "lockstep"])
+def test_trials_push_the_committed_pushes_bit_for_bit(committed_sweep, mode):
+    """Committed angle-only trials (the paper preset at 0.5 s, MuJoCo C world), replayed one at a
+    time (the first two, as a sweep's worker runs them: `execute`) or four at a time in lockstep:
+    every record is the committed one, actions, poses, simulation counts and trees, on every key
+    but the clocks, and gains only issue 45's final errors (no ``offsets``: the pushes are
+    angle-only)."""
+    committed, config = committed_sweep
+    if mode == "sequential":
+        out = [(i, True, ex.execute(ex.TrialSpec(t, p, 0.5, n).to_dict(), config))
+               for i, (t, p, n) in enumerate(TRIALS[:2])]
+    else:
+        specs = [ex.TrialSpec(t, p, 0.5, i).to_dict() for t, p, i in TRIALS]
+        out = list(ex.execute_lockstep(specs, config, width=4))
+        assert sorted(i for i, _, _ in out) == [0, 1, 2, 3]
     for i, ok, rec in out:
         assert ok, rec
         old = committed[(*TRIALS[i][:2], 0.5, TRIALS[i][2])]
@@ -53,7 +74,8 @@ def test_lockstep_trials_push_the_committed_pushes_bit_for_bit(monkeypatch):
         new = {"final_error_mm", "goal_push"}  # issue 45's final errors, which the committed records predate
         assert {k: v for k, v in rec.items() if k not in CLOCKS + tuple(new)} == {
             k: v for k, v in old.items() if k not in CLOCKS}
-        assert set(rec) - set(old) == new and rec["goal_push"] == (rec["steps"] if rec["goal"] else None)
+        assert set(rec) == set(old) | new and "offsets" not in rec
+        assert rec["goal_push"] == (rec["steps"] if rec["goal"] else None)
 
 
 def _affine(params, x, k):
@@ -102,11 +124,14 @@ def test_a_failing_call_fails_its_members_only_and_members_may_leave_early():
             y = grp.call(("ok",), lambda p, x: x + 1, None, np.zeros(2, np.float32))
         return float(y[0])
 
+    before = threading.active_count()
     out = {i: (ok, r) for i, ok, r in lockstep.run_in_lockstep([lambda s, i=i: task(i, s) for i in range(4)], 4, g)}
     assert out[0] == (True, "left")
     assert not out[1][0] and isinstance(out[1][1], ValueError)
     assert out[2] == (True, 1.0) and out[3] == (True, 1.0)
-    assert lockstep.current() is None and threading.active_count() >= 1
+    # the group's 4 threads are joined once the generator is done, and the paused collector is back on
+    assert lockstep.current() is None and threading.active_count() == before and gc.isenabled()
+    assert not [t.name for t in threading.enumerate() if t.name.startswith("lockstep-")]
 
 
 def test_the_pool_runs_lockstep_chunks_and_fails_only_a_dead_workers_unfinished_trials(tmp_path, monkeypatch, capsys):

@@ -2,8 +2,9 @@
 
 Models (item 2): (angle, offset) in both models, old checkpoints and angle-only models unchanged,
 the offset preset trains end to end. Planners (item 3): (world angle, offset) through NPT-DPW,
-PFT-DPW, the oracle, centred, greedy and the closed-loop experiment; angle-only planners push the
-committed angles bit for bit.
+PFT-DPW, the oracle, centred, greedy and the closed-loop experiment. That angle-only planners
+still push the committed angles bit for bit is tests/test_lockstep.py's replay, one at a time and
+in lockstep.
 
 A tiny offset training run is built once for the module (12 objects x 4 pushes and 4 training
 steps of the tiny offset preset): the training test checks what it wrote, and the planners plan
@@ -30,7 +31,6 @@ from sim.tables import get_table
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 DEFAULT_RUN = os.path.join(ROOT, "checkpoints", "default")
-COMMITTED = os.path.join(ROOT, "docs", "paper_equiv_cal_seed0")
 SMALL_DPW = pushing.DEFAULT_DPW.replace(num_simulations=24, time_budget=None, batch_size=1, max_depth=2)
 SMALL_ROLLOUT = dict(rollout_depth=2)  # a shallower search than the presets': less to compile
 
@@ -173,8 +173,15 @@ def test_the_offset_preset_trains_on_offset_data_and_refuses_angle_only_data(off
     net = pnp.load_pnp(offset_run)
     sup = supervised.load_supervised(offset_run)
     assert net.config.action_dim == 2 and sup.config.action_dim == 2
-    valid = ds.valid
-    assert net.config.stats.offset_std == pytest.approx(float(np.sqrt(np.mean(ds.offsets[valid] ** 2))), rel=0.5)
+    # offset_std is the RMS offset of the training split's valid pushes (`FeatureStats.from_arrays`,
+    # in float64), the 9 objects data_config.json names: recomputed here to float32's rounding.
+    # (Over all 12 objects, validation included, it is 2% larger: what rel=0.5 could not tell apart.)
+    with open(os.path.join(offset_run, "data_config.json")) as f:
+        train = np.asarray(json.load(f)["train_objects"])
+    assert len(train) == 9
+    valid = ds.valid[train]
+    want = float(np.sqrt(np.mean(np.asarray(ds.offsets[train], np.float64)[valid] ** 2)))
+    assert net.config.stats.offset_std == sup.config.stats.offset_std == pytest.approx(want, rel=1e-6)
     # the context study runs on offset data: rows and actions carry the offset
     from npdpw.analysis import context_eval
 
@@ -363,34 +370,3 @@ def test_the_offset_preset_without_its_checkpoint_is_a_one_line_error(tmp_path, 
     assert cfg.budget_unit == "simulations" and cfg.engine == "mujoco" and cfg.trials == 16
     assert cfg.planners == ("oracle", "npt", "pft30", "pft100", "centred", "greedy")
     assert cfg.table_names == ("open", "strip", "ring", "bend")
-
-
-# Committed angle-only trials (docs/paper_equiv_cal_seed0: the paper preset at paper budget 0.5 s,
-# MuJoCo C world) that the planners must still push bit for bit.
-BIT_FOR_BIT = [("strip", "pft10", 0), ("strip", "npt", 5)]
-
-
-def committed_records(keys):
-    want = {(t, p, 0.5, i) for t, p, i in keys}
-    with open(os.path.join(COMMITTED, "results.jsonl")) as f:
-        recs = [json.loads(line) for line in f]
-    return {ex.record_key(r): r for r in recs if ex.record_key(r) in want}
-
-
-def test_angle_only_planners_push_the_committed_angles_bit_for_bit(monkeypatch):
-    monkeypatch.setattr(pushing, "use_sync_dispatch", lambda: None)  # no process-wide JAX setting
-    committed = committed_records(BIT_FOR_BIT)
-    with open(os.path.join(COMMITTED, "config.json")) as f:
-        cfg = ex.ExperimentConfig.from_dict(json.load(f)["experiment"])
-    cfg = cfg.replace(tables=("strip",), planners=tuple(sorted({p for _, p, _ in BIT_FOR_BIT})), budgets=(0.5,))
-    ctx = ex.TrialContext(cfg)
-    try:
-        for t, p, i in BIT_FOR_BIT:
-            r = ctx.run(ex.TrialSpec(t, p, 0.5, i))
-            old = committed[(t, p, 0.5, i)]
-            assert r["actions"] == old["actions"] and r["poses"] == old["poses"], (t, p, i)
-            # the same keys as before offsets existed, and issue 45's final errors
-            assert set(r) == set(old) | {"final_error_mm", "goal_push"} and "offsets" not in r
-            assert r["goal_push"] == (r["steps"] if r["goal"] else None)
-    finally:
-        ctx.close()

@@ -205,9 +205,11 @@ WORLD = np.array([2.0, 2.0], np.float32)
 REL = np.array([1.3, 4.5 - 2 * math.pi])  # angle_wrap(action - yaw): 1.3 and -1.783 (not -1.3, 2.7 / 1.783)
 
 
-def test_npt_step_writes_and_decodes_the_relative_angle(npt, models):
-    """A tree step writes angle_wrap(action - yaw) into the new history row, composes the new pose
-    from the stored outcome, and samples that outcome from the decoder at the relative angle."""
+def test_npt_history_rows_hold_the_relative_angle_and_block_frame_outcome(npt, models):
+    """NPT-DPW's history row k is (angle_wrap(action - yaw before the push), the block-frame
+    outcome), written the same way in the tree and by real pushes. A tree step writes it into the
+    new row, composes the new pose from the stored outcome, and samples that outcome from the
+    decoder at the relative angle; `observe` of real pushes stores it row after row."""
     from sim.config import angle_wrap
 
     np.testing.assert_allclose(angle_wrap(WORLD.astype(np.float64) - YAWS), REL, atol=1e-6)
@@ -245,9 +247,7 @@ def test_npt_step_writes_and_decodes_the_relative_angle(npt, models):
     for wrong in (-REL, WORLD, WORLD + YAWS, REL + math.pi):
         assert np.all(right > loglik(wrong) + 20.0), (wrong, right, loglik(wrong))
 
-
-def test_npt_observe_stores_the_relative_angle_and_block_frame_outcome(npt, models):
-    """Real pushes: row k is (angle_wrap(action - yaw before the push), the block-frame outcome)."""
+    # Real pushes (`observe`): the rows of three pushes from yaws 0.7, 0.9 and 2.5
     pose = np.array([0.1, -0.2, YAWS[0]], np.float64)
     pushes = [  # (world action, block-frame outcome, expected relative angle)
         (2.0, np.array([0.08, 0.03, 0.2]), 1.3),  # yaw 0.7

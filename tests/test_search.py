@@ -171,17 +171,23 @@ def test_bad_model_output_shape_is_reported():
 # Plan quality
 
 
-def test_finds_best_first_action(toy):
-    planner = make(toy, num_simulations=1000, batch_size=8)
-    res = planner.plan(None, jax.random.key(1), BELIEF)
-    assert isinstance(res, PlanResult)
+def test_finds_best_first_action_equally_well_at_batch_1_and_8(planner1, planner8, toy):
+    """The best first action is -0.7: 10 plans of 200 simulations at batch 1 and at batch 8 find
+    it (mean error under 0.25 each), equally well (within 3 standard errors + 0.03), and one plan of
+    1,000 at batch 8 within 0.15; the default rule ("q") returns the highest root Q."""
+    errs = {}
+    for name, planner in (("b1", planner1), ("b8", planner8)):
+        plans = [planner.plan(None, jax.random.key(100 + i), BELIEF) for i in range(10)]
+        for res in plans:
+            assert isinstance(res, PlanResult) and res.q == pytest.approx(np.nanmax(res.root_q))
+            assert res.action[0] == res.root_actions[np.nanargmax(res.root_q), 0]
+        errs[name] = np.array([abs(res.action[0] - BEST) for res in plans])
+    m1, m8 = errs["b1"].mean(), errs["b8"].mean()
+    se = math.sqrt(errs["b1"].var(ddof=1) / 10 + errs["b8"].var(ddof=1) / 10)
+    assert abs(m1 - m8) < 3 * se + 0.03, (errs, m1, m8)
+    assert max(m1, m8) < 0.25, errs
+    res = make(toy, num_simulations=1000, batch_size=8).plan(None, jax.random.key(1), BELIEF)
     assert abs(res.action[0] - BEST) < 0.15, res.action
-    assert res.q == pytest.approx(np.nanmax(res.root_q))
-
-
-def test_finds_best_first_action_batch1(planner1):
-    res = planner1.plan(None, jax.random.key(2), BELIEF)
-    assert abs(res.action[0] - BEST) < 0.2, res.action
 
 
 def test_finite_action_set_without_action_widening():
@@ -196,15 +202,69 @@ def test_finite_action_set_without_action_widening():
         assert len(b_actions[h]) == (5 if tree.b_visits[h] > 0 else 0)
 
 
-def test_batch_1_and_8_give_equal_plan_quality(planner1, planner8):
-    errs = {}
-    for name, planner in (("b1", planner1), ("b8", planner8)):
-        errs[name] = np.array([abs(planner.plan(None, jax.random.key(100 + i), BELIEF).action[0]
-                                   - BEST) for i in range(10)])
-    m1, m8 = errs["b1"].mean(), errs["b8"].mean()
-    se = math.sqrt(errs["b1"].var(ddof=1) / 10 + errs["b8"].var(ddof=1) / 10)
-    assert abs(m1 - m8) < 3 * se + 0.03, (errs, m1, m8)
-    assert max(m1, m8) < 0.25
+class ArmsToy:
+    """A deterministic bandit: the actions ``actions`` proposed in that order, reward shift + scale
+    x a (params = (shift, scale), so one compilation serves every scale), rollout value 0. At
+    max_depth 1 every return is the reward, so Q(a) = shift + scale x a exactly."""
+
+    def __init__(self, actions):
+        self.actions = np.asarray(actions, np.float32)
+
+    def step(self, params, key, belief, action, depth=None):
+        shift, scale = params
+        b = belief["x"].shape[0]
+        return Transition(jnp.zeros((b, 1)), shift + scale * action[:, 0], {"x": belief["x"] + 1},
+                          jnp.zeros((b,), bool), jnp.zeros((b,)))
+
+    def sample_actions(self, params, key, belief, num):
+        b = belief["x"].shape[0]
+        return jnp.broadcast_to(jnp.asarray(self.actions)[None, :num, None], (b, num, 1))
+
+
+ARMS = ArmsToy([0.0, 0.5, 1.0])
+ARMS_BELIEF = {"x": np.float32(0.0)}
+
+
+@pytest.mark.parametrize("sims,visits,by_visits", [(5, [1, 3, 1], 0.5), (7, [1, 3, 3], 1.0)])
+def test_final_action_visits_is_the_most_visited_child_ties_by_q(sims, visits, by_visits):
+    """The presets' rule (``final_action="visits"``) against the default "q". Q(a) = a, c = 0 (UCB
+    is the greedy argmax Q), one action more while |C| <= N^0.5: actions 0 and 0.5 at N = 0 and 1,
+    then 0.5 (the best tried) at N = 2, 3, action 1 at N = 4 and then 1 again. After 5
+    simulations 0.5 has the most (3), 1.0 the highest Q; after 7, 0.5 and 1.0 tie at 3 and the tie
+    goes to the higher Q."""
+    base = dict(num_simulations=sims, batch_size=1, max_depth=1, exploration=0.0, k_action=1.0,
+                alpha_action=0.5, num_proposed_actions=3)
+    params = (np.float32(0.0), np.float32(1.0))
+    by_q = make(ARMS, **base).plan(params, jax.random.key(0), ARMS_BELIEF)
+    res = make(ARMS, final_action="visits", **base).plan(params, jax.random.key(0), ARMS_BELIEF)
+    for r in (by_q, res):  # the same search: the rule only reads it
+        np.testing.assert_array_equal(r.root_actions[:, 0], ARMS.actions)
+        assert r.root_n.tolist() == visits
+        np.testing.assert_array_equal(r.root_q, ARMS.actions)
+    assert by_q.action[0] == 1.0 and by_q.action_index == 2
+    assert res.action[0] == by_visits and res.action_index == ARMS.actions.tolist().index(by_visits)
+    assert res.q == by_visits
+
+
+def test_normalize_q_makes_ucb_blind_to_the_scale_of_the_rewards():
+    """``normalize_q``: UCB on (Q - min) / (max - min) over a node's children. Two actions, all at
+    once, c = 1, 12 simulations. Rewards 0 and 1 (raw Q is its own normalisation): each once,
+    then the better one while 1 + k / sqrt(n) >= k (k = sqrt(log N)), until N = 10 where the worse
+    scores sqrt(log 10) = 1.517 > 1 + 1.517 / 3 = 1.506 and gets its second visit: [2, 10].
+    Rewards 3 and 1027 (x 1024, + 3): normalised, the same [2, 10]; raw, the worse is never
+    visited again (1024 ahead against k < 2): [1, 11]."""
+    base = dict(num_simulations=12, batch_size=1, max_depth=1, action_widening=False,
+                num_proposed_actions=2, exploration=1.0)
+    unit, big = (np.float32(0.0), np.float32(2.0)), (np.float32(3.0), np.float32(2048.0))  # a in {0, 0.5}
+    key = jax.random.key(0)
+    raw_unit = make(ARMS, **base).plan(unit, key, ARMS_BELIEF)
+    norm_unit = make(ARMS, normalize_q=True, **base).plan(unit, key, ARMS_BELIEF)
+    raw_big = make(ARMS, **base).plan(big, key, ARMS_BELIEF)
+    norm_big = make(ARMS, normalize_q=True, **base).plan(big, key, ARMS_BELIEF)
+    np.testing.assert_array_equal(raw_big.root_q, [3.0, 1027.0])
+    assert raw_unit.root_n.tolist() == norm_unit.root_n.tolist() == norm_big.root_n.tolist() == [2, 10]
+    assert raw_big.root_n.tolist() == [1, 11]
+    assert all(r.action[0] == 0.5 for r in (raw_unit, norm_big, raw_big))
 
 
 # --------------------------------------------------------------------------------------------

@@ -101,17 +101,13 @@ def test_all_pushes_valid(mjx_results):
     assert all(v for _, v, _ in mjx_results.values())
 
 
-@pytest.mark.parametrize("name", ["face_0", "face_15", "face_30", "face_45"])
-def test_com_on_push_line_translates_without_rotation(mjx_results, name):
-    """Face-on push through a centred COM, at several world angles: friction must be isotropic."""
-    out = mjx_results[name][0]
-    assert out[0] > 0.12  # moved along the push (0.15 m of pusher travel)
-    assert abs(out[1]) < 1e-3  # no sideways drift (the pyramidal cone drifts 27-50 mm here)
-    assert abs(out[2]) < 1 * DEG
-
-
-def test_push_outcome_isotropic_in_world_angle(mjx_results):
+def test_face_on_push_through_the_com_is_the_same_at_every_world_angle(mjx_results):
+    """Friction is isotropic: a face-on push through a centred COM at world angles 0, 15, 30 and 45
+    degrees translates the block along the push without turning it, the same distance at each."""
     outs = np.array([mjx_results[n][0] for n in ["face_0", "face_15", "face_30", "face_45"]])
+    assert np.all(outs[:, 0] > 0.12)  # moved along the push (0.15 m of pusher travel)
+    assert np.all(np.abs(outs[:, 1]) < 1e-3)  # no sideways drift (the pyramidal cone drifts 27-50 mm here)
+    assert np.all(np.abs(outs[:, 2]) < 1 * DEG)
     assert np.ptp(outs[:, 0]) < 2e-3  # within 2 mm of 147 mm
 
 

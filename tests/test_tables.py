@@ -57,9 +57,16 @@ def test_reward_is_paper_eq_1():
 
 
 def test_progress():
+    """1 - d(goal) / d(start, goal): open's start (-0.75, 0) and goal (0.75, 0) are 1.5 m apart. At
+    (0, 0.4) the goal is sqrt(0.75^2 + 0.4^2) = 0.85 m away: 1 - 0.85 / 1.5 = 0.4333; behind the
+    start at (-1, 0), 1.75 m away: 1 - 1.75 / 1.5 = -1/6."""
     t = open_table()
     assert t.progress(np.asarray(t.start[:2])) == pytest.approx(0.0)
     assert t.progress(np.asarray(t.goal)) == pytest.approx(1.0)
+    assert t.progress(np.array([0.0, 0.4])) == pytest.approx(0.65 / 1.5, abs=1e-12)
+    assert t.progress(np.array([-1.0, 0.0])) == pytest.approx(-1 / 6, abs=1e-12)
+    np.testing.assert_allclose(t.progress(np.array([[0.0, 0.4], [-1.0, 0.0], [0.75, 0.0]])),
+                               [0.65 / 1.5, -1 / 6, 1.0], atol=1e-12)  # per row of [N, 2]
 
 
 def _write(tmp_path, d):

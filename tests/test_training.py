@@ -118,9 +118,17 @@ def test_bad_input_gives_one_line_and_exit_code_2(tiny_run, tmp_path, capsys):
     assert "no dataset" in capsys.readouterr().err
 
 
-def test_help(capsys):
-    for main, argv in ((train.main, ["--help"]), (evaluate.main, ["--help"]), (evaluate.main, ["context", "--help"])):
+@pytest.mark.parametrize("script,cases", [
+    ("train.py", [([], "--resume")]),
+    ("evaluate.py", [([], "COMMAND"), (["run"], "--workers"), (["report"], "--no-figures"),
+                     (["context"], "--max-context")]),
+])
+def test_help_of_each_script_and_subcommand_exits_0_with_its_usage(capsys, script, cases):
+    """``--help`` prints each command's usage (with one of its own options) and exits with code 0."""
+    main = {"train.py": train.main, "evaluate.py": evaluate.main}[script]
+    for argv, option in cases:
         with pytest.raises(SystemExit) as e:
-            main(argv)
-        assert e.value.code == 0
-    assert "--resume" in capsys.readouterr().out
+            main([*argv, "--help"])
+        assert e.value.code == 0, argv
+        out = capsys.readouterr().out
+        assert out.startswith(f"usage: {' '.join([script, *argv])} ") and option in out, (argv, out[:200])
