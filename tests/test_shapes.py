@@ -200,8 +200,10 @@ def _c_push(cfg, rows, rel, offsets):
 
 def test_a_square_shape_pushes_like_the_box_of_its_size():
     """The same block as a convex mesh and as a box geom, in MuJoCo C: the colliders differ (the
-    order of their contacts too), so pushes that slide along a face part by a few mm. Over 32
-    random pushes: mean 2.1 mm, median 1.1 mm, worst 14 mm of 120 mm travel (measured)."""
+    order of their contacts too), so pushes that slide along a face part by a few mm. At these six
+    relative angles, against about 120 mm of travel: end positions within 10 mm (median under 3 mm;
+    measured 7.6 mm worst, 1.8 mm median) and yaws within 5 degrees (median under 1.5; measured
+    3.7 and 1.2)."""
     cfg = SimConfig().replace(noise=QUIET)
     com = np.array([0.02, -0.015])
     row = sh.canonical(SQUARE, 0.05)[0].row(com, cfg.block.friction, cfg.block.mass)
@@ -286,7 +288,7 @@ def test_mjx_and_mujoco_c_agree_on_a_shape():
 
 
 def test_mjx_and_mujoco_c_agree_on_pushes_of_chosen_length():
-    """Issue 45's push (angle, offset, length): at three lengths and three offsets each, float32
+    """Issue 45's push (angle, offset, length): at three lengths (2, 10 and 25 cm) and three offsets each, float32
     MJX within 3 mm and 2 degrees of MuJoCo C (batches of 2, the compile of the test above), a
     longer push moves the object further, and a push of the default length is the push without one."""
     cfg = preset("shape_family").replace(noise=QUIET)
@@ -295,7 +297,7 @@ def test_mjx_and_mujoco_c_agree_on_pushes_of_chosen_length():
     rel = 0.4
     lo, hi = sh.offset_range(sh.row_vertices(row), rel)
     offsets = [0.5 * (lo + hi) + f * 0.5 * (hi - lo) for f in (-0.6, 0.0, 0.6)]
-    cases = [(L, o) for L in (0.02, 0.07, 0.15) for o in offsets]
+    cases = [(L, o) for L in (0.02, 0.10, 0.25) for o in offsets]  # 25 cm: checkpoints/shapes_precise25
     cases.append(cases[-1])  # an even count: batches of 2
     rows = np.tile(row, (2, 1))
     moved = {}
@@ -312,9 +314,9 @@ def test_mjx_and_mujoco_c_agree_on_pushes_of_chosen_length():
         for j in range(2):
             moved[cases[i + j]] = float(np.hypot(*c.pose[j, :2]))
     for o in offsets:  # the pusher's travel less the gap it closes; off the centre a long push turns the
-        assert 0.0 < moved[(0.02, o)] < 0.02 and moved[(0.02, o)] < moved[(0.07, o)]  # object and slides off it
+        assert 0.0 < moved[(0.02, o)] < 0.02 and moved[(0.02, o)] < moved[(0.10, o)]  # object and slides off it
     centre = offsets[1]
-    assert moved[(0.07, centre)] < moved[(0.15, centre)]
+    assert moved[(0.10, centre)] < moved[(0.25, centre)]
     plain = _c_push(cfg, rows[:1], [rel], np.array([offsets[0]]))
     with sim_push.CEngine(cfg, nthread=1) as eng:
         full = eng.push(np.zeros((1, 3)), np.array([rel]), rows[:1], sim_push.zero_noise(1), offsets=np.array([offsets[0]]),
@@ -369,12 +371,15 @@ def test_rotate_frames_turns_outline_com_angles_and_outcomes_together():
                           properties=jnp.asarray(row[sh.SHAPE_PROPERTIES][None], jnp.float32))
     out = training.rotate_frames(batch, jax.random.key(3))
     th = float(out.angles[0, 0] - batch.angles[0, 0])
+    assert 0.05 < th < 2 * math.pi - 0.05  # the key's turn, drawn in [0, 2 pi): a real one, not none
     np.testing.assert_allclose(out.angles - batch.angles, th, atol=1e-6)
-    np.testing.assert_allclose(np.linalg.norm(out.outcomes[..., :2], axis=-1),
-                               np.linalg.norm(batch.outcomes[..., :2], axis=-1), rtol=1e-5)
+    c, s = math.cos(th), math.sin(th)
+    # the outcomes' (dx, dy) turned counter-clockwise by th: (0.05, 0.02) -> (0.05 c - 0.02 s,
+    # 0.05 s + 0.02 c) and (0, -0.04) -> (0.04 s, -0.04 c); dyaw kept
+    np.testing.assert_allclose(out.outcomes[0, :, :2], [[0.05 * c - 0.02 * s, 0.05 * s + 0.02 * c],
+                                                        [0.04 * s, -0.04 * c]], atol=1e-7)
     np.testing.assert_allclose(out.outcomes[..., 2], batch.outcomes[..., 2])
     v = np.asarray(out.properties[0, 1:17]).reshape(8, 2)[:6]
-    c, s = math.cos(th), math.sin(th)
     np.testing.assert_allclose(v, shape.array @ np.array([[c, -s], [s, c]]).T, atol=1e-6)
     np.testing.assert_allclose(out.coms[0, :2], np.array([[c, -s], [s, c]]) @ np.array([0.01, -0.005]), atol=1e-6)
     np.testing.assert_allclose(out.coms[0, 2:], batch.coms[0, 2:])

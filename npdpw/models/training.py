@@ -259,6 +259,13 @@ PRESETS["shapes_precise"] = dataclasses.replace(
                              length_range=(0.01, 0.15)),
     pnp=pnp.PNPConfig(action_dim=3),
     supervised=supervised.SupervisedConfig(n_hidden=4, action_dim=3, stats=HIDDEN4_STATS))
+# The longer push (issue 45, second try): shapes_precise with the pusher's travel uniform in 1-25 cm
+# (checkpoints/shapes_precise25). At 1-15 cm the oracle's median chosen push was the 15 cm cap on
+# every precise table and its misses ran out of pushes (docs/precise.md).
+PRESETS["shapes_precise25"] = dataclasses.replace(
+    PRESETS["shapes_precise"], name="shapes_precise25",
+    data=dataclasses.replace(PRESETS["shapes_precise"].data, path="data/shapes_precise25.npz",
+                             length_range=(0.01, 0.25)))
 # For tests and smoke runs of the precise action: "tiny_shapes" with (angle, offset, length) actions.
 PRESETS["tiny_precise"] = dataclasses.replace(
     PRESETS["tiny_shapes"], name="tiny_precise",
