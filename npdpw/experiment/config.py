@@ -135,6 +135,8 @@ class ExperimentConfig:
                 raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        if not -2 ** 63 <= self.seed < 2 ** 63:  # jax.random.key's range
+            raise ValueError(f"seed must fit in 64 bits (-2^63 <= seed < 2^63), got {self.seed}")
         if self.engine not in ("auto",) + ENGINES:
             raise ValueError(f"engine must be one of {('auto',) + ENGINES}, got {self.engine!r}")
         object.__setattr__(self, "engine", resolve_engine(self.engine))
