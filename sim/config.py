@@ -61,11 +61,18 @@ class PusherConfig:
     friction: float = 0.3  # pusher-block sliding friction coefficient
     standoff: float = 0.001  # gap to the block surface at the start [m]
     height: float = 0.3  # height of the push above the table, as a fraction of the block's height
+    # Issue 45: the full width [m] of a flat paddle across the push (a box `radius` thick, its face
+    # square to the push), for the shape family only; 0: the capsule. A capsule's point contact lets
+    # the object turn off it and slide past (a 25 cm push through the COM moves a shape 8-10 cm),
+    # a paddle's face squares the object's face to itself and carries it (22-23 cm), docs/precise.md.
+    width: float = 0.0
 
     def validate(self):
         for name in ("radius", "speed", "duration", "friction"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"pusher.{name} must be positive, got {getattr(self, name)}")
+        if not (math.isfinite(self.width) and self.width >= 0):
+            raise ConfigError(f"pusher.width must be >= 0 [m] (0: the capsule), got {self.width}")
         if self.standoff < 0:
             raise ConfigError(f"pusher.standoff must be >= 0, got {self.standoff}")
         if not 0 < self.height < 1:
@@ -272,6 +279,9 @@ class SimConfig:
             if self.family is not None:
                 raise ConfigError("a config has either a box family or a shape family, not both")
             self.shapes.validate()
+        if self.pusher.width > 0 and self.shapes is None:
+            raise ConfigError(f"pusher.width {self.pusher.width} (a paddle) is for the shape family only; boxes are "
+                              "pushed with the capsule (width 0)")
 
     @property
     def n_push_steps(self) -> int:
@@ -308,6 +318,8 @@ class SimConfig:
             d.pop("family")
         if self.shapes is None:  # and box configs as before shapes existed
             d.pop("shapes")
+        if self.pusher.width == 0:  # and capsule pushers as before the paddle existed
+            d["pusher"].pop("width")
         d["version"] = CONFIG_VERSION
         return d
 
@@ -388,6 +400,22 @@ def shape_family(heldout: bool = False, stress: bool = False, **sections) -> Sim
     return cfg.replace(**sections) if sections else cfg
 
 
+PADDLE_WIDTH = 0.08  # [m], the shape_family_paddle preset's paddle (8 cm across: about half the largest shape)
+
+
+def shape_family_paddle(heldout: bool = False, **sections) -> SimConfig:
+    """`shape_family` pushed with a flat paddle `PADDLE_WIDTH` wide (`PusherConfig.width`, issue 45)
+    instead of the capsule."""
+    cfg = shape_family(heldout=heldout)
+    cfg = cfg.replace(pusher=dataclasses.replace(cfg.pusher, width=PADDLE_WIDTH))
+    return cfg.replace(**sections) if sections else cfg
+
+
+def shape_family_paddle_heldout(**sections) -> SimConfig:
+    """`shape_family_paddle` on `shape_family_heldout`'s objects."""
+    return shape_family_paddle(heldout=True, **sections)
+
+
 def shape_family_heldout(**sections) -> SimConfig:
     """`shape_family`'s never-trained objects: T brackets in range and convex / L shapes 15-18 cm
     across, their COM 8 mm or more inside the outline too."""
@@ -408,7 +436,8 @@ def shape_family_stress_heldout(**sections) -> SimConfig:
 PRESETS = {"default": SimConfig, "paper_block": paper_block, "box_family": box_family,
            "box_family_heldout": box_family_heldout, "shape_family": shape_family,
            "shape_family_heldout": shape_family_heldout, "shape_family_stress": shape_family_stress,
-           "shape_family_stress_heldout": shape_family_stress_heldout}
+           "shape_family_stress_heldout": shape_family_stress_heldout, "shape_family_paddle": shape_family_paddle,
+           "shape_family_paddle_heldout": shape_family_paddle_heldout}
 
 
 def preset(name: str) -> SimConfig:

@@ -18,6 +18,7 @@ from sim.config import SimConfig, array_module
 
 BLOCK_BODY = "block"
 PUSHER_BODY = "pusher"
+PUSHER_GEOM = -1  # a shape model's pusher geom: its last (`shape_mjcf`)
 BLOCK_PAIR, PUSHER_PAIR = 0, 1  # pair ids in `model.pair_*`
 # The COM sits 1 micrometre above the block's centre. Physically nil, it keeps the compiler from
 # marking the block a "simple" body (mass frame = body frame, diagonal mass matrix), which it does
@@ -172,6 +173,10 @@ def shape_mjcf(cfg: SimConfig, row, friction_scale=(1.0, 1.0)) -> str:
     mass = float(row[sh.SHAPE_DYNAMICS][1])
     ixx, iyy, izz, ixy, ixz, iyz = sh.shape_inertia(shape, mass)
     com = row[sh.SHAPE_COM]
+    # the pusher is the model's last geom (`PUSHER_GEOM`): a paddle's orientation is set there per push
+    pusher = (f'<geom name="pusher" type="capsule" size="{r} {half_len}" contype="0" conaffinity="0"/>'
+              if cfg.pusher.width == 0 else
+              f'<geom name="pusher" type="box" size="{r} {0.5 * cfg.pusher.width} {half_len}" contype="0" conaffinity="0"/>')
     meshes, geoms, pairs = [], [], []
     for k, part in enumerate(shape.parts()):
         pts = [f"{x:.9g} {y:.9g} {z:.9g}" for z in (-hz, hz) for x, y in part]
@@ -194,7 +199,7 @@ def shape_mjcf(cfg: SimConfig, row, friction_scale=(1.0, 1.0)) -> str:
       {nl.join(geoms)}
     </body>
     <body name="{PUSHER_BODY}" mocap="true" pos="{-(shape.diameter + 4 * r)} 0 {z_push}">
-      <geom name="pusher" type="capsule" size="{r} {half_len}" contype="0" conaffinity="0"/>
+      {pusher}
     </body>
   </worldbody>
   <contact>
@@ -206,7 +211,10 @@ def shape_mjcf(cfg: SimConfig, row, friction_scale=(1.0, 1.0)) -> str:
 
 @functools.lru_cache(maxsize=256)
 def _shape_model(cfg: SimConfig, row: tuple[float, ...]) -> mujoco.MjModel:
-    return mujoco.MjModel.from_xml_string(shape_mjcf(cfg, row))
+    m = mujoco.MjModel.from_xml_string(shape_mjcf(cfg, row))
+    if cfg.pusher.width > 0:  # a paddle's geom_quat is set per push: the compiler's "same frame as
+        m.geom_sameframe[PUSHER_GEOM] = 0  # its body" shortcut would make MuJoCo C ignore it
+    return m
 
 
 def shape_model(cfg: SimConfig, row) -> mujoco.MjModel:

@@ -171,7 +171,8 @@ def shape_pusher_path(cfg: SimConfig, rel_angle: float, contact_offset: float, r
 
     v = sh.row_vertices(row)
     rho = cfg.pusher.radius + cfg.pusher.standoff
-    s0 = sh.disk_contact_s(v, rel_angle, contact_offset, rho)
+    s0 = (sh.disk_contact_s(v, rel_angle, contact_offset, rho) if cfg.pusher.width == 0
+          else sh.paddle_contact_s(v, rel_angle, contact_offset, 0.5 * cfg.pusher.width, rho))
     u, n = sh.push_frame(float(rel_angle))
     if not np.isfinite(s0):
         s0 = float(np.min(v @ u)) - rho
@@ -183,6 +184,15 @@ def shape_pusher_path(cfg: SimConfig, rel_angle: float, contact_offset: float, r
     pts = contact_offset * n[None, :] + s[:, None] * u[None, :]
     z = cfg.pusher.height * 2 * float(sh.row_hz(row))
     return np.concatenate([pts, np.full((len(s), 1), z)], axis=1)
+
+
+def paddle_quat(rel_angles) -> np.ndarray:
+    """[B, 4] the pusher geom's orientation (w, x, y, z) for pushes at relative angles [B] in the
+    block frame: a paddle's face square to the push (its thickness along u). Read only when
+    ``cfg.pusher.width`` > 0; the capsule's model is never edited."""
+    half = 0.5 * np.asarray(rel_angles, np.float64)
+    z = np.zeros_like(half)
+    return np.stack([np.cos(half), z, z, np.sin(half)], axis=-1)
 
 
 def check_shape_offsets(offsets, rel_angles, rows) -> np.ndarray:
@@ -372,11 +382,15 @@ def _mjx_shape_model(cfg: SimConfig, row: tuple[float, ...]):
 @functools.lru_cache(maxsize=16)
 def _make_shape_push_fn(cfg: SimConfig):
     """A jitted MJX push of shape rows whose models share one structure (`sim.shapes.signature`):
-    fn(models, paths [B, T, 3], hz [B], pair_friction [B, 2P, 5]) -> (qpos [B, 7], worst [B, 2]),
-    vmapped over the stacked models (their mesh geometry included)."""
+    fn(models, paths [B, T, 3], hz [B], pair_friction [B, 2P, 5], pusher quats [B, 4]) -> (qpos [B, 7],
+    worst [B, 2]), vmapped over the stacked models (their mesh geometry included)."""
 
-    def one(mx, path, hz, friction):
+    paddle = cfg.pusher.width > 0
+
+    def one(mx, path, hz, friction, quat):
         mx = mx.replace(pair_friction=friction)
+        if paddle:  # the paddle squared to this push (the capsule's model stays as compiled)
+            mx = mx.replace(geom_quat=mx.geom_quat.at[sim_model.PUSHER_GEOM].set(quat))
         d = _mjx().make_data(mx)
         qpos = jnp.zeros_like(d.qpos).at[3].set(1.0).at[2].set(hz)
         d = _mjx().forward(mx, d.replace(qpos=qpos, mocap_pos=path[:1]))
@@ -420,7 +434,8 @@ def _mjx_shape_push(cfg: SimConfig, poses, angles, rows, noise: PushNoise, offse
         stacked = jax.tree_util.tree_unflatten(treedef, [jnp.stack(xs) for xs in zip(*leaves)])
         dt = stacked.qpos0.dtype  # float32, or float64 under jax_enable_x64
         q, w = fn(stacked, jnp.asarray(paths[idx], dt), jnp.asarray(hz[idx], dt),
-                  jnp.asarray(np.stack([sim_model.shape_pair_friction(cfg, rows[i], fscale[i]) for i in idx]), dt))
+                  jnp.asarray(np.stack([sim_model.shape_pair_friction(cfg, rows[i], fscale[i]) for i in idx]), dt),
+                  jnp.asarray(paddle_quat(rel[idx]), dt))
         qpos[idx[:n_real]], worst[idx[:n_real]] = np.asarray(q)[:n_real], np.asarray(w)[:n_real]
     poses = jnp.asarray(poses, jnp.float32)
     return _finish(cfg, poses, jnp.asarray(qpos, jnp.float32), noise.obs, jnp.asarray(worst, jnp.float32))
@@ -627,6 +642,9 @@ class CEngine:
             for lo in range(0, len(idx), self.chunk):
                 part = idx[lo:lo + self.chunk]
                 models = [self._model(rows[i], fscale[i]) for i in part]
+                if self.cfg.pusher.width > 0:  # each copy's paddle squared to its push
+                    for m, q in zip(models, paddle_quat(angles[part] - poses[part, 2])):
+                        m.geom_quat[sim_model.PUSHER_GEOM] = q
                 if sig not in self._shape_datas:
                     self._shape_datas[sig] = [mujoco.MjData(models[0]) for _ in range(self.nthread)]
                 datas = self._shape_datas[sig]

@@ -333,6 +333,25 @@ def disk_contact_s(v, rel_angle: float, offset: float, rho: float) -> float:
     return best if math.isfinite(best) else float("nan")
 
 
+def paddle_contact_s(v, rel_angle: float, offset: float, half_width: float, rho: float) -> float:
+    """The smallest s at which a flat paddle centred on the line offset n + s u, its face square to
+    u, ``half_width`` to each side along n and ``rho`` ahead of its centre along u, touches the
+    polygon v [n, 2] (the paddle's first touch coming from s = -inf); NaN if its strip misses it.
+
+    The rearmost point of the polygon inside the strip |p . n - offset| <= half_width is a vertex in
+    the strip or where an edge crosses the strip's side (convex or not)."""
+    v = np.asarray(v, np.float64)
+    u, n = push_frame(float(rel_angle))
+    across, along = v @ n - offset, v @ u
+    cands = list(along[np.abs(across) <= half_width + 1e-12])
+    a_n, b_n, a_u, b_u = across, np.roll(across, -1), along, np.roll(along, -1)
+    for side in (-half_width, half_width):
+        cross = (a_n - side) * (b_n - side) < 0
+        t = (side - a_n[cross]) / (b_n[cross] - a_n[cross])
+        cands.extend(a_u[cross] + t * (b_u[cross] - a_u[cross]))
+    return float(min(cands)) - rho if cands else float("nan")
+
+
 # --------------------------------------------------------------------------------------- shapes
 
 

@@ -266,6 +266,14 @@ PRESETS["shapes_precise25"] = dataclasses.replace(
     PRESETS["shapes_precise"], name="shapes_precise25",
     data=dataclasses.replace(PRESETS["shapes_precise"].data, path="data/shapes_precise25.npz",
                              length_range=(0.01, 0.25)))
+# The paddle (issue 45, third try): shapes_precise25 pushed with a flat paddle 8 cm wide
+# (`sim.config.shape_family_paddle`) instead of the capsule (checkpoints/shapes_paddle). With the
+# capsule a 25 cm push through the COM moves a shape 8-10 cm (it turns off the point contact and
+# slides past), and the 25 cm range gained nothing over 15 cm (docs/precise.md).
+PRESETS["shapes_paddle"] = dataclasses.replace(
+    PRESETS["shapes_precise25"], name="shapes_paddle",
+    data=dataclasses.replace(PRESETS["shapes_precise25"].data, path="data/shapes_paddle.npz",
+                             sim_preset="shape_family_paddle"))
 # For tests and smoke runs of the precise action: "tiny_shapes" with (angle, offset, length) actions.
 PRESETS["tiny_precise"] = dataclasses.replace(
     PRESETS["tiny_shapes"], name="tiny_precise",
