@@ -1,7 +1,7 @@
 """Evaluate trained models and planners. Subcommands:
 
     python evaluate.py                       the quick closed-loop experiment (= run --preset quick)
-    python evaluate.py run [--preset quick|paper|family|lookahead|offset|pose|shapes|shapes_centre|precise] [--maps ...] [--planners ...] [--budgets ...]
+    python evaluate.py run [--preset quick|paper|family|lookahead|offset|pose|shapes|shapes_centre|shapes_capsule|precise|precise_capsule] [--maps ...] [--planners ...] [--budgets ...]
                            [--trials N] [--seed S] [--out DIR] [--workers N | --ray ADDRESS] ...
                                              planners push blocks to the goal in the simulated world
     python evaluate.py report DIR            one markdown page (report.md) of a results folder
@@ -191,13 +191,14 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "pft30 centred greedy, search preset lookahead, 1000 simulations per push in the MuJoCo C "
                         "world, 16 trials; shapes: objects of any flat shape, a new one per trial (convex polygons "
                         "and L brackets 8-15 cm across, COM at least 8 mm inside the outline), pushed with the action "
-                        "(angle, contact offset, length 1-15 cm), the models of checkpoints/shapes_precise (train.py "
-                        "--preset shapes_precise), open strip ring bend, oracle npt pft30 "
+                        "(angle, contact offset, length 1-25 cm) with a flat paddle 8 cm wide, the models of "
+                        "checkpoints/shapes_paddle (train.py --preset shapes_paddle), open strip ring bend, oracle npt pft30 "
                         "centred greedy, search preset lookahead with npt_latent rollout_mean, 1000 simulations per "
                         "push in the MuJoCo C world, 16 trials; shapes_centre: the same with the 15 cm push through "
                         "the centre and checkpoints/shapes4k (where shapes folders from before issue 45 resume); "
                         "precise: the shapes preset on goal poses within 2 cm and 0.1 rad (open_precise strip_precise "
-                        "ring_precise); shapes_stress: the first shape family (5-15 cm, COM "
+                        "ring_precise); shapes_capsule, precise_capsule: the same with the capsule pusher and lengths "
+                        "1-15 cm (checkpoints/shapes_precise); shapes_stress: the first shape family (5-15 cm, COM "
                         "anywhere in the material; checkpoints/shapes_stress); pose goals with --maps open_pose strip_pose ring_pose "
                         "sim/tables_json/bend_pose.json). The action follows the checkpoint: models trained on contact "
                         "offsets plan (world angle, offset [m]), the offset sampled uniform in +-0.8 (search setting "
@@ -261,8 +262,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="push your own flat object in every trial: a JSON file of its outline (vertices [m]), height "
                         "and optionally its hidden com, friction and mass (the format of sim/objects_json/l_bracket.json; "
                         "hidden values left out are drawn from the shape family per trial); planned with the shape "
-                        "models (the shapes preset's checkpoints/shapes_precise: the action (angle, offset, length); "
-                        "--preset shapes_centre or --run checkpoints/shapes_offset for the others)")
+                        "models (the shapes preset's checkpoints/shapes_paddle: the action (angle, offset, length) with "
+                        "a flat paddle; --preset shapes_capsule, shapes_centre or --run checkpoints/shapes_offset for "
+                        "the others)")
     p.add_argument("--out", help="results folder (default: out/<preset>); an existing one of the same experiment resumes")
     p.add_argument("--workers", type=_int_at_least(0),
                    help="worker processes, each pinned to its share of the cores; 0: in this process "

@@ -106,6 +106,11 @@ def main(argv=None) -> int:
                    help="also a row per range of the hidden COM's distance from the reference point, split at these [m]")
     p.add_argument("--pool", nargs="+", metavar="FOLDER",
                    help="more folders whose blocks join every row: pairs A2 B2 ... with folder B, single folders without")
+    p.add_argument("--pushes", action="store_true",
+                   help="also a table of the pushes to the goal (blocks both reached it on) and of Eq. 1's "
+                        "discounted return (every block): where both planners reach every goal, progress and goal "
+                        "points are level and these tell which got there sooner")
+    p.add_argument("--discount", type=float, default=0.8, help="the return's discount (default 0.8, the paper's)")
     p.add_argument("--json", action="store_true", help="also print the rows as JSON")
     args = p.parse_args(argv)
     if args.b is None and args.within is None:
@@ -184,9 +189,40 @@ def main(argv=None) -> int:
         print(f"| {label} | {len(d)} | {fmt(d, 0)} | {fmt(d, 1)} | {fmt(d, 2)} | {prog(side_a):.1f} / {prog(side_b):.1f} "
               f"| {sims(side_a):.0f} / {sims(side_b):.0f} | {same} of {sum(len(ks) for _, ks in side_a)} |")
         out.append({"a": pa, "b": pb, "blocks": len(d), "mean": d.mean(0).tolist()})
+    if args.pushes:
+        print_pushes(sets, pairs, budgets, args.discount)
     if args.json:
         print(json.dumps(out))
     return 0
+
+
+def discounted_return(record: dict, discount: float) -> float:
+    """Eq. 1's return of a trial: sum_k discount^k r_k over its pushes' rewards."""
+    return float(sum(r * discount ** k for k, r in enumerate(record["rewards"])))
+
+
+def print_pushes(sets, pairs, budgets, discount: float) -> None:
+    """`--pushes`: per pair, A - B in pushes to the goal over the blocks both reached it on, and in
+    the discounted return over every block, each with its 95% interval (`mean_interval`)."""
+    print()
+    print(f"| A - B | blocks both at the goal | pushes to the goal | blocks | return (discount {discount:g}) |")
+    print("|---|---|---|---|---|")
+    for pa, pb in pairs:
+        pushes, returns = [], []
+        for ra, rb in sets:
+            for (t, p, b, i), r in ra.items():
+                o = rb.get((t, pb, b, i))
+                if p != pa or b not in budgets or o is None:
+                    continue
+                returns.append([discounted_return(r, discount) - discounted_return(o, discount)])
+                if r["goal"] and o["goal"]:
+                    pushes.append([float(r["steps"]) - float(o["steps"])])
+        cells = []
+        for d, k in ((np.asarray(pushes).reshape(-1, 1), "{:+.2f} [{:+.2f}, {:+.2f}]"),
+                     (np.asarray(returns).reshape(-1, 1), "{:+.0f} [{:+.0f}, {:+.0f}]")):
+            lo, hi, _ = mean_interval(d) if len(d) >= 2 else ([None], [None], None)
+            cells += [str(len(d)), k.format(d[:, 0].mean(), lo[0], hi[0]) if lo[0] is not None else "(fewer than 2)"]
+        print(f"| {pa} - {pb} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -67,3 +67,19 @@ def test_pool_adds_another_seeds_blocks_to_every_row(capsys):
     with pytest.raises(SystemExit):  # a pair of two seeds' folders is not paired
         cf.main(["docs/shapes36_4k_seed0", "docs/shapes36_seed0", "--pool", "docs/shapes36_4k_seed1", "docs/shapes36_seed0"])
     assert "different seeds" in capsys.readouterr().err
+
+
+def test_pushes_table_counts_pushes_where_both_reached_and_returns_everywhere(capsys):
+    """`--pushes`: pushes to the goal over the blocks both planners reached it on, and Eq. 1's
+    discounted return over every block, by hand: block 0 both reach the goal (3 pushes against 2),
+    block 1 only B: returns (1 + 0.5 x 2) - (4) = -2 and (0 + 0) - (1 + 0.5) = -1.5."""
+    rec = lambda steps, goal, rewards: {"progress": 1.0, "fell": False, "goal": goal, "steps": steps, "rewards": rewards}
+    a = {("strip", "npt", 1000.0, 0): rec(3, True, [1.0, 2.0, 0.0]), ("strip", "npt", 1000.0, 1): rec(2, False, [0.0, 0.0])}
+    b = {("strip", "pft30", 1000.0, 0): rec(2, True, [4.0, 0.0]), ("strip", "pft30", 1000.0, 1): rec(2, True, [1.0, 1.0])}
+    a[("strip", "npt", 1000.0, 2)] = rec(4, True, [0.0] * 4)  # a block B has not: left out
+    assert cf.discounted_return(a[("strip", "npt", 1000.0, 0)], 0.5) == pytest.approx(2.0)
+    cf.print_pushes([(a, b)], [("npt", "pft30")], [1000.0], 0.5)
+    row = capsys.readouterr().out.strip().splitlines()[-1]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[0] == "npt - pft30" and cells[1] == "1" and cells[2] == "(fewer than 2)"
+    assert cells[3] == "2" and cells[4].startswith("-2 [")  # mean of -2 and -1.5 = -1.75, printed to 0 decimals

@@ -248,12 +248,15 @@ def test_the_precise_tables_and_preset():
     base = get_table("strip")
     precise = get_table("strip_precise")
     assert precise.goal == base.goal and precise.start == base.start
-    assert ex.preset("precise").checkpoint == ex.preset("shapes").checkpoint == "checkpoints/shapes_precise"
+    assert ex.preset("precise").checkpoint == ex.preset("shapes").checkpoint == "checkpoints/shapes_paddle"
+    assert ex.preset("precise_capsule").checkpoint == ex.preset("shapes_capsule").checkpoint == "checkpoints/shapes_precise"
     assert ex.preset("shapes_centre").checkpoint == "checkpoints/shapes4k"
     centre, new = ex.PRESETS["shapes_centre"], ex.PRESETS["shapes"]
-    assert {k: v for k, v in centre.items() if k not in ("checkpoint", "search")} == {
-        k: v for k, v in new.items() if k not in ("checkpoint", "search")}
+    for name, like in (("shapes", "shapes_centre"), ("shapes_capsule", "shapes"), ("precise_capsule", "precise")):
+        assert {k: v for k, v in ex.PRESETS[name].items() if k not in ("checkpoint", "search")} == {
+            k: v for k, v in ex.PRESETS[like].items() if k not in ("checkpoint", "search")}
     assert new["search"] == {**centre["search"], "aimed_fraction": 0.5} == ex.PRESETS["precise"]["search"]
+    assert ex.PRESETS["shapes_capsule"]["search"] == ex.PRESETS["precise_capsule"]["search"] == new["search"]
 
 
 def test_a_folder_of_another_action_is_refused(tmp_path, precise_run):

@@ -49,28 +49,33 @@ def obj(models):
 
 def test_shipped_shape_models(models, offset_models):
     """checkpoints/shapes, shapes4k (the shapes_centre preset's, on twice the objects),
-    shapes_offset and shapes_precise (the shapes preset's since issue 45: the action (angle, offset,
-    length) on shapes4k's objects) are trained on the family a robot can finish (issue 36); the
+    shapes_offset, shapes_precise (the action (angle, offset, length) on shapes4k's objects, the
+    shapes_capsule preset's) and shapes_paddle (the same pushed with a paddle, the shapes preset's
+    since issue 45) are trained on the family a robot can finish (issue 36); the
     first family's models are checkpoints/shapes_stress and shapes_stress_offset (its preset)."""
     from npdpw.models.checkpoint import load_run_split
     from npdpw.models.training import PRESETS
-    from sim.config import shape_family, shape_family_stress
+    from sim.config import shape_family, shape_family_paddle, shape_family_stress
 
     stress = [pushing.load_models(os.path.join(ROOT, "checkpoints", name)) for name in ("shapes_stress", "shapes_stress_offset")]
     run4k = os.path.join(ROOT, ex.preset("shapes_centre").checkpoint)
     assert ex.preset("shapes_centre").checkpoint == "checkpoints/shapes4k"
-    run_precise = os.path.join(ROOT, ex.preset("shapes").checkpoint)
-    assert ex.preset("shapes").checkpoint == "checkpoints/shapes_precise"
+    run_precise = os.path.join(ROOT, ex.preset("shapes_capsule").checkpoint)
+    assert ex.preset("shapes_capsule").checkpoint == "checkpoints/shapes_precise"
+    run_paddle = os.path.join(ROOT, ex.preset("shapes").checkpoint)
+    assert ex.preset("shapes").checkpoint == "checkpoints/shapes_paddle"
+    paddle = pushing.load_models(run_paddle)
+    assert paddle.sim == shape_family_paddle() and paddle.sim.pusher.width == 0.08 and paddle.length_range == (0.01, 0.25)
     for m, a, family in ((models, 1, shape_family()), (offset_models, 2, shape_family()), (pushing.load_models(run4k), 1, shape_family()),
-                         (pushing.load_models(run_precise), 3, shape_family()),
+                         (pushing.load_models(run_precise), 3, shape_family()), (paddle, 3, shape_family()),
                          (stress[0], 1, shape_family_stress()), (stress[1], 2, shape_family_stress())):
         assert m.sim.shapes == family.shapes
         assert m.pnp.config.shape_vertices == sh.SHAPE_VERTICES and m.sup.config.shape_vertices == sh.SHAPE_VERTICES
         assert m.sup.config.n_hidden == 4 and m.action_dim == a
     assert ex.preset("shapes_stress").checkpoint == "checkpoints/shapes_stress"
-    # checkpoints/shapes4k and shapes_precise are what `train.py --preset shapes4k | shapes_precise`
-    # make: their data, split and schedules (the same 4,000 objects)
-    for run, name in ((run4k, "shapes4k"), (run_precise, "shapes_precise")):
+    # checkpoints/shapes4k, shapes_precise and shapes_paddle are what `train.py --preset shapes4k |
+    # shapes_precise | shapes_paddle` make: their data, split and schedules (the same 4,000 objects)
+    for run, name in ((run4k, "shapes4k"), (run_precise, "shapes_precise"), (run_paddle, "shapes_paddle")):
         data, train_idx, _ = load_run_split(run)
         p = PRESETS[name]
         gen = data["sim_config"]["generation"]
@@ -234,7 +239,7 @@ def test_hidden_values_a_file_leaves_out_are_the_familys_draw_per_trial(models):
 @pytest.mark.parametrize("change,run,message", [
     ({"colour": "red"}, None, "unknown field"),
     ({"com": [0.09, 0.07]}, None, "'com' .* lies outside the footprint"),
-    ({"scale": 1.5}, None, "larger than the objects the models of checkpoints/shapes_precise were trained on"),
+    ({"scale": 1.5}, None, "larger than the objects the models of checkpoints/shapes_paddle were trained on"),
     ({}, "checkpoints/default", "needs shape models"),
 ])
 def test_a_bad_object_is_refused_in_one_line_before_anything_is_written(tmp_path, capsys, change, run, message):

@@ -224,15 +224,18 @@ class ExperimentConfig:
 # folders of issue 28 resume.
 # Worker processes a preset runs on by default (capped at the usable cores; 0: in this process).
 PRESET_WORKERS = {"quick": 2, "paper": 2, "family": 2, "lookahead": 2, "offset": 2, "pose": 2, "shapes": 2,
-                  "shapes_centre": 2, "shapes_stress": 2, "precise": 2}
+                  "shapes_centre": 2, "shapes_stress": 2, "precise": 2, "shapes_capsule": 2, "precise_capsule": 2}
 FAMILY_CHECKPOINT = "checkpoints/box_family"
 # checkpoints/shapes4k (issue 36): the same family and models on twice the objects; the folders of
 # checkpoints/shapes (docs/shapes36_* before it) resume with ``--run checkpoints/shapes``.
 SHAPES_CENTRE_CHECKPOINT = "checkpoints/shapes4k"
-# checkpoints/shapes_precise (issue 45): the shape family's push of chosen length and contact point,
-# the action (angle, offset, length); the shapes preset's models since. Today's centre push is the
-# shapes_centre preset (checkpoints/shapes4k), where the shapes preset's folders from before resume.
-SHAPES_CHECKPOINT = "checkpoints/shapes_precise"
+# checkpoints/shapes_paddle (issue 45): the shape family pushed with a flat paddle 8 cm wide
+# (`sim.config.shape_family_paddle`), the action (angle, offset, length 1-25 cm); the shapes and
+# precise presets' models since. checkpoints/shapes_precise, the capsule with the same action
+# (1-15 cm), is the shapes_capsule and precise_capsule presets', where the folders made with it
+# resume; the centre push is the shapes_centre preset (checkpoints/shapes4k).
+SHAPES_CHECKPOINT = "checkpoints/shapes_paddle"
+SHAPES_CAPSULE_CHECKPOINT = "checkpoints/shapes_precise"
 PRECISE_TABLES = ("open_precise", "strip_precise", "ring_precise")
 # The shapes and precise presets' search (issue 45): the shapes preset's, with half the sampled
 # pushes aimed at the goal (aimed_fraction 0.5; tuned on seed 1: with all of them uniform the
@@ -272,6 +275,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     "precise": dict(tables=PRECISE_TABLES, planners=("oracle", "npt", "pft30", "centred", "greedy"),
                     budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
                     checkpoint=SHAPES_CHECKPOINT, search=PRECISE_SEARCH),
+    "shapes_capsule": dict(tables=("open", "strip", "ring", BEND_TABLE),
+                           planners=("oracle", "npt", "pft30", "centred", "greedy"),
+                           budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
+                           checkpoint=SHAPES_CAPSULE_CHECKPOINT, search=PRECISE_SEARCH),
+    "precise_capsule": dict(tables=PRECISE_TABLES, planners=("oracle", "npt", "pft30", "centred", "greedy"),
+                            budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
+                            checkpoint=SHAPES_CAPSULE_CHECKPOINT, search=PRECISE_SEARCH),
     "shapes_stress": dict(tables=("open", "strip", "ring", BEND_TABLE),
                           planners=("oracle", "npt", "pft30", "centred", "greedy"), budgets=(1000,),
                           budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
@@ -282,8 +292,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 # How a preset's own checkpoint is made, for the error when it is not there yet.
 PRESET_TRAINING = {"family": f"python train.py --preset box_family --out {FAMILY_CHECKPOINT}",
                    "offset": f"python train.py --preset offset --out {OFFSET_CHECKPOINT}",
-                   "shapes": f"python train.py --preset shapes_precise --out {SHAPES_CHECKPOINT}",
-                   "precise": f"python train.py --preset shapes_precise --out {SHAPES_CHECKPOINT}",
+                   "shapes": f"python train.py --preset shapes_paddle --out {SHAPES_CHECKPOINT}",
+                   "precise": f"python train.py --preset shapes_paddle --out {SHAPES_CHECKPOINT}",
+                   "shapes_capsule": f"python train.py --preset shapes_precise --out {SHAPES_CAPSULE_CHECKPOINT}",
+                   "precise_capsule": f"python train.py --preset shapes_precise --out {SHAPES_CAPSULE_CHECKPOINT}",
                    "shapes_centre": f"python train.py --preset shapes4k --out {SHAPES_CENTRE_CHECKPOINT}",
                    "shapes_stress": f"python train.py --preset shapes_stress --out {SHAPES_STRESS_CHECKPOINT}"}
 

@@ -97,7 +97,7 @@ def length_arg(action_dim: int, length, length_range: tuple[float, float] | None
     if action_dim < 3:
         if length is not None:
             raise ValueError(f"a planner whose models read no push length (action_dim {action_dim}) was given a push "
-                             f"of length {float(length):g} m (train them with train.py --preset shapes_precise)")
+                             f"of length {float(length):g} m (train them with train.py --preset shapes_paddle)")
         return None
     if length is None:
         raise ValueError("a planner with 3-D actions (angle, offset, length) needs each observed push's length")
