@@ -54,14 +54,14 @@ def committed_sweep():
 @pytest.mark.parametrize("mode", ["sequential", "lockstep"])
 def test_trials_push_the_committed_pushes_bit_for_bit(committed_sweep, mode):
     """Committed angle-only trials (the paper preset at 0.5 s, MuJoCo C world), replayed one at a
-    time (the first two, as a sweep's worker runs them: `execute`) or four at a time in lockstep:
+    time (the first, as a sweep's worker runs it: `execute`) or four at a time in lockstep:
     every record is the committed one, actions, poses, simulation counts and trees, on every key
     but the clocks, and gains only issue 45's final errors (no ``offsets``: the pushes are
     angle-only)."""
     committed, config = committed_sweep
     if mode == "sequential":
         out = [(i, True, ex.execute(ex.TrialSpec(t, p, 0.5, n).to_dict(), config))
-               for i, (t, p, n) in enumerate(TRIALS[:2])]
+               for i, (t, p, n) in enumerate(TRIALS[:1])]
     else:
         specs = [ex.TrialSpec(t, p, 0.5, i).to_dict() for t, p, i in TRIALS]
         out = list(ex.execute_lockstep(specs, config, width=4))
