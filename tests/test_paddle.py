@@ -12,9 +12,7 @@ from sim import model as sim_model
 from sim import push as sim_push
 from sim import shapes as sh
 from sim.config import ConfigError, SimConfig, preset
-
-DEG = math.pi / 180
-QUIET = dict(contact_offset_std=0.0, friction_rel_std=0.0, obs_xy_std=0.0, obs_yaw_std=0.0)
+from test_shapes import DEG, QUIET, quad_push_case
 
 
 def test_mjx_and_mujoco_c_agree_on_paddle_pushes():
@@ -24,11 +22,8 @@ def test_mjx_and_mujoco_c_agree_on_paddle_pushes():
     The paddle squares the object's face to itself, so a 25 cm push carries it about 22 cm,
     whatever the offset, where the capsule's point contact lets it turn off and slide past."""
     cfg = preset("shape_family_paddle").replace(noise=QUIET)
-    quad = [[-0.04, -0.03], [0.05, -0.035], [0.045, 0.04], [-0.035, 0.03]]
-    row = sh.canonical(quad, 0.04)[0].row((0.01, -0.01), 0.5, 0.3)
     rel = 0.4
-    lo, hi = sh.offset_range(sh.row_vertices(row), rel)
-    offsets = [0.5 * (lo + hi) + f * 0.5 * (hi - lo) for f in (-0.6, 0.0, 0.6)]
+    row, offsets = quad_push_case(rel)
     lengths = np.repeat([0.02, 0.10, 0.25], 3)
     offs = np.tile(offsets, 3)
     rows = np.tile(row, (9, 1))

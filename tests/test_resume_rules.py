@@ -32,20 +32,11 @@ import pytest
 import train
 from npdpw.models import checkpoint, training
 from sim.dataset import save_dataset
+from test_folder_rules import snapshot  # {relative path: (bytes, mtime_ns)}: nothing changed
 from test_pnp import tiny_dataset
 
 TINY = ["--preset", "tiny", "--model", "supervised", "--steps", "4", "--no-progress"]
 SHIPPED = os.path.join(os.path.dirname(__file__), "..", "checkpoints")
-
-
-def snapshot(root) -> dict[str, tuple[bytes, int]]:
-    """{relative path: (bytes, mtime_ns)} of every file under ``root`` (to show nothing changed)."""
-    out = {}
-    for d, _, files in os.walk(root):
-        for f in files:
-            p = os.path.join(d, f)
-            out[os.path.relpath(p, root)] = (open(p, "rb").read(), os.stat(p).st_mtime_ns)
-    return out
 
 
 def error_lines(capsys) -> list[str]:

@@ -287,16 +287,23 @@ def test_mjx_and_mujoco_c_agree_on_a_shape():
     assert np.hypot(c.pose[:, 0], c.pose[:, 1]).min() > 0.05  # they moved
 
 
+def quad_push_case(rel: float = 0.4):
+    """(shape row [22], offsets [3]) of the pushes-of-chosen-length tests (here and
+    tests/test_paddle.py): a skewed quad 4 cm high, COM (10, -10) mm, pushed at relative angle
+    ``rel`` at the middle of its extent across the push and 0.6 of the half extent to each side."""
+    quad = [[-0.04, -0.03], [0.05, -0.035], [0.045, 0.04], [-0.035, 0.03]]
+    row = sh.canonical(quad, 0.04)[0].row((0.01, -0.01), 0.5, 0.3)
+    lo, hi = sh.offset_range(sh.row_vertices(row), rel)
+    return row, [0.5 * (lo + hi) + f * 0.5 * (hi - lo) for f in (-0.6, 0.0, 0.6)]
+
+
 def test_mjx_and_mujoco_c_agree_on_pushes_of_chosen_length():
     """Issue 45's push (angle, offset, length): at three lengths (2, 10 and 25 cm) and three offsets each, float32
     MJX within 3 mm and 2 degrees of MuJoCo C (batches of 2, the compile of the test above), a
     longer push moves the object further, and a push of the default length is the push without one."""
     cfg = preset("shape_family").replace(noise=QUIET)
-    quad = [[-0.04, -0.03], [0.05, -0.035], [0.045, 0.04], [-0.035, 0.03]]
-    row = sh.canonical(quad, 0.04)[0].row((0.01, -0.01), 0.5, 0.3)
     rel = 0.4
-    lo, hi = sh.offset_range(sh.row_vertices(row), rel)
-    offsets = [0.5 * (lo + hi) + f * 0.5 * (hi - lo) for f in (-0.6, 0.0, 0.6)]
+    row, offsets = quad_push_case(rel)
     cases = [(L, o) for L in (0.02, 0.10, 0.25) for o in offsets]  # 25 cm: checkpoints/shapes_precise25
     cases.append(cases[-1])  # an even count: batches of 2
     rows = np.tile(row, (2, 1))

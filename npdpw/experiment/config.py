@@ -275,19 +275,16 @@ PRESETS: dict[str, dict[str, Any]] = {
     "precise": dict(tables=PRECISE_TABLES, planners=("oracle", "npt", "pft30", "centred", "greedy"),
                     budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
                     checkpoint=SHAPES_CHECKPOINT, search=PRECISE_SEARCH),
-    "shapes_capsule": dict(tables=("open", "strip", "ring", BEND_TABLE),
-                           planners=("oracle", "npt", "pft30", "centred", "greedy"),
-                           budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
-                           checkpoint=SHAPES_CAPSULE_CHECKPOINT, search=PRECISE_SEARCH),
-    "precise_capsule": dict(tables=PRECISE_TABLES, planners=("oracle", "npt", "pft30", "centred", "greedy"),
-                            budgets=(1000,), budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
-                            checkpoint=SHAPES_CAPSULE_CHECKPOINT, search=PRECISE_SEARCH),
     "shapes_stress": dict(tables=("open", "strip", "ring", BEND_TABLE),
                           planners=("oracle", "npt", "pft30", "centred", "greedy"), budgets=(1000,),
                           budget_unit="simulations", trials=16, max_steps=30, engine="mujoco",
                           checkpoint=SHAPES_STRESS_CHECKPOINT, search={"preset": "lookahead"}),
 }
 
+# The capsule with a chosen length (checkpoints/shapes_precise): the shapes and precise presets
+# with their models before the paddle, where the folders made with them resume.
+PRESETS["shapes_capsule"] = {**PRESETS["shapes"], "checkpoint": SHAPES_CAPSULE_CHECKPOINT}
+PRESETS["precise_capsule"] = {**PRESETS["precise"], "checkpoint": SHAPES_CAPSULE_CHECKPOINT}
 
 # How a preset's own checkpoint is made, for the error when it is not there yet.
 PRESET_TRAINING = {"family": f"python train.py --preset box_family --out {FAMILY_CHECKPOINT}",
